@@ -1,0 +1,281 @@
+"""The durable job journal: SQLite in WAL mode, so a killed daemon loses nothing it recorded.
+
+A tile is written as ``firing`` and committed with a full sync *before* the laser is armed, and as
+``done`` after the laser reports it complete. A tile found in ``firing`` when a job is reopened was
+therefore maybe fired, maybe not: it becomes ``in_doubt`` until an operator decides.
+"""
+
+from __future__ import annotations
+
+import json
+import secrets
+import sqlite3
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Iterable, Iterator
+
+from drivers.base import CellError
+
+SCHEMA_VERSION = 1
+
+TILE_STATES = ("planned", "moving", "settled", "firing", "done", "in_doubt", "skipped")
+ACTIVE_JOB_STATUSES = ("loaded", "scanning", "planning", "awaiting_approval", "running", "held", "suspended")
+JOB_STATUSES = ACTIVE_JOB_STATUSES + ("complete", "stopped", "aborted", "rejected")
+
+_SCHEMA = """
+CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
+CREATE TABLE IF NOT EXISTS jobs (
+    id TEXT PRIMARY KEY,
+    cell_id TEXT NOT NULL,
+    name TEXT NOT NULL,
+    created REAL NOT NULL,
+    updated REAL NOT NULL,
+    status TEXT NOT NULL,
+    spec TEXT NOT NULL,
+    plan TEXT,
+    report TEXT
+);
+CREATE TABLE IF NOT EXISTS tiles (
+    job_id TEXT NOT NULL REFERENCES jobs(id),
+    seq INTEGER NOT NULL,
+    tile_id TEXT NOT NULL,
+    pass INTEGER NOT NULL,
+    state TEXT NOT NULL,
+    fired INTEGER NOT NULL DEFAULT 0,
+    updated REAL NOT NULL,
+    PRIMARY KEY (job_id, seq)
+);
+CREATE TABLE IF NOT EXISTS events (
+    id INTEGER PRIMARY KEY AUTOINCREMENT,
+    job_id TEXT,
+    ts REAL NOT NULL,
+    kind TEXT NOT NULL,
+    message TEXT NOT NULL,
+    data TEXT
+);
+CREATE INDEX IF NOT EXISTS events_job ON events(job_id, id);
+"""
+
+
+class JournalError(CellError):
+    pass
+
+
+@dataclass(frozen=True)
+class JobRecord:
+    id: str
+    cell_id: str
+    name: str
+    created: float
+    updated: float
+    status: str
+    spec: dict[str, Any]
+    plan: dict[str, Any] | None
+
+
+@dataclass(frozen=True)
+class TileRecord:
+    seq: int
+    tile_id: str
+    pass_: int
+    state: str
+    fired: int
+    updated: float
+
+
+@dataclass(frozen=True)
+class EventRecord:
+    id: int
+    job_id: str | None
+    ts: float
+    kind: str
+    message: str
+    data: dict[str, Any] | None
+
+
+def new_job_id() -> str:
+    return time.strftime("J%Y%m%d-%H%M%S", time.gmtime()) + "-" + secrets.token_hex(2)
+
+
+class Journal:
+    """One SQLite file, one connection shared by the daemon's threads under a lock."""
+
+    def __init__(self, path: str | Path):
+        self.path = Path(path)
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self._db = sqlite3.connect(str(self.path), isolation_level=None, check_same_thread=False, timeout=10)
+            self._db.execute("PRAGMA journal_mode=WAL")
+            self._db.execute("PRAGMA synchronous=NORMAL")
+            self._db.execute("PRAGMA foreign_keys=ON")
+            self._db.executescript(_SCHEMA)
+            row = self._db.execute("SELECT value FROM meta WHERE key='schema'").fetchone()
+        except sqlite3.DatabaseError as exc:
+            raise JournalError(f"{self.path}: cannot open the journal: {exc}") from None
+        if row is None:
+            self._db.execute("INSERT INTO meta VALUES ('schema', ?)", (str(SCHEMA_VERSION),))
+        elif int(row[0]) != SCHEMA_VERSION:
+            raise JournalError(f"{self.path}: journal schema {row[0]}, this cellctl reads {SCHEMA_VERSION}")
+        self._lock = threading.Lock()
+
+    def close(self) -> None:
+        with self._lock:
+            try:
+                self._db.execute("PRAGMA wal_checkpoint(TRUNCATE)")
+            except sqlite3.Error:
+                pass
+            self._db.close()
+
+    # --- writing ---------------------------------------------------------------------------------
+    def _write(self, statements: Iterable[tuple[str, tuple]], durable: bool = False) -> None:
+        with self._lock:
+            if durable:
+                self._db.execute("PRAGMA synchronous=FULL")
+            try:
+                self._db.execute("BEGIN IMMEDIATE")
+                for sql, args in statements:
+                    self._db.execute(sql, args)
+                self._db.execute("COMMIT")
+            except BaseException:
+                if self._db.in_transaction:
+                    self._db.execute("ROLLBACK")
+                raise
+            finally:
+                if durable:
+                    self._db.execute("PRAGMA synchronous=NORMAL")
+
+    def create_job(self, cell_id: str, name: str, spec: dict[str, Any]) -> str:
+        job_id = new_job_id()
+        now = time.time()
+        self._write(
+            [
+                (
+                    "INSERT INTO jobs (id, cell_id, name, created, updated, status, spec) VALUES (?,?,?,?,?,?,?)",
+                    (job_id, cell_id, name, now, now, "loaded", json.dumps(spec)),
+                ),
+                _event_sql(job_id, now, "job", f"job {name!r} loaded", spec),
+            ],
+            durable=True,
+        )
+        return job_id
+
+    def set_status(self, job_id: str, status: str, message: str | None = None) -> None:
+        if status not in JOB_STATUSES:
+            raise JournalError(f"unknown job status {status!r}")
+        now = time.time()
+        self._write(
+            [
+                ("UPDATE jobs SET status=?, updated=? WHERE id=?", (status, now, job_id)),
+                _event_sql(job_id, now, "job", message or f"job {status}", {"status": status}),
+            ],
+            durable=True,
+        )
+
+    def store_plan(self, job_id: str, plan: dict[str, Any], tiles: list[tuple[str, int]]) -> None:
+        """Keep the plan and one 'planned' row per (tile id, pass), in execution order."""
+        now = time.time()
+        statements: list[tuple[str, tuple]] = [
+            ("UPDATE jobs SET plan=?, updated=? WHERE id=?", (json.dumps(plan), now, job_id)),
+            ("DELETE FROM tiles WHERE job_id=?", (job_id,)),
+        ]
+        statements += [
+            ("INSERT INTO tiles (job_id, seq, tile_id, pass, state, updated) VALUES (?,?,?,?,?,?)",
+             (job_id, seq, tile_id, pass_, "planned", now))
+            for seq, (tile_id, pass_) in enumerate(tiles)
+        ]
+        statements.append(_event_sql(job_id, now, "plan", f"plan stored: {len(tiles)} tiles", None))
+        self._write(statements, durable=True)
+
+    def store_report(self, job_id: str, report: dict[str, Any]) -> None:
+        self._write([("UPDATE jobs SET report=?, updated=? WHERE id=?", (json.dumps(report), time.time(), job_id))])
+
+    def tile(self, job_id: str, seq: int, state: str, message: str | None = None, durable: bool = False) -> None:
+        """Record a tile's new state; ``firing`` and ``done`` are always written with a full sync."""
+        if state not in TILE_STATES:
+            raise JournalError(f"unknown tile state {state!r}")
+        now = time.time()
+        fired = ", fired=fired+1" if state == "firing" else ""
+        statements = [(f"UPDATE tiles SET state=?, updated=?{fired} WHERE job_id=? AND seq=?", (state, now, job_id, seq))]
+        if message is not None or state in ("firing", "done", "in_doubt", "skipped"):
+            statements.append(_event_sql(job_id, now, "tile", message or f"tile #{seq} {state}", {"seq": seq, "state": state}))
+        self._write(statements, durable=durable or state in ("firing", "done"))
+
+    def event(self, job_id: str | None, kind: str, message: str, data: dict[str, Any] | None = None,
+              durable: bool = False) -> None:
+        self._write([_event_sql(job_id, time.time(), kind, message, data)], durable=durable)
+
+    def recover(self, job_id: str) -> list[int]:
+        """After a restart: firing -> in_doubt, moving/settled -> planned. Returns in-doubt seqs."""
+        with self._lock:
+            rows = self._db.execute(
+                "SELECT seq FROM tiles WHERE job_id=? AND state='firing' ORDER BY seq", (job_id,)
+            ).fetchall()
+        doubt = [r[0] for r in rows]
+        now = time.time()
+        statements: list[tuple[str, tuple]] = [
+            ("UPDATE tiles SET state='in_doubt', updated=? WHERE job_id=? AND state='firing'", (now, job_id)),
+            ("UPDATE tiles SET state='planned', updated=? WHERE job_id=? AND state IN ('moving','settled')",
+             (now, job_id)),
+        ]
+        statements += [
+            _event_sql(job_id, now, "tile", f"tile #{s} in doubt: it was firing when cellctl stopped",
+                       {"seq": s, "state": "in_doubt"})
+            for s in doubt
+        ]
+        self._write(statements, durable=True)
+        return doubt
+
+    # --- reading ---------------------------------------------------------------------------------
+    def _rows(self, sql: str, args: tuple = ()) -> list[tuple]:
+        with self._lock:
+            return self._db.execute(sql, args).fetchall()
+
+    def job(self, job_id: str) -> JobRecord:
+        rows = self._rows("SELECT id, cell_id, name, created, updated, status, spec, plan FROM jobs WHERE id=?", (job_id,))
+        if not rows:
+            raise JournalError(f"no job {job_id!r} in {self.path}")
+        r = rows[0]
+        return JobRecord(r[0], r[1], r[2], r[3], r[4], r[5], json.loads(r[6]), json.loads(r[7]) if r[7] else None)
+
+    def jobs(self, statuses: Iterable[str] | None = None, limit: int = 50) -> list[JobRecord]:
+        sql = "SELECT id FROM jobs"
+        args: tuple = ()
+        if statuses is not None:
+            st = tuple(statuses)
+            sql += f" WHERE status IN ({','.join('?' * len(st))})"
+            args = st
+        sql += " ORDER BY created DESC, rowid DESC LIMIT ?"
+        return [self.job(r[0]) for r in self._rows(sql, args + (limit,))]
+
+    def unfinished_jobs(self) -> list[JobRecord]:
+        return self.jobs(ACTIVE_JOB_STATUSES)
+
+    def tiles(self, job_id: str) -> list[TileRecord]:
+        rows = self._rows(
+            "SELECT seq, tile_id, pass, state, fired, updated FROM tiles WHERE job_id=? ORDER BY seq", (job_id,)
+        )
+        return [TileRecord(*r) for r in rows]
+
+    def tile_counts(self, job_id: str) -> dict[str, int]:
+        rows = self._rows("SELECT state, COUNT(*) FROM tiles WHERE job_id=? GROUP BY state", (job_id,))
+        return {state: n for state, n in rows}
+
+    def events(self, job_id: str | None = None, after: int = 0) -> Iterator[EventRecord]:
+        if job_id is None:
+            rows = self._rows("SELECT id, job_id, ts, kind, message, data FROM events WHERE id>? ORDER BY id", (after,))
+        else:
+            rows = self._rows(
+                "SELECT id, job_id, ts, kind, message, data FROM events WHERE job_id=? AND id>? ORDER BY id",
+                (job_id, after),
+            )
+        for r in rows:
+            yield EventRecord(r[0], r[1], r[2], r[3], r[4], json.loads(r[5]) if r[5] else None)
+
+
+def _event_sql(job_id: str | None, ts: float, kind: str, message: str, data: dict[str, Any] | None) -> tuple[str, tuple]:
+    return (
+        "INSERT INTO events (job_id, ts, kind, message, data) VALUES (?,?,?,?,?)",
+        (job_id, ts, kind, message, json.dumps(data) if data is not None else None),
+    )

@@ -1,0 +1,1 @@
+"""Device interfaces (``drivers.base``), the URL registry and the real drivers."""

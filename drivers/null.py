@@ -1,0 +1,45 @@
+"""``none://``: no separate laser source, for scan heads that switch their own source."""
+
+from __future__ import annotations
+
+import time
+
+from drivers.base import SourceState
+
+
+class NoLaserSource:
+    """Reports what the scan head's source is told; the scan head's own state is what counts."""
+
+    Options = None
+
+    def __init__(self, url, options, ctx) -> None:
+        self._power = 0.0
+        self._emission = False
+
+    def connect(self) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
+
+    def set_power(self, fraction: float) -> None:
+        self._power = fraction
+
+    def emission_on(self) -> None:
+        self._emission = True
+
+    def emission_off(self) -> None:
+        self._emission = False
+
+    def aiming_beam(self, on: bool) -> None:
+        pass
+
+    def read_state(self) -> SourceState:
+        return SourceState(
+            emission=self._emission,
+            power_setpoint=self._power,
+            output_power=0.0,
+            aiming_beam=False,
+            fault=None,
+            timestamp=time.monotonic(),
+        )

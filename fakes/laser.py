@@ -1,0 +1,211 @@
+"""A simulated scan head and laser source.
+
+A fired tile takes the pattern's raster time (``laser.tile_time`` scaled by the pattern's area);
+emission needs the hardwired laser enable that the simulated enclosure grants, so a door opened
+mid-tile interrupts the tile even if the software did nothing.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+
+from drivers.base import DeviceFault, DeviceTimeout, LaserState, SourceState, TilePattern
+from fakes.world import Faults, SimWorld
+
+LASER_FAULTS = ("laser_fault", "laser_no_reply")
+SOURCE_FAULTS = ("source_fault", "source_no_reply")
+
+
+class FakeLaser:
+    Options = None
+
+    def __init__(self, url, options, ctx) -> None:
+        self.world = SimWorld.of(ctx)
+        self.clock = self.world.clock
+        self.tile_time = ctx.config.laser.tile_time
+        self.tile_size = ctx.config.laser.tile_size
+        self.faults = Faults(self.clock, "laser", LASER_FAULTS)
+        self._lock = threading.Lock()
+        self._pattern: TilePattern | None = None
+        self._armed = False
+        self._fire_t0: float | None = None
+        self._fire_duration = 0.0
+        self._done = False
+        self._interrupted = False
+        self._fault: str | None = None
+        self.fired: list[TilePattern] = []
+        self.emission_log: list[tuple[float, float | None]] = []  # (start, end) real instants
+        self.world.register("laser", self)
+
+    def inject(self, kind: str, at: float = 0.0, duration: float | None = None) -> None:
+        self.faults.inject(kind, at=at, duration=duration)
+
+    def connect(self) -> None:
+        self._reply()
+
+    def close(self) -> None:
+        self.emission_off()
+
+    def load_pattern(self, pattern: TilePattern) -> None:
+        self._reply()
+        with self._lock:
+            self._update_locked()
+            if self._fire_t0 is not None:
+                raise DeviceFault("cannot load a pattern while a tile is firing", device="laser")
+            self._pattern = pattern
+            self._done = False
+
+    def arm(self) -> None:
+        self._reply()
+        with self._lock:
+            self._update_locked()
+            if self._fault:
+                raise DeviceFault(f"cannot arm: fault {self._fault}", device="laser")
+            if not self.world.laser_enable():
+                raise DeviceFault("cannot arm: laser enable is off", device="laser")
+            self._armed = True
+
+    def fire(self) -> None:
+        self._reply()
+        with self._lock:
+            self._update_locked()
+            if not self._armed:
+                raise DeviceFault("cannot fire: not armed", device="laser")
+            if self._pattern is None:
+                raise DeviceFault("cannot fire: no pattern loaded", device="laser")
+            p = self._pattern
+            self._fire_duration = self.tile_time * p.passes * p.area() / (self.tile_size**2)
+            self._fire_t0 = self.clock.now()
+            self._done = False
+            self._interrupted = False
+            self.fired.append(p)
+            self.emission_log.append((self._fire_t0, None))
+
+    def emission_off(self) -> None:
+        self._reply()
+        with self._lock:
+            self._update_locked()
+            if self._fire_t0 is not None:
+                self._end_fire_locked(self.clock.now(), completed=False)
+            self._armed = False
+
+    def reset_fault(self) -> None:
+        self._reply()
+        with self._lock:
+            self._update_locked()
+            if self.faults.active("laser_fault"):
+                raise DeviceFault("fault still present", device="laser")
+            self._fault = None
+
+    def read_state(self) -> LaserState:
+        self._reply()
+        with self._lock:
+            self._update_locked()
+            return LaserState(
+                enabled=self.world.laser_enable(),
+                armed=self._armed,
+                emitting=self._fire_t0 is not None,
+                busy=self._fire_t0 is not None,
+                tile_done=self._done,
+                fault=self._fault,
+                timestamp=self.clock.now(),
+            )
+
+    def emitting(self) -> bool:
+        """Ground truth for tests: is the beam on right now (no fault can hide it)."""
+        with self._lock:
+            self._update_locked()
+            return self._fire_t0 is not None
+
+    # --- model -----------------------------------------------------------------------------------
+    def _reply(self) -> None:
+        if self.faults.active("laser_no_reply"):
+            # no answer at all: the scan head keeps doing what it did, which may be emitting
+            raise DeviceTimeout("no reply from the scan head controller", device="laser")
+
+    def _update_locked(self) -> None:
+        now = self.clock.now()
+        since = self.faults.since("laser_fault")
+        if since is not None and self._fault is None:
+            self._fault = "E42 galvo servo error"
+            if self._fire_t0 is not None:
+                self._end_fire_locked(min(since, now), completed=False)
+            self._armed = False
+        if self._fire_t0 is None:
+            return
+        if not self.world.laser_enable():
+            self._end_fire_locked(now, completed=False)
+            self._armed = False
+        elif self.clock.elapsed(self._fire_t0) >= self._fire_duration:
+            self._end_fire_locked(self._fire_t0 + self.clock.real(self._fire_duration), completed=True)
+
+    def _end_fire_locked(self, t: float, completed: bool) -> None:
+        self._fire_t0 = None
+        self._done = completed
+        self._interrupted = not completed
+        if self.emission_log and self.emission_log[-1][1] is None:
+            self.emission_log[-1] = (self.emission_log[-1][0], t)
+
+
+class FakeLaserSource:
+    Options = None
+
+    def __init__(self, url, options, ctx) -> None:
+        self.world = SimWorld.of(ctx)
+        self.faults = Faults(self.world.clock, "laser_source", SOURCE_FAULTS)
+        self._lock = threading.Lock()
+        self._emission = False
+        self._power = 0.0
+        self._aiming = False
+        self.nominal_power = 100.0  # watts
+        self.world.register("laser_source", self)
+
+    def inject(self, kind: str, at: float = 0.0, duration: float | None = None) -> None:
+        self.faults.inject(kind, at=at, duration=duration)
+
+    def connect(self) -> None:
+        self._reply()
+
+    def close(self) -> None:
+        with self._lock:
+            self._emission = False
+
+    def set_power(self, fraction: float) -> None:
+        self._reply()
+        if not 0.0 <= fraction <= 1.0:
+            raise DeviceFault(f"power set-point {fraction} outside 0..1", device="laser_source")
+        self._power = fraction
+
+    def emission_on(self) -> None:
+        self._reply()
+        if self.faults.active("source_fault"):
+            raise DeviceFault("source reports fault: back reflection", device="laser_source")
+        with self._lock:
+            self._emission = True
+
+    def emission_off(self) -> None:
+        self._reply()
+        with self._lock:
+            self._emission = False
+
+    def aiming_beam(self, on: bool) -> None:
+        self._reply()
+        self._aiming = on
+
+    def read_state(self) -> SourceState:
+        self._reply()
+        fault = "back reflection" if self.faults.active("source_fault") else None
+        on = self._emission and fault is None and self.world.laser_enable()
+        return SourceState(
+            emission=on,
+            power_setpoint=self._power,
+            output_power=self._power * self.nominal_power if on else 0.0,
+            aiming_beam=self._aiming,
+            fault=fault,
+            timestamp=time.monotonic(),
+        )
+
+    def _reply(self) -> None:
+        if self.faults.active("source_no_reply"):
+            raise DeviceTimeout("no reply from the laser source", device="laser_source")
