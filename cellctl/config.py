@@ -206,6 +206,7 @@ class SimSection(Section):
     scene: str = "bent_coupon"
     depth_noise: float = Field(0.0005, ge=0)  # metres, standard deviation
     seed: int = 0
+    servers: tuple[Literal["plc", "laser", "robot"], ...] = ()  # protocol simulators `cellctl sim` starts
 
 
 class LogSection(Section):

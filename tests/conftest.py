@@ -1,0 +1,69 @@
+"""Shared fixtures. Every test must leave no thread, socket or child process behind: a daemon
+that leaks one per job is a daemon that dies after a week on the cell PC."""
+
+from __future__ import annotations
+
+import os
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+
+def _socket_inodes() -> set[str]:
+    out = set()
+    for fd in os.listdir("/proc/self/fd"):
+        try:
+            target = os.readlink(f"/proc/self/fd/{fd}")
+        except OSError:
+            continue
+        if target.startswith("socket:"):
+            out.add(target)
+    return out
+
+
+def _children() -> set[int]:
+    kids: set[int] = set()
+    for task in os.listdir("/proc/self/task"):
+        try:
+            with open(f"/proc/self/task/{task}/children") as f:
+                kids.update(int(p) for p in f.read().split())
+        except OSError:
+            continue
+    return kids
+
+
+@pytest.fixture(autouse=True)
+def no_leaks():
+    threads = set(threading.enumerate())
+    sockets = _socket_inodes()
+    children = _children()
+    yield
+    deadline = time.monotonic() + 3.0
+    while True:
+        new_threads = [t for t in threading.enumerate() if t not in threads and t.is_alive()]
+        new_sockets = _socket_inodes() - sockets
+        new_children = _children() - children
+        if not (new_threads or new_sockets or new_children) or time.monotonic() > deadline:
+            break
+        time.sleep(0.05)
+    problems = []
+    if new_threads:
+        problems.append(f"threads left running: {[t.name for t in new_threads]}")
+    if new_sockets:
+        problems.append(f"{len(new_sockets)} socket(s) left open")
+    if new_children:
+        problems.append(f"child processes left: {sorted(new_children)}")
+    if problems:
+        pytest.fail("; ".join(problems), pytrace=False)
+
+
+@pytest.fixture
+def repo_root() -> Path:
+    return Path(__file__).resolve().parent.parent
+
+
+@pytest.fixture
+def sim_config_path(repo_root: Path) -> Path:
+    return repo_root / "config" / "sim.toml"
