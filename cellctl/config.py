@@ -103,10 +103,10 @@ class PerceptionSection(Section):
     sam_model: str = "vit_h"
     outlier_neighbors: int = Field(20, ge=2)
     outlier_std_ratio: float = Field(2.0, gt=0)
-    voxel_size: float = Field(0.001, ge=0)
+    voxel_size: float = Field(0.0015, ge=0)
     surface_model: Literal["spline", "poly3"] = "spline"
-    knot_spacing: float = Field(0.02, gt=0)
-    smoothing: float = Field(1e-3, ge=0)
+    knot_spacing: float = Field(0.025, gt=0)
+    smoothing: float = Field(1e-4, ge=0)
     fit_tolerance: float = Field(0.001, gt=0)  # max RMS residual in metres before planning refuses
     max_residual: float = Field(0.01, gt=0)
     icp_max_distance: float = Field(0.01, gt=0)

@@ -248,6 +248,9 @@ SCENES: dict[str, Callable[[], Scene]] = {
         "ripple_coupon", Cylinder(0.4), _rect(0.30, 0.20), ripple_amplitude=0.0004, outlier_fraction=0.004
     ),
     "dome_panel": lambda: Scene("dome_panel", Bump(0.025, 0.07), _rect(0.32, 0.24)),
+    # sheets lying straight on the table, only their thickness proud of it
+    "plate_on_table": lambda: Scene("plate_on_table", Flat(), _rect(0.30, 0.20), standoff=0.002),
+    "coupon_on_table": lambda: Scene("coupon_on_table", Cylinder(0.4), _rect(0.30, 0.20), standoff=0.002),
 }
 
 

@@ -1,0 +1,115 @@
+"""Point clouds: pinhole deprojection, base frame, outlier removal, multi-view ICP fusion."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import ndimage
+
+from cellctl import geometry, log
+from drivers.base import Capture, CaptureError
+
+_log = log.get(__name__)
+
+
+def deproject(capture: Capture, mask: np.ndarray, erode: int = 1) -> np.ndarray:
+    """Points of the masked pixels in the camera frame (pinhole model). The mask's outermost
+    ``erode`` pixels are left out of the cloud: real sensors mix part and background there."""
+    if erode > 0:
+        mask = ndimage.binary_erosion(mask, iterations=erode, border_value=0) & mask
+    mask = mask & (capture.depth > 0)
+    v, u = np.nonzero(mask)
+    i = capture.intrinsics
+    z = capture.depth[v, u].astype(np.float64) * capture.depth_scale
+    x = (u - i.ppx) / i.fx * z
+    y = (v - i.ppy) / i.fy * z
+    return np.stack([x, y, z], axis=1)
+
+
+def to_base(capture: Capture, p_camera: np.ndarray) -> np.ndarray:
+    return geometry.transform_points(capture.T_base_camera, p_camera)
+
+
+def _o3d():
+    import open3d as o3d
+
+    return o3d
+
+
+def _pcd(points: np.ndarray):
+    o3d = _o3d()
+    pcd = o3d.geometry.PointCloud()
+    pcd.points = o3d.utility.Vector3dVector(np.ascontiguousarray(points, dtype=np.float64))
+    return pcd
+
+
+def voxel_downsample(points: np.ndarray, voxel: float) -> np.ndarray:
+    """Mean of the points in each voxel (numpy, so there is no copy through Open3D)."""
+    if voxel <= 0 or len(points) == 0:
+        return points
+    keys = np.floor(points / voxel).astype(np.int64)
+    keys -= keys.min(axis=0)
+    dims = keys.max(axis=0) + 1
+    flat = (keys[:, 0] * dims[1] + keys[:, 1]) * dims[2] + keys[:, 2]
+    uniq, inv, counts = np.unique(flat, return_inverse=True, return_counts=True)
+    out = np.zeros((len(uniq), 3))
+    np.add.at(out, inv, points)
+    return out / counts[:, None]
+
+
+@dataclass(frozen=True)
+class OutlierReport:
+    before: int
+    removed: int
+
+
+def remove_outliers(points: np.ndarray, neighbors: int = 20, std_ratio: float = 2.0) -> tuple[np.ndarray, OutlierReport]:
+    """Statistical outlier removal (Open3D): drops semi-gloss speckle far from its neighbours."""
+    if len(points) <= neighbors:
+        return points, OutlierReport(len(points), 0)
+    _, kept = _pcd(points).remove_statistical_outlier(nb_neighbors=neighbors, std_ratio=std_ratio)
+    kept = np.asarray(kept, dtype=np.int64)
+    report = OutlierReport(len(points), len(points) - len(kept))
+    _log.debug("outliers removed", before=report.before, removed=report.removed)
+    return points[kept], report
+
+
+@dataclass(frozen=True)
+class Registration:
+    view: int
+    fitness: float
+    rmse: float
+    T_correction: np.ndarray  # applied to the view's base-frame cloud (and camera pose)
+
+
+def register_views(clouds: list[np.ndarray], max_distance: float, min_fitness: float,
+                   sources: list[str] | None = None, voxel: float = 0.002) -> list[Registration]:
+    """Refine each view against the views before it, from their robot-pose alignment, by
+    point-to-plane ICP. A view that does not register is an error naming it, never merged."""
+    o3d = _o3d()
+    reg = o3d.pipelines.registration
+    sources = sources or [f"view {i}" for i in range(len(clouds))]
+    results = [Registration(0, 1.0, 0.0, np.eye(4))]
+    reference = voxel_downsample(clouds[0], voxel)
+    for i in range(1, len(clouds)):
+        src = _pcd(voxel_downsample(clouds[i], voxel))
+        dst = _pcd(reference)
+        search = o3d.geometry.KDTreeSearchParamHybrid(radius=4 * voxel, max_nn=30)
+        dst.estimate_normals(search)
+        r = reg.registration_icp(
+            src, dst, max_distance, np.eye(4), reg.TransformationEstimationPointToPlane(),
+            reg.ICPConvergenceCriteria(max_iteration=40, relative_fitness=1e-7, relative_rmse=1e-7),
+        )
+        # fitness is the share of the view that overlaps the others; judge it on the overlap
+        if r.fitness < min_fitness:
+            raise CaptureError(
+                f"{sources[i]}: view does not register with the views before it "
+                f"(ICP fitness {r.fitness:.2f} < {min_fitness:.2f}, RMSE {r.inlier_rmse * 1000:.2f} mm)"
+            )
+        T = np.asarray(r.transformation)
+        results.append(Registration(i, float(r.fitness), float(r.inlier_rmse), T))
+        _log.info("view registered", view=sources[i], fitness=round(r.fitness, 3),
+                  rmse_mm=round(r.inlier_rmse * 1000, 3))
+        reference = np.vstack([reference, voxel_downsample(geometry.transform_points(T, clouds[i]), voxel)])
+    return results

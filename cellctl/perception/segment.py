@@ -1,0 +1,358 @@
+"""Segment the part from a prompt pixel: a pixel mask with sharp edges and its holes left out.
+
+The default method grows a region on the depth image itself: neighbouring pixels belong together
+unless depth jumps (by more than the noise allows) or the surface normal turns sharply; the
+dominant plane seen at the image border (the table or fixture plate) is cut away when the prompt
+is not on it. Connected components are labelled in one pass (scipy), never a loop per point.
+``kdtree`` is the reference design's radius growth over the point cloud; ``sam`` asks Segment
+Anything for the mask and keeps only the depth components it covers, so holes stay out.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+from scipy import ndimage
+
+from cellctl import log
+from drivers.base import Capture, CaptureError
+
+_log = log.get(__name__)
+
+
+@dataclass(frozen=True)
+class SegmentParams:
+    method: str = "depth"
+    depth_jump: float = 0.004  # metres: the least step between neighbours that is an edge
+    normal_angle: float = 25.0  # degrees
+    background_plane: bool = True
+    kdtree_radius: float = 0.003
+    min_hole_area: float = 4e-6  # m^2: smaller holes in the mask are noise, not rivet holes
+    sam_checkpoint: str | None = None
+    sam_model: str = "vit_h"
+
+    @classmethod
+    def from_config(cls, p) -> "SegmentParams":
+        return cls(
+            method=p.segmentation, depth_jump=p.depth_jump, normal_angle=p.normal_angle,
+            background_plane=p.background_plane, kdtree_radius=p.kdtree_radius,
+            sam_checkpoint=p.sam_checkpoint, sam_model=p.sam_model,
+        )
+
+
+@dataclass(frozen=True, eq=False)
+class Segmentation:
+    mask: np.ndarray  # (H, W) bool
+    prompt: tuple[int, int]  # (u, v) actually used
+    method: str
+    area: int  # pixels
+    bbox: tuple[int, int, int, int]  # u0, v0, u1, v1 inclusive
+    predicted_iou: float | None = None
+    stability_score: float | None = None
+    noise: float = 0.0  # estimated depth noise, metres
+
+
+def camera_points(capture: Capture) -> np.ndarray:
+    """(H, W, 3) points in the camera frame; rows and columns of no data hold z = 0."""
+    i = capture.intrinsics
+    z = capture.depth_m()
+    u = np.arange(i.width, dtype=np.float32)
+    v = np.arange(i.height, dtype=np.float32)
+    x = (u[None, :] - np.float32(i.ppx)) / np.float32(i.fx) * z
+    y = (v[:, None] - np.float32(i.ppy)) / np.float32(i.fy) * z
+    return np.stack([x, y, z], axis=-1)
+
+
+def estimate_noise(z: np.ndarray, valid: np.ndarray) -> float:
+    """Depth noise from the second difference along rows, robust to edges (MAD)."""
+    d2 = z[:, 2:] - 2 * z[:, 1:-1] + z[:, :-2]
+    ok = valid[:, 2:] & valid[:, 1:-1] & valid[:, :-2]
+    vals = np.abs(d2[ok])
+    if vals.size < 100:
+        return 0.0
+    return float(1.4826 * np.median(vals) / np.sqrt(6.0))
+
+
+def _prompt_pixel(capture: Capture, prompt: tuple[int, int] | None, valid: np.ndarray) -> tuple[int, int]:
+    h, w = valid.shape
+    u, v = prompt if prompt is not None else (w // 2, h // 2)
+    if not (0 <= u < w and 0 <= v < h):
+        raise CaptureError(f"{capture.source}: prompt pixel ({u}, {v}) is outside the {w}x{h} image")
+    if valid[v, u]:
+        return u, v
+    r = max(2, int(0.03 * min(w, h)))
+    v0, v1, u0, u1 = max(0, v - r), min(h, v + r + 1), max(0, u - r), min(w, u + r + 1)
+    vv, uu = np.nonzero(valid[v0:v1, u0:u1])
+    if vv.size == 0:
+        raise CaptureError(f"{capture.source}: no valid depth under the prompt pixel ({u}, {v}) or within {r} px of it")
+    k = int(np.argmin((vv + v0 - v) ** 2 + (uu + u0 - u) ** 2))
+    return int(uu[k] + u0), int(vv[k] + v0)
+
+
+def _normals(z: np.ndarray, valid: np.ndarray, capture: Capture, sigma: float = 1.5) -> np.ndarray:
+    """Unit normals (camera frame) from the smoothed depth image's gradients: for a pinhole
+    camera the normal is (-fx z_u, -fy z_v, (u - cx) z_u + (v - cy) z_v + z), up to scale."""
+    i = capture.intrinsics
+    wgt = ndimage.gaussian_filter(valid.astype(np.float32), sigma)
+    zs = ndimage.gaussian_filter(np.where(valid, z, 0).astype(np.float32), sigma) / np.maximum(wgt, 1e-6)
+    zu = np.zeros_like(zs)
+    zv = np.zeros_like(zs)
+    zu[:, 1:-1] = (zs[:, 2:] - zs[:, :-2]) / 2
+    zv[1:-1] = (zs[2:] - zs[:-2]) / 2
+    u = np.arange(i.width, dtype=np.float32)[None, :] - np.float32(i.ppx)
+    v = np.arange(i.height, dtype=np.float32)[:, None] - np.float32(i.ppy)
+    n = np.stack([-np.float32(i.fx) * zu, -np.float32(i.fy) * zv, u * zu + v * zv + zs], axis=-1)
+    return n / np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-12)
+
+
+def _background_plane(P: np.ndarray, valid: np.ndarray, prompt: tuple[int, int], noise: float,
+                      rng: np.random.Generator) -> np.ndarray | None:
+    """Pixels on the dominant plane of the image border, or None when there is no such plane
+    or the prompt itself lies on it (then the part *is* that plane)."""
+    h, w = valid.shape
+    b = max(2, min(h, w) // 40)
+    ring = np.zeros_like(valid)
+    ring[:b] = ring[-b:] = True
+    ring[:, :b] = ring[:, -b:] = True
+    pts = P[ring & valid]
+    if len(pts) < 50:
+        return None
+    pts = pts[rng.choice(len(pts), size=min(len(pts), 4000), replace=False)]
+    tol = max(0.001, 2.5 * noise)  # raw points against a candidate plane
+    best, best_inl = None, 0
+    for _ in range(150):
+        a, bb, c = pts[rng.choice(len(pts), 3, replace=False)]
+        n = np.cross(bb - a, c - a)
+        nn = np.linalg.norm(n)
+        if nn < 1e-9:
+            continue
+        n /= nn
+        inl = int((np.abs((pts - a) @ n) < tol).sum())
+        if inl > best_inl:
+            best, best_inl = (n, a), inl
+    if best is None or best_inl < 0.6 * len(pts):
+        return None
+    n, a = best
+    sel = pts[np.abs((pts - a) @ n) < tol]  # refine by least squares on the inliers
+    c = sel.mean(axis=0)
+    n = np.linalg.svd(sel - c, full_matrices=False)[2][2]
+    dist = (P - c) @ n
+    # average the distance over a small window: the plane test then beats the pixel noise
+    dist_s = ndimage.uniform_filter(np.where(valid, dist, 0.0), 5) / np.maximum(
+        ndimage.uniform_filter(valid.astype(np.float32), 5), 1e-6
+    )
+    tol_s = max(0.0008, 0.8 * noise)  # the 5x5 mean has a fifth of the pixel noise
+    u, v = prompt
+    if abs(dist_s[v, u]) < tol_s:
+        return None
+    return valid & (np.abs(dist_s) < tol_s)
+
+
+def _fill_small_holes(mask: np.ndarray, max_pixels: int) -> np.ndarray:
+    holes = ~mask
+    labels, n = ndimage.label(holes)
+    if n == 0:
+        return mask
+    sizes = np.bincount(labels.ravel())
+    border = np.unique(np.concatenate([labels[0], labels[-1], labels[:, 0], labels[:, -1]]))
+    small = sizes <= max_pixels
+    small[0] = False
+    small[border] = False
+    return mask | small[labels]
+
+
+def _touching_sides(comp: np.ndarray) -> int:
+    return int(comp[0].any()) + int(comp[-1].any()) + int(comp[:, 0].any()) + int(comp[:, -1].any())
+
+
+def segment_depth(capture: Capture, prompt: tuple[int, int] | None, params: SegmentParams) -> Segmentation:
+    depth = capture.depth
+    valid = depth > 0
+    if not valid.any():
+        raise CaptureError(f"{capture.source}: the depth image holds no valid depth at all")
+    P = camera_points(capture)
+    z = P[..., 2]
+    noise = estimate_noise(z, valid)
+    u, v = _prompt_pixel(capture, prompt, valid)
+
+    # depth continuity: a jump bigger than the edge step and than the noise allows
+    jump = max(params.depth_jump, 8.0 * noise)
+    dz_u = np.abs(np.diff(z, axis=1))
+    dz_v = np.abs(np.diff(z, axis=0))
+    # allow steep but continuous slopes: compare to the neighbours' own depth trend
+    link_u = valid[:, 1:] & valid[:, :-1] & (dz_u < jump * np.maximum(1.0, z[:, 1:] / 0.5))
+    link_v = valid[1:] & valid[:-1] & (dz_v < jump * np.maximum(1.0, z[1:] / 0.5))
+
+    # normal continuity
+    n = _normals(z, valid, capture)
+    cos_max = np.cos(np.radians(params.normal_angle))
+    s = 2
+    ok_u = np.ones_like(valid)
+    ok_v = np.ones_like(valid)
+    ok_u[:, :-s] = np.sum(n[:, :-s] * n[:, s:], axis=-1) > cos_max
+    ok_v[:-s] = np.sum(n[:-s] * n[s:], axis=-1) > cos_max
+
+    edge = ~valid
+    edge[:, 1:] |= ~link_u
+    edge[:, :-1] |= ~link_u
+    edge[1:] |= ~link_v
+    edge[:-1] |= ~link_v
+    crease = ~(ok_u & ok_v)
+    crease[:, s:] |= ~ok_u[:, :-s]
+    crease[s:] |= ~ok_v[:-s]
+    # normals are smoothed across depth steps, so creases only count away from them
+    crease &= ~ndimage.binary_dilation(edge, iterations=6)
+
+    background = None
+    if params.background_plane:
+        background = _background_plane(P, valid, (u, v), noise, np.random.default_rng(0))
+    blocked = edge | crease
+    if background is not None:
+        blocked |= background
+
+    labels, count = ndimage.label(~blocked)
+    label = labels[v, u]
+    if label == 0:  # the prompt sits on an edge pixel: take the nearest labelled pixel
+        dist, (iv, iu) = ndimage.distance_transform_edt(labels == 0, return_indices=True)
+        label = labels[iv[v, u], iu[v, u]]
+    comp = labels == label
+    sizes = np.bincount(labels.ravel())
+    if _touching_sides(comp) >= 3 and count > 1:
+        # the prompt fell on the background (say through a hole): take the nearest part-like region
+        cand = [k for k in np.argsort(-sizes[1:]) + 1 if k != label and sizes[k] > 0.002 * valid.size]
+        best = None
+        for k in cand[:20]:
+            ck = labels == k
+            if _touching_sides(ck) >= 3:
+                continue
+            vv, uu = np.nonzero(ck)
+            d = float(np.min((vv - v) ** 2 + (uu - u) ** 2))
+            if best is None or d < best[0]:
+                best = (d, k)
+        if best is not None:
+            _log.warning("prompt on background, using nearest part region", source=capture.source, prompt=(u, v))
+            comp = labels == best[1]
+
+    # win back the pixels that edge and crease marking ate along the part's border, but only
+    # across depth-continuous links and never onto the background plane
+    grow_ok = valid if background is None else valid & ~background
+    for _ in range(3):
+        grown = comp.copy()
+        grown[:, 1:] |= comp[:, :-1] & link_u
+        grown[:, :-1] |= comp[:, 1:] & link_u
+        grown[1:] |= comp[:-1] & link_v
+        grown[:-1] |= comp[1:] & link_v
+        grown &= grow_ok
+        if np.array_equal(grown, comp):
+            break
+        comp = grown
+
+    pixel_area = float(np.median(z[comp]) / capture.intrinsics.fx) ** 2 if comp.any() else 1e-6
+    comp = _fill_small_holes(comp, int(params.min_hole_area / max(pixel_area, 1e-12)))
+    return _result(comp, (u, v), "depth", noise=noise)
+
+
+def segment_kdtree(capture: Capture, prompt: tuple[int, int] | None, params: SegmentParams) -> Segmentation:
+    """The reference design's growth: every point within ``kdtree_radius`` of the region joins it.
+    Batched by frontier wave, so it costs one k-d tree query per wave, not one per point."""
+    from scipy.spatial import cKDTree
+
+    valid = capture.depth > 0
+    u, v = _prompt_pixel(capture, prompt, valid)
+    P = camera_points(capture)
+    idx_img = np.flatnonzero(valid.ravel())
+    pts = P.reshape(-1, 3)[idx_img]
+    tree = cKDTree(pts)
+    seed = int(np.searchsorted(idx_img, v * valid.shape[1] + u))
+    taken = np.zeros(len(pts), dtype=bool)
+    taken[seed] = True
+    frontier = np.array([seed])
+    while frontier.size:
+        hits = tree.query_ball_point(pts[frontier], params.kdtree_radius, return_sorted=False)
+        cand = np.unique(np.concatenate([np.asarray(h, dtype=np.int64) for h in hits]))
+        new = cand[~taken[cand]]
+        taken[new] = True
+        frontier = new
+    mask = np.zeros(valid.size, dtype=bool)
+    mask[idx_img[taken]] = True
+    mask = mask.reshape(valid.shape)
+    return _result(mask, (u, v), "kdtree", noise=estimate_noise(P[..., 2], valid))
+
+
+def segment_sam(capture: Capture, prompt: tuple[int, int] | None, params: SegmentParams,
+                predictor_factory: Callable[[SegmentParams], object] | None = None) -> Segmentation:
+    """Segment Anything from the prompt point; its mask keeps only the depth components it mostly
+    covers, so a hole SAM paints over (it sees paint colour around it) stays out."""
+    valid = capture.depth > 0
+    u, v = _prompt_pixel(capture, prompt, valid)
+    predictor = (predictor_factory or _sam_predictor)(params)
+    predictor.set_image(capture.color)  # type: ignore[attr-defined]
+    masks, scores, logits = predictor.predict(  # type: ignore[attr-defined]
+        point_coords=np.array([[u, v]], dtype=float), point_labels=np.array([1]), multimask_output=True
+    )
+    best = int(np.argmax(scores))
+    sam_mask = np.asarray(masks[best], dtype=bool)
+    stability = _stability_score(np.asarray(logits[best], dtype=float))
+    depth_seg = segment_depth(capture, (u, v), SegmentParams(**{**params.__dict__, "method": "depth"}))
+    labels, _ = ndimage.label(valid & ~_edges_only(capture, params, depth_seg.noise))
+    keep = np.zeros(labels.max() + 1, dtype=bool)
+    sizes = np.bincount(labels.ravel(), minlength=len(keep))
+    inside = np.bincount(labels[sam_mask].ravel(), minlength=len(keep))
+    keep[1:] = inside[1:] > 0.5 * np.maximum(sizes[1:], 1)
+    mask = sam_mask & keep[labels]
+    return _result(mask, (u, v), "sam", predicted_iou=float(scores[best]), stability_score=stability,
+                   noise=depth_seg.noise)
+
+
+def _edges_only(capture: Capture, params: SegmentParams, noise: float) -> np.ndarray:
+    z = capture.depth_m()
+    valid = capture.depth > 0
+    jump = max(params.depth_jump, 8.0 * noise)
+    e = np.zeros_like(valid)
+    du = np.abs(np.diff(z, axis=1)) >= jump
+    dv = np.abs(np.diff(z, axis=0)) >= jump
+    e[:, 1:] |= du
+    e[:, :-1] |= du
+    e[1:] |= dv
+    e[:-1] |= dv
+    return e
+
+
+def _stability_score(logits: np.ndarray, threshold: float = 0.0, offset: float = 1.0) -> float:
+    """SAM's stability score: IoU of the mask thresholded at +offset and -offset."""
+    hi = (logits > threshold + offset).sum()
+    lo = (logits > threshold - offset).sum()
+    return float(hi / lo) if lo else 0.0
+
+
+def _sam_predictor(params: SegmentParams):
+    from drivers.registry import require
+
+    if not params.sam_checkpoint:
+        raise CaptureError("perception.sam_checkpoint: SAM segmentation needs the path of a checkpoint file")
+    sam = require("segment_anything")
+    model = sam.sam_model_registry[params.sam_model](checkpoint=params.sam_checkpoint)
+    return sam.SamPredictor(model)
+
+
+def _result(mask: np.ndarray, prompt: tuple[int, int], method: str, **extra) -> Segmentation:
+    vv, uu = np.nonzero(mask)
+    bbox = (int(uu.min()), int(vv.min()), int(uu.max()), int(vv.max())) if vv.size else (0, 0, -1, -1)
+    return Segmentation(mask=mask, prompt=prompt, method=method, area=int(vv.size), bbox=bbox, **extra)
+
+
+METHODS = {"depth": segment_depth, "kdtree": segment_kdtree, "sam": segment_sam}
+
+
+def segment(capture: Capture, prompt: tuple[int, int] | None = None, params: SegmentParams | None = None) -> Segmentation:
+    params = params or SegmentParams()
+    try:
+        method = METHODS[params.method]
+    except KeyError:
+        raise CaptureError(f"unknown segmentation method {params.method!r}; known: {', '.join(METHODS)}") from None
+    seg = method(capture, prompt, params)
+    if seg.area == 0:
+        raise CaptureError(f"{capture.source}: segmentation found no part under the prompt {seg.prompt}")
+    return seg
