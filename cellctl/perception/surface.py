@@ -71,15 +71,20 @@ class Surface:
     def to_local(self, p_base: np.ndarray) -> np.ndarray:
         return geometry.transform_points(geometry.invert(self.T_base_local), p_base)
 
-    def intersect(self, origin_base: np.ndarray, direction_base: np.ndarray, iterations: int = 12) -> np.ndarray:
-        """(u, v, t) where rays meet the surface (Newton on the height field, from w = 0)."""
+    def intersect(self, origin_base: np.ndarray, direction_base: np.ndarray, iterations: int = 12,
+                  from_origin: bool = False) -> np.ndarray:
+        """(u, v, t) where rays meet the surface: Newton on the height field, starting where the
+        ray crosses w = 0, or at the origin itself when it already lies near the surface."""
         R = self.T_base_local[:3, :3]
-        o = (np.atleast_2d(origin_base) - self.T_base_local[:3, 3]) @ R
         d = np.atleast_2d(direction_base) @ R
-        o = np.broadcast_to(o, d.shape)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            t = -o[:, 2] / d[:, 2]
-        t = np.nan_to_num(t)
+        o = (np.atleast_2d(origin_base) - self.T_base_local[:3, 3]) @ R
+        o, d = np.broadcast_arrays(o, d)
+        if from_origin:
+            t = np.zeros(len(d))
+        else:
+            with np.errstate(divide="ignore", invalid="ignore"):
+                t = -o[:, 2] / d[:, 2]
+            t = np.nan_to_num(t)
         for _ in range(iterations):
             p = o + t[:, None] * d
             gu, gv = self.field.gradient(p[:, 0], p[:, 1])

@@ -1,0 +1,204 @@
+"""The plan: tiles in execution order with their laser tool poses, as data and as plan.json.
+
+plan.json (schema ``cellctl.plan/1``) is what the robot executes and what an operator approves, so
+loading one validates everything a bad file could get wrong and names the key that is wrong.
+
+Tile convention: ``pose`` is the laser tool frame in the robot base frame as a UR pose (origin at
+the operation point, z along the beam, x and y along the tile's edges); the tile is the square of
+side ``size`` centred at ``origin + focal_length * z`` in the plane of x and y; ``clip``, where
+present, is a polygon in tile coordinates (metres along x and y from the tile's centre) and only
+its inside is rastered.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from cellctl import geometry
+from drivers.base import PlanError, TilePattern
+
+SCHEMA = "cellctl.plan/1"
+
+
+@dataclass(frozen=True)
+class Tile:
+    id: str
+    row: int
+    col: int
+    pass_: int
+    size: float
+    waypoint: tuple[float, float, float]  # on the surface, base frame
+    normal: tuple[float, float, float]  # out of the part, base frame
+    pose: tuple[float, float, float, float, float, float]
+    clip: tuple[tuple[float, float], ...] | None = None
+    focus_offset: float = 0.0  # focal plane above the waypoint along the normal, metres
+    focus_error: float = 0.0  # worst distance of the tile's part area from the focal plane
+    area: float = 0.0  # part area the tile ablates, m^2
+
+    def pattern(self) -> TilePattern:
+        return TilePattern(size=self.size, clip=self.clip)
+
+    def T_base_tool(self) -> np.ndarray:
+        return geometry.pose_to_matrix(self.pose)
+
+
+@dataclass(frozen=True)
+class Rejected:
+    id: str
+    reason: str
+    waypoint: tuple[float, float, float]
+
+
+@dataclass(frozen=True)
+class Plan:
+    focal_length: float
+    depth_of_field: float
+    tile_size: float
+    overlap: float
+    surface: dict[str, Any]
+    tiles: tuple[Tile, ...]  # execution order, every pass
+    rejected: tuple[Rejected, ...] = ()
+    metrics: dict[str, Any] = field(default_factory=dict)
+    outline: tuple[tuple[tuple[float, float, float], ...], ...] = ()  # rings in the base frame
+    holes: tuple[tuple[tuple[float, float, float], ...], ...] = ()
+    meta: dict[str, Any] = field(default_factory=dict)
+
+    def passes(self) -> int:
+        return max((t.pass_ for t in self.tiles), default=0)
+
+    def to_json(self) -> dict[str, Any]:
+        tiles = []
+        for t in self.tiles:
+            d = {
+                "id": t.id, "row": t.row, "col": t.col, "pass": t.pass_, "size": _r(t.size),
+                "waypoint": _rl(t.waypoint), "normal": _rl(t.normal, 9), "pose": _rl(t.pose, 9),
+                "focus_offset": _r(t.focus_offset), "focus_error": _r(t.focus_error), "area": _r(t.area, 9),
+            }
+            if t.clip is not None:
+                d["clip"] = [_rl(p) for p in t.clip]
+            tiles.append(d)
+        return {
+            "schema": SCHEMA,
+            "units": "m",
+            "frame": "base",
+            "laser": {"focal_length": self.focal_length, "depth_of_field": self.depth_of_field,
+                      "tile_size": self.tile_size},
+            "overlap": self.overlap,
+            "surface": self.surface,
+            "tiles": tiles,
+            "rejected": [asdict(r) for r in self.rejected],
+            "metrics": self.metrics,
+            "outline": [[_rl(p) for p in ring] for ring in self.outline],
+            "holes": [[_rl(p) for p in ring] for ring in self.holes],
+            "meta": self.meta,
+        }
+
+    def save(self, path: str | Path) -> Path:
+        path = Path(path)
+        path.write_text(json.dumps(self.to_json(), indent=1))
+        return path
+
+
+def _r(x: float, nd: int = 7) -> float:
+    return round(float(x), nd)
+
+
+def _rl(xs, nd: int = 7) -> list[float]:
+    return [round(float(x), nd) for x in xs]
+
+
+# --- loading -----------------------------------------------------------------------------------
+
+
+def _need(d: dict, key: str, where: str) -> Any:
+    if not isinstance(d, dict) or key not in d:
+        raise PlanError(f"{where}: missing key {key!r}")
+    return d[key]
+
+
+def _num(x: Any, where: str, positive: bool = False) -> float:
+    if isinstance(x, bool) or not isinstance(x, (int, float)) or not np.isfinite(x):
+        raise PlanError(f"{where}: must be a finite number, got {x!r}")
+    if positive and x <= 0:
+        raise PlanError(f"{where}: must be > 0, got {x!r}")
+    return float(x)
+
+
+def _vec(x: Any, n: int, where: str) -> tuple[float, ...]:
+    if not isinstance(x, list) or len(x) != n:
+        raise PlanError(f"{where}: must be a list of {n} numbers, got {x!r}"[:200])
+    return tuple(_num(v, f"{where}[{i}]") for i, v in enumerate(x))
+
+
+def plan_from_json(data: Any, source: str = "plan.json") -> Plan:
+    if not isinstance(data, dict):
+        raise PlanError(f"{source}: must hold a JSON object")
+    schema = data.get("schema")
+    if schema != SCHEMA:
+        raise PlanError(f"{source}: schema is {schema!r}, this cellctl reads {SCHEMA!r}")
+    if data.get("units") != "m" or data.get("frame") != "base":
+        raise PlanError(f"{source}: units must be 'm' and frame 'base'")
+    laser = _need(data, "laser", source)
+    f = _num(_need(laser, "focal_length", f"{source}: laser"), f"{source}: laser.focal_length", True)
+    dof = _num(_need(laser, "depth_of_field", f"{source}: laser"), f"{source}: laser.depth_of_field", True)
+    size = _num(_need(laser, "tile_size", f"{source}: laser"), f"{source}: laser.tile_size", True)
+    overlap = _num(_need(data, "overlap", source), f"{source}: overlap")
+    raw_tiles = _need(data, "tiles", source)
+    if not isinstance(raw_tiles, list):
+        raise PlanError(f"{source}: tiles must be a list")
+    tiles = []
+    seen: set[tuple[str, int]] = set()
+    for i, t in enumerate(raw_tiles):
+        w = f"{source}: tiles[{i}]"
+        tid = _need(t, "id", w)
+        if not isinstance(tid, str) or not tid:
+            raise PlanError(f"{w}.id: must be a non-empty string")
+        pass_ = int(_num(_need(t, "pass", w), f"{w}.pass"))
+        if (tid, pass_) in seen:
+            raise PlanError(f"{w}: tile {tid!r} appears twice in pass {pass_}")
+        seen.add((tid, pass_))
+        pose = _vec(_need(t, "pose", w), 6, f"{w}.pose")
+        clip = t.get("clip")
+        if clip is not None:
+            if not isinstance(clip, list) or len(clip) < 3:
+                raise PlanError(f"{w}.clip: must be a polygon of at least 3 [x, y] points")
+            clip = tuple(_vec(p, 2, f"{w}.clip[{j}]") for j, p in enumerate(clip))
+        normal = _vec(_need(t, "normal", w), 3, f"{w}.normal")
+        if abs(np.linalg.norm(normal) - 1.0) > 1e-3:
+            raise PlanError(f"{w}.normal: must be a unit vector")
+        tiles.append(Tile(
+            id=tid, row=int(_num(_need(t, "row", w), f"{w}.row")), col=int(_num(_need(t, "col", w), f"{w}.col")),
+            pass_=pass_, size=_num(t.get("size", size), f"{w}.size", True),
+            waypoint=_vec(_need(t, "waypoint", w), 3, f"{w}.waypoint"), normal=normal, pose=pose,  # type: ignore[arg-type]
+            clip=clip, focus_offset=_num(t.get("focus_offset", 0.0), f"{w}.focus_offset"),  # type: ignore[arg-type]
+            focus_error=_num(t.get("focus_error", 0.0), f"{w}.focus_error"), area=_num(t.get("area", 0.0), f"{w}.area"),
+        ))
+    rejected = tuple(
+        Rejected(str(_need(r, "id", f"{source}: rejected")), str(r.get("reason", "")),
+                 tuple(r.get("waypoint", (0.0, 0.0, 0.0))))  # type: ignore[arg-type]
+        for r in data.get("rejected", [])
+    )
+    return Plan(
+        focal_length=f, depth_of_field=dof, tile_size=size, overlap=overlap,
+        surface=dict(data.get("surface", {})), tiles=tuple(tiles), rejected=rejected,
+        metrics=dict(data.get("metrics", {})),
+        outline=tuple(tuple(tuple(p) for p in ring) for ring in data.get("outline", [])),
+        holes=tuple(tuple(tuple(p) for p in ring) for ring in data.get("holes", [])),
+        meta=dict(data.get("meta", {})),
+    )
+
+
+def load_plan(path: str | Path) -> Plan:
+    path = Path(path)
+    try:
+        data = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise PlanError(f"{path}: no such plan file") from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise PlanError(f"{path}: not valid JSON ({exc})") from None
+    return plan_from_json(data, str(path))
