@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import time
 from pathlib import Path
 from typing import Callable
 
@@ -44,10 +45,155 @@ def _print_toml(data: dict, prefix: str = "") -> None:
         _print_toml(v, f"{prefix}.{k}" if prefix else k)
 
 
+def _load(args: argparse.Namespace):
+    from cellctl.config import load_config
+
+    return load_config(args.config, args.overrides)
+
+
+def cmd_sim(args: argparse.Namespace) -> int:
+    from rich.console import Console
+    from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
+    from rich.table import Table
+
+    from cellctl import log
+    from cellctl.machine import State
+    from cellctl.sim import SimCell, run_job, write_report
+
+    loaded = _load(args)  # a bad config stops here, before anything is written
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    log.configure(args.log_level or "warning", loaded.config.log.format, file=out / "cellctl.log")
+    console = Console(stderr=False)
+    t0 = time.perf_counter()
+    with SimCell(loaded, out, Path(args.journal) if args.journal else None) as cell:
+        with Progress(TextColumn("[bold]{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total} tiles"),
+                      TimeRemainingColumn(), console=console, transient=False) as bar:
+            task = bar.add_task("scanning", total=None)
+
+            def show(p: dict) -> None:
+                bar.update(task, description=f"{p.get('phase', '')} ({p.get('state', '')})",
+                           completed=p.get("tile", 0), total=p.get("tiles") or None)
+
+            final = run_job(cell, args.capture, args.name, args.timeout, show)
+            show(cell.supervisor.progress())
+        report_path = write_report(cell, final, time.perf_counter() - t0)
+        report = json.loads(report_path.read_text())
+    table = Table(title=f"cellctl sim: job {report.get('job')} {final.label}")
+    table.add_column("item")
+    table.add_column("value", justify="right")
+    tiles = report.get("tiles", {})
+    table.add_row("tiles planned", str(report.get("tiles_planned", 0)))
+    for k in ("done", "skipped", "in_doubt", "planned"):
+        if tiles.get(k):
+            table.add_row(f"tiles {'not yet run' if k == 'planned' else k.replace('_', ' ')}", str(tiles[k]))
+    for phase, sec in report.get("phase_seconds", {}).items():
+        table.add_row(f"time {phase}", f"{sec:.2f} s")
+    m = report.get("plan_metrics") or {}
+    if m:
+        table.add_row("coverage", f"{m['coverage'] * 100:.2f} %")
+        table.add_row("ablated off part", f"{m['off_part_fraction'] * 100:.2f} %")
+        table.add_row("worst focus error", f"{m['worst_focus_error_m'] * 1000:.2f} mm")
+    table.add_row("faults", str(len(report.get("faults", []))))
+    console.print(table)
+    for name in ("plan.json", "plan.png", "report.json"):
+        console.print(f"wrote {out / name}" if (out / name).exists() else f"[red]missing {out / name}")
+    return 0 if final == State.COMPLETE else 1
+
+
+def cmd_plan(args: argparse.Namespace) -> int:
+    from rich.console import Console
+    from rich.table import Table
+
+    from cellctl import log
+    from cellctl.perception.pipeline import check_fit, perceive
+    from cellctl.perception.sources import load_captures
+    from cellctl.planning.outputs import write_plan_files
+    from cellctl.planning.planner import PlanParams, plan_surface
+
+    loaded = _load(args)
+    log.configure(args.log_level or "warning", loaded.config.log.format)
+    captures = load_captures(args.capture)
+    prompts = [args.prompt] * len(captures) if args.prompt else [loaded.config.camera.prompt] * len(captures)
+    result = perceive(captures, loaded.config.perception, prompts)
+    check_fit(result.surface, loaded.config.perception)
+    plan = plan_surface(result.surface, PlanParams.from_config(loaded.config))
+    files = write_plan_files(plan, args.out, loaded.config, result.cloud, f"Plan from {len(captures)} capture(s)")
+    console = Console()
+    table = Table(title=f"plan: {len(plan.tiles)} tiles, {len(plan.rejected)} rejected")
+    table.add_column("metric")
+    table.add_column("value", justify="right")
+    fit = result.surface.fit
+    table.add_row("surface model", f"{result.surface.model} (RMS {fit.rms * 1000:.3f} mm, max {fit.max * 1000:.2f} mm)")
+    for k, v in plan.metrics.items():
+        table.add_row(k, json.dumps(v) if isinstance(v, dict) else str(v))
+    console.print(table)
+    for r in plan.rejected[:20]:
+        console.print(f"[red]rejected {r.id}: {r.reason}")
+    for path in files.values():
+        console.print(f"wrote {path}")
+    return 0
+
+
+def cmd_journal_show(args: argparse.Namespace) -> int:
+    from datetime import datetime, timezone
+
+    from rich.console import Console
+    from rich.table import Table
+
+    from cellctl.journal import Journal
+
+    path = Path(args.journal) if args.journal else _load(args).journal_path()
+    if not path.exists():
+        raise CellError(f"{path}: no journal here")
+    journal = Journal(path)
+    try:
+        console = Console()
+        if args.job is None:
+            table = Table(title=f"jobs in {path}")
+            for col in ("job", "name", "status", "created", "tiles"):
+                table.add_column(col)
+            for j in journal.jobs(limit=args.limit):
+                counts = journal.tile_counts(j.id)
+                table.add_row(j.id, j.name, j.status, _ts(j.created), ", ".join(f"{k} {v}" for k, v in counts.items()))
+            console.print(table)
+            return 0
+        job = journal.job(args.job)
+        counts = journal.tile_counts(job.id)
+        console.print(f"[bold]job {job.id}[/] {job.name!r} on cell {job.cell_id}: {job.status}; tiles "
+                      + ", ".join(f"{k} {v}" for k, v in counts.items()))
+        table = Table()
+        for col in ("time (UTC)", "kind", "what"):
+            table.add_column(col)
+        for ev in journal.events(job.id):
+            table.add_row(_ts(ev.ts), ev.kind, ev.message)
+        console.print(table)
+        doubt = [t for t in journal.tiles(job.id) if t.state == "in_doubt"]
+        for t in doubt:
+            console.print(f"[yellow]tile #{t.seq} {t.tile_id} pass {t.pass_} is in doubt (fired {t.fired}x): decide refire or skip")
+        return 0
+    finally:
+        journal.close()
+
+
+def _ts(t: float) -> str:
+    from datetime import datetime, timezone
+
+    return datetime.fromtimestamp(t, timezone.utc).strftime("%Y-%m-%d %H:%M:%S.%f")[:-3]
+
+
 def cmd_fake(args: argparse.Namespace) -> int:
     from fakes.servers import run_standalone
 
     return run_standalone(args.name, args.args)
+
+
+def _pixel(text: str) -> tuple[int, int]:
+    try:
+        u, v = (int(x) for x in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected U,V pixel coordinates, got {text!r}") from None
+    return u, v
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -56,6 +202,31 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="cellctl", description=__doc__)
     parser.add_argument("--log-level", choices=["debug", "info", "warning", "error"], default=None)
     sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("sim", help="run one whole job on the simulated cell")
+    _add_config_args(p)
+    p.add_argument("--out", "-o", default="out", help="folder for plan.json, plan.png, report.json, the log (default: out)")
+    p.add_argument("--capture", action="append", default=[], help="use this capture folder or recording instead of scanning")
+    p.add_argument("--name", default="sim job", help="job name")
+    p.add_argument("--journal", default=None, help="journal file (default: OUT/journal.sqlite)")
+    p.add_argument("--timeout", type=float, default=900.0, help="give up after this many seconds")
+    p.set_defaults(handler=cmd_sim)
+
+    p = sub.add_parser("plan", help="plan offline from capture folders or RealSense recordings")
+    _add_config_args(p)
+    p.add_argument("--capture", action="append", required=True, help="capture folder or .bag/.db3 recording (repeatable)")
+    p.add_argument("--prompt", type=_pixel, default=None, metavar="U,V", help="prompt pixel (default: image centre)")
+    p.add_argument("--out", "-o", required=True, help="folder for plan.json, plan.png, plan_3d.png, plan.script")
+    p.set_defaults(handler=cmd_plan)
+
+    p = sub.add_parser("journal", help="read the job journal")
+    jsub = p.add_subparsers(dest="journal_command", required=True)
+    pj = jsub.add_parser("show", help="list jobs, or print one job's history")
+    pj.add_argument("job", nargs="?", default=None)
+    _add_config_args(pj)
+    pj.add_argument("--journal", default=None, help="journal file (default: the config's journal.path)")
+    pj.add_argument("--limit", type=int, default=30)
+    pj.set_defaults(handler=cmd_journal_show)
 
     p = sub.add_parser("config", help="validate and print a cell config")
     csub = p.add_subparsers(dest="config_command", required=True)

@@ -122,6 +122,11 @@ class PlanSection(Section):
     approval: Literal["operator", "auto"] = "operator"
 
 
+class ExportSection(Section):
+    fire_output: int = Field(0, ge=0, le=7)  # robot standard digital output that fires a tile
+    done_input: int | None = Field(None, ge=0, le=7)  # input the laser raises when the tile is done
+
+
 class FramesSection(Section):
     T_flange_camera: Transform
     T_flange_laser: Transform
@@ -177,6 +182,9 @@ DEFAULT_REACTIONS: dict[str, str] = {
     "robot_emergency_stop": "abort",
     "device_link": "abort",
     "stale_reading": "abort",
+    "laser_timeout": "abort",
+    "move_timeout": "abort",
+    "camera_timeout": "hold",
 }
 
 
@@ -232,6 +240,7 @@ class CellConfig(Section):
     laser: LaserSection
     perception: PerceptionSection = PerceptionSection()
     plan: PlanSection
+    export: ExportSection = ExportSection()
     frames: FramesSection
     limits: LimitsSection
     interlocks: InterlocksSection = InterlocksSection()

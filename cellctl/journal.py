@@ -258,6 +258,12 @@ class Journal:
         )
         return [TileRecord(*r) for r in rows]
 
+    def tile_state(self, job_id: str, seq: int) -> str:
+        rows = self._rows("SELECT state FROM tiles WHERE job_id=? AND seq=?", (job_id, seq))
+        if not rows:
+            raise JournalError(f"job {job_id} has no tile #{seq}")
+        return rows[0][0]
+
     def tile_counts(self, job_id: str) -> dict[str, int]:
         rows = self._rows("SELECT state, COUNT(*) FROM tiles WHERE job_id=? GROUP BY state", (job_id,))
         return {state: n for state, n in rows}

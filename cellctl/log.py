@@ -50,7 +50,7 @@ def configure(level: str = "info", fmt: str = "auto", stream: IO[str] | None = N
         root.addHandler(fh)
         root_level = logging.DEBUG
     root.setLevel(root_level)
-    for noisy in ("pymodbus", "matplotlib", "PIL", "zenoh"):
+    for noisy in ("pymodbus", "matplotlib", "PIL", "zenoh", "transitions"):
         logging.getLogger(noisy).setLevel(max(logging.WARNING, _LEVELS[level]))
 
 

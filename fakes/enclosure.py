@@ -7,6 +7,7 @@ cellctl's heartbeat keeps arriving, so a hung cellctl leaves the laser disabled.
 from __future__ import annotations
 
 import threading
+import time
 
 from pydantic import BaseModel, ConfigDict, Field
 
@@ -27,7 +28,7 @@ ENCLOSURE_FAULTS: dict[str, tuple[str, ...]] = {
 
 class FakeEnclosureOptions(BaseModel):
     model_config = ConfigDict(extra="forbid")
-    heartbeat_timeout: float = Field(0.5, gt=0)  # simulated seconds without a heartbeat
+    heartbeat_timeout: float = Field(0.5, gt=0)  # real seconds without a heartbeat: it watches cellctl, not the cell
 
 
 class FakeEnclosure:
@@ -68,7 +69,7 @@ class FakeEnclosure:
     def heartbeat_ok(self) -> bool:
         if self._last_heartbeat is None:
             return False
-        return self.clock.elapsed(self._last_heartbeat) <= self.options.heartbeat_timeout or self.clock.scale <= 0
+        return time.monotonic() - self._last_heartbeat <= self.options.heartbeat_timeout
 
     def laser_enable(self) -> bool:
         """The hardwired chain as the PLC evaluates it; a cut link does not change the PLC's mind."""

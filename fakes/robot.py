@@ -26,7 +26,7 @@ class FakeRobotOptions(BaseModel):
     min_reach: float = Field(0.2, ge=0)
     shoulder_height: float = 0.181
     home: tuple[float, float, float, float, float, float] = (0.4, 0.0, 0.6, 0.0, 3.14159, 0.0)
-    watchdog_timeout: float = Field(0.5, gt=0)  # simulated seconds without a kick before it stops
+    watchdog_timeout: float = Field(0.5, gt=0)  # real seconds without a kick before the arm stops
 
 
 @dataclass
@@ -169,8 +169,8 @@ class FakeRobot:
                     self._freeze_locked(since)
                 self._latched = latch
         if self._last_kick is not None:
-            deadline = self._last_kick + self.clock.real(self.options.watchdog_timeout)
-            if self.clock.now() > deadline and self.clock.scale > 0:
+            deadline = self._last_kick + self.options.watchdog_timeout
+            if self.clock.now() > deadline:
                 self._freeze_locked(deadline)
                 self._last_kick = None
 

@@ -1,0 +1,105 @@
+"""`cellctl sim`: one whole job on the simulated cell, with a progress bar, a summary and files.
+
+The simulated devices are reached through their driver URLs like any other; protocol simulators
+the config lists under ``sim.servers`` are started here first, so the real drivers talk to them.
+"""
+
+from __future__ import annotations
+
+import importlib
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+from cellctl import log
+from cellctl.config import LoadedConfig
+from cellctl.journal import Journal
+from cellctl.machine import State
+from cellctl.supervisor import Supervisor
+from drivers.base import CellError
+
+_log = log.get(__name__)
+
+FINAL = (State.COMPLETE, State.STOPPED, State.ABORTED)
+
+
+class SimCell:
+    """The simulated cell around one supervisor: protocol servers, devices, journal."""
+
+    def __init__(self, loaded: LoadedConfig, out_dir: Path, journal_path: Path | None = None):
+        self.loaded = loaded
+        self.out_dir = out_dir
+        out_dir.mkdir(parents=True, exist_ok=True)
+        self.journal = Journal(journal_path or out_dir / "journal.sqlite")
+        self.shared: dict[str, Any] = {}
+        self.supervisor = Supervisor(loaded, self.journal, out_dir=out_dir, flat_out=True,
+                                     time_scale=loaded.config.sim.time_scale, shared=self.shared)
+        self.servers: list[Any] = []
+
+    def world(self):
+        return importlib.import_module("fakes.world").SimWorld.of(self.supervisor.ctx)
+
+    def __enter__(self) -> "SimCell":
+        servers = importlib.import_module("fakes.servers")
+        try:
+            self.servers = servers.start_servers(self.loaded.config, self.world())
+            self.supervisor.start()
+        except BaseException:
+            self.close()
+            raise
+        return self
+
+    def close(self) -> None:
+        try:
+            self.supervisor.shutdown("simulation finished")
+        finally:
+            if self.servers:
+                importlib.import_module("fakes.servers").stop_servers(self.servers)
+                self.servers = []
+            self.journal.close()
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def command(self, name: str, **args) -> dict:
+        reply = self.supervisor.run_command(name, args, operator="sim")
+        if not reply["ok"]:
+            raise CellError(reply["error"])
+        return reply
+
+    def wait(self, predicate, timeout: float) -> bool:
+        return self.supervisor.wait_until(predicate, timeout)
+
+
+def run_job(cell: SimCell, captures: list[str] | None = None, name: str = "sim job", timeout: float = 600.0,
+            on_progress=None) -> State:
+    """Reset, load, start, approve when asked; return the final state."""
+    sup = cell.supervisor
+    if sup.machine.state in (State.STOPPED, State.COMPLETE):
+        cell.command("reset")
+    if not cell.wait(lambda s: s == State.IDLE, 10.0):
+        raise CellError(f"cell did not reach Idle (state {sup.machine.state.label})")
+    cell.command("load", job={"name": name, "captures": captures or []})
+    cell.command("start")
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        state = sup.machine.state
+        if state in FINAL:
+            return state
+        if sup.job and sup.job.phase == "approval" and not sup.job.approved:
+            cell.command("approve")
+        if on_progress:
+            on_progress(sup.progress())
+        cell.wait(lambda s, s0=state: s != s0, 0.1)
+    raise CellError(f"job did not finish within {timeout:g} s (state {sup.machine.state.label})")
+
+
+def write_report(cell: SimCell, final: State, wall_s: float) -> Path:
+    report = cell.supervisor.report()
+    report.update({"final_state": final.label, "wall_seconds": round(wall_s, 3),
+                   "config": str(cell.loaded.path), "scene": cell.loaded.config.sim.scene,
+                   "time_scale": cell.loaded.config.sim.time_scale})
+    path = cell.out_dir / "report.json"
+    path.write_text(json.dumps(report, indent=2, default=str))
+    return path
