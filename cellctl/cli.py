@@ -197,7 +197,7 @@ def _pixel(text: str) -> tuple[int, int]:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from fakes.servers import SIM_SERVERS
+    from fakes.servers import FAKE_TOOLS, SIM_SERVERS
 
     parser = argparse.ArgumentParser(prog="cellctl", description=__doc__)
     parser.add_argument("--log-level", choices=["debug", "info", "warning", "error"], default=None)
@@ -236,8 +236,8 @@ def build_parser() -> argparse.ArgumentParser:
     pc.add_argument("--json", action="store_true", help="print the resolved config as JSON")
     pc.set_defaults(handler=cmd_config_check)
 
-    p = sub.add_parser("fake", help="run a protocol simulator standalone (for an HMI or a Modbus tool)")
-    p.add_argument("name", choices=sorted(SIM_SERVERS))
+    p = sub.add_parser("fake", help="run a protocol simulator standalone, or write synthetic captures")
+    p.add_argument("name", choices=sorted({*SIM_SERVERS, *FAKE_TOOLS}))
     p.add_argument("args", nargs=argparse.REMAINDER, help="the simulator's own options (see --help)")
     p.set_defaults(handler=cmd_fake)
     return parser

@@ -23,6 +23,12 @@ SIM_SERVERS: dict[str, str] = {
 }
 
 
+# tools that are not servers but belong with the simulated cell
+FAKE_TOOLS: dict[str, str] = {
+    "capture": "fakes.capture_tool",  # synthetic captures of a scene
+}
+
+
 def _load(target: str) -> Any:
     module, _, attr = target.partition(":")
     return getattr(importlib.import_module(module), attr)
@@ -49,5 +55,5 @@ def stop_servers(servers: list[Any]) -> None:
 
 
 def run_standalone(name: str, argv: list[str]) -> int:
-    module = SIM_SERVERS[name].partition(":")[0]
+    module = FAKE_TOOLS.get(name) or SIM_SERVERS[name].partition(":")[0]
     return int(importlib.import_module(module).main(argv) or 0)

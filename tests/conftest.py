@@ -67,3 +67,25 @@ def repo_root() -> Path:
 @pytest.fixture
 def sim_config_path(repo_root: Path) -> Path:
     return repo_root / "config" / "sim.toml"
+
+
+FAST = ["camera.width=320", "camera.height=240", "sim.time_scale=0", "interlocks.rate=400"]
+
+
+@pytest.fixture
+def fast_overrides() -> list[str]:
+    """A simulated cell that runs as fast as it can: small frames, no waiting."""
+    return list(FAST)
+
+
+@pytest.fixture
+def sim_cell(tmp_path, sim_config_path):
+    """Factory: ``with sim_cell(*overrides) as cell`` gives a started simulated cell."""
+    from cellctl.config import load_config
+    from cellctl.sim import SimCell
+
+    def make(*overrides: str, config: Path | None = None):
+        loaded = load_config(config or sim_config_path, [*FAST, *overrides])
+        return SimCell(loaded, tmp_path / "out")
+
+    return make

@@ -1,0 +1,74 @@
+"""The command line as a user meets it."""
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from cellctl.cli import main
+
+
+def run(*argv):
+    return subprocess.run([sys.executable, "-m", "cellctl", *argv], capture_output=True, text=True, timeout=300)
+
+
+def test_sim_with_bad_override_fails_in_one_line_and_writes_nothing(tmp_path):
+    out = tmp_path / "out"
+    r = run("sim", "--set", "laser.tile_size=-1", "--out", str(out))
+    assert r.returncode == 2
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1, r.stderr
+    assert "laser.tile_size: must be > 0, got -1" in lines[0]
+    assert not (out / "journal.sqlite").exists()
+
+
+def test_sim_writes_plan_picture_and_report(tmp_path, fast_overrides):
+    out = tmp_path / "out"
+    args = ["sim", "--out", str(out)]
+    for o in fast_overrides:
+        args += ["--set", o]
+    assert main(args) == 0
+    report = json.loads((out / "report.json").read_text())
+    assert report["final_state"] == "Complete"
+    assert report["tiles"]["done"] == report["tiles_planned"] > 0
+    plan = json.loads((out / "plan.json").read_text())
+    assert plan["schema"] == "cellctl.plan/1" and len(plan["tiles"]) == report["tiles_planned"]
+    assert (out / "plan.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert main(["journal", "show", "--journal", str(out / "journal.sqlite")]) == 0
+    assert main(["journal", "show", report["job"], "--journal", str(out / "journal.sqlite")]) == 0
+
+
+def test_config_check_prints_resolved_config(sim_config_path, capsys):
+    assert main(["config", "check", str(sim_config_path), "--set", "laser.tile_size=0.04"]) == 0
+    out = capsys.readouterr().out
+    assert "OK" in out and "tile_size = 0.04" in out
+
+
+def test_config_check_bad_file(tmp_path, capsys):
+    p = tmp_path / "bad.toml"
+    p.write_text("[cell]\nid = 'x'\n")
+    assert main(["config", "check", str(p)]) == 2
+    err = capsys.readouterr().err
+    assert "bad.toml" in err and "required key is missing" in err
+
+
+def test_plan_from_fake_captures(tmp_path, capsys):
+    caps = tmp_path / "caps"
+    assert main(["fake", "capture", "--scene", "holes_panel", "--out", str(caps), "--width", "640", "--height", "480"]) == 0
+    out = tmp_path / "plan"
+    assert main(["plan", "--capture", str(caps), "--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "coverage" in text
+    plan = json.loads((out / "plan.json").read_text())
+    assert any("clip" in t for t in plan["tiles"]), "a panel with holes needs clipped tiles"
+    assert (out / "plan.script").read_text().count("movel(") == len(plan["tiles"])
+
+
+def test_plan_with_corrupt_capture_names_the_file(tmp_path, capsys):
+    caps = tmp_path / "caps"
+    main(["fake", "capture", "--out", str(caps), "--width", "320", "--height", "240"])
+    (caps / "depth.png").write_bytes(b"not a png")
+    assert main(["plan", "--capture", str(caps), "--out", str(tmp_path / "p")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "depth.png: not a readable PNG" in err[0]
