@@ -103,7 +103,7 @@ class PerceptionSection(Section):
     sam_model: str = "vit_h"
     outlier_neighbors: int = Field(20, ge=2)
     outlier_std_ratio: float = Field(2.0, gt=0)
-    voxel_size: float = Field(0.0015, ge=0)
+    voxel_size: float = Field(0.002, ge=0)
     surface_model: Literal["spline", "poly3"] = "spline"
     knot_spacing: float = Field(0.025, gt=0)
     smoothing: float = Field(1e-4, ge=0)

@@ -59,7 +59,7 @@ def invert(T: np.ndarray) -> np.ndarray:
 
 def transform_points(T: np.ndarray, p: np.ndarray) -> np.ndarray:
     """Apply a 4x4 transform to (N, 3) points."""
-    return p @ T[:3, :3].T + T[:3, 3]
+    return np.einsum("ij,kj->ik", p, T[:3, :3]) + T[:3, 3]
 
 
 def is_rigid(T: np.ndarray, tol: float = 1e-4) -> bool:

@@ -72,16 +72,27 @@ class Cylinder(Surface):
 
 @dataclass(frozen=True)
 class Saddle(Surface):
-    """Doubly curved: z = x^2 / (2 rx) - y^2 / (2 ry)."""
+    """Doubly curved like a fairing: circular arcs of radius rx along x (bulging toward the robot)
+    and ry along y (curving away), not a polynomial anywhere."""
 
     rx: float
     ry: float
 
+    def _arc(self, t, r):
+        tc = np.clip(t, -0.98 * r, 0.98 * r)
+        root = np.sqrt(r * r - tc * tc)
+        return root - r + (t - tc) * (-tc / root), -tc / root
+
     def height(self, x, y):
-        return x * x / (2 * self.rx) - y * y / (2 * self.ry)
+        zx, _ = self._arc(np.asarray(x, dtype=float), self.rx)
+        zy, _ = self._arc(np.asarray(y, dtype=float), self.ry)
+        return zx - zy
 
     def gradient(self, x, y):
-        return np.asarray(x / self.rx, dtype=float) + 0 * y, np.asarray(-y / self.ry, dtype=float) + 0 * x
+        _, gx = self._arc(np.asarray(x, dtype=float), self.rx)
+        _, gy = self._arc(np.asarray(y, dtype=float), self.ry)
+        shape = np.broadcast(x, y).shape
+        return np.broadcast_to(gx, shape).copy(), np.broadcast_to(-gy, shape).copy()
 
 
 @dataclass(frozen=True)
@@ -240,7 +251,7 @@ SCENES: dict[str, Callable[[], Scene]] = {
         "rotated_coupon", Cylinder(0.4), _rect(0.30, 0.20), T_base_part=fixture_pose(spin=np.radians(30))
     ),
     "flat_coupon": lambda: Scene("flat_coupon", Flat(), _rect(0.30, 0.20)),
-    "saddle_panel": lambda: Scene("saddle_panel", Saddle(0.6, 0.8), _rect(0.36, 0.26)),
+    "saddle_panel": lambda: Scene("saddle_panel", Saddle(0.3, 0.4), _rect(0.36, 0.26)),
     "steep_bend": lambda: Scene("steep_bend", Knee(-0.03, 0.06, np.radians(50)), box(-0.17, -0.1, 0.11, 0.1)),
     "holes_panel": lambda: Scene("holes_panel", Cylinder(1.0), _holes_panel_outline()),
     "l_panel": lambda: Scene("l_panel", Flat(), _l_outline()),

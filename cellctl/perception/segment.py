@@ -95,16 +95,45 @@ def _normals(z: np.ndarray, valid: np.ndarray, capture: Capture, sigma: float = 
     """Unit normals (camera frame) from the smoothed depth image's gradients: for a pinhole
     camera the normal is (-fx z_u, -fy z_v, (u - cx) z_u + (v - cy) z_v + z), up to scale."""
     i = capture.intrinsics
-    wgt = ndimage.gaussian_filter(valid.astype(np.float32), sigma)
-    zs = ndimage.gaussian_filter(np.where(valid, z, 0).astype(np.float32), sigma) / np.maximum(wgt, 1e-6)
+    wgt = ndimage.gaussian_filter(valid.astype(np.float32), sigma, truncate=3.0)
+    zs = ndimage.gaussian_filter(np.where(valid, z, 0).astype(np.float32), sigma, truncate=3.0) / np.maximum(wgt, 1e-6)
     zu = np.zeros_like(zs)
     zv = np.zeros_like(zs)
     zu[:, 1:-1] = (zs[:, 2:] - zs[:, :-2]) / 2
     zv[1:-1] = (zs[2:] - zs[:-2]) / 2
-    u = np.arange(i.width, dtype=np.float32)[None, :] - np.float32(i.ppx)
-    v = np.arange(i.height, dtype=np.float32)[:, None] - np.float32(i.ppy)
+    u = np.arange(z.shape[1], dtype=np.float32)[None, :] - np.float32(i.ppx)
+    v = np.arange(z.shape[0], dtype=np.float32)[:, None] - np.float32(i.ppy)
     n = np.stack([-np.float32(i.fx) * zu, -np.float32(i.fy) * zv, u * zu + v * zv + zs], axis=-1)
     return n / np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-12)
+
+
+def _creases(z: np.ndarray, valid: np.ndarray, capture: Capture, normal_angle: float) -> np.ndarray:
+    """Pixels where the surface normal turns by more than ``normal_angle`` within two pixels.
+    Worked out at half resolution (a crease is a feature of the surface, not of one pixel) and
+    brought back to full size."""
+    h, w = z.shape
+    h2, w2 = h // 2 * 2, w // 2 * 2
+    zb = np.where(valid, z, 0)[:h2, :w2].reshape(h2 // 2, 2, w2 // 2, 2)
+    vb = valid[:h2, :w2].reshape(h2 // 2, 2, w2 // 2, 2)
+    cnt = vb.sum(axis=(1, 3))
+    z2 = zb.sum(axis=(1, 3)) / np.maximum(cnt, 1)
+    v2 = cnt > 0
+    i = capture.intrinsics
+    half = type(i)(width=w2 // 2, height=h2 // 2, fx=i.fx / 2, fy=i.fy / 2, ppx=(i.ppx - 0.5) / 2, ppy=(i.ppy - 0.5) / 2)
+    n = _normals(z2.astype(np.float32), v2, type(capture)(color=capture.color, depth=capture.depth, intrinsics=half,
+                                                          depth_scale=capture.depth_scale,
+                                                          T_base_camera=capture.T_base_camera), sigma=0.75)
+    cos_max = np.cos(np.radians(normal_angle))
+    ok_u = np.ones(v2.shape, dtype=bool)
+    ok_v = np.ones(v2.shape, dtype=bool)
+    ok_u[:, :-1] = np.sum(n[:, :-1] * n[:, 1:], axis=-1) > cos_max
+    ok_v[:-1] = np.sum(n[:-1] * n[1:], axis=-1) > cos_max
+    c2 = ~(ok_u & ok_v)
+    c2[:, 1:] |= ~ok_u[:, :-1]
+    c2[1:] |= ~ok_v[:-1]
+    full = np.zeros((h, w), dtype=bool)
+    full[:h2, :w2] = np.repeat(np.repeat(c2, 2, axis=0), 2, axis=1)
+    return full
 
 
 def _background_plane(P: np.ndarray, valid: np.ndarray, prompt: tuple[int, int], noise: float,
@@ -137,17 +166,30 @@ def _background_plane(P: np.ndarray, valid: np.ndarray, prompt: tuple[int, int],
     n, a = best
     sel = pts[np.abs((pts - a) @ n) < tol]  # refine by least squares on the inliers
     c = sel.mean(axis=0)
-    n = np.linalg.svd(sel - c, full_matrices=False)[2][2]
-    dist = (P - c) @ n
+    n = np.linalg.svd(sel - c, full_matrices=False)[2][2].astype(np.float32)
+    dist = (P - c.astype(np.float32)) @ n
     # average the distance over a small window: the plane test then beats the pixel noise
-    dist_s = ndimage.uniform_filter(np.where(valid, dist, 0.0), 5) / np.maximum(
-        ndimage.uniform_filter(valid.astype(np.float32), 5), 1e-6
-    )
+    dist_s = _box_mean(np.where(valid, dist, np.float32(0)), valid, 2)
     tol_s = max(0.0008, 0.8 * noise)  # the 5x5 mean has a fifth of the pixel noise
     u, v = prompt
     if abs(dist_s[v, u]) < tol_s:
         return None
     return valid & (np.abs(dist_s) < tol_s)
+
+
+def _box_mean(values: np.ndarray, valid: np.ndarray, r: int) -> np.ndarray:
+    """Mean of the valid values in each (2r+1)^2 window, from integral images."""
+    def box(a: np.ndarray) -> np.ndarray:
+        c = np.zeros((a.shape[0] + 1, a.shape[1] + 1))
+        np.cumsum(np.cumsum(a, axis=0, dtype=np.float64), axis=1, out=c[1:, 1:])
+        h, w = a.shape
+        y0 = np.clip(np.arange(h) - r, 0, h)
+        y1 = np.clip(np.arange(h) + r + 1, 0, h)
+        x0 = np.clip(np.arange(w) - r, 0, w)
+        x1 = np.clip(np.arange(w) + r + 1, 0, w)
+        return c[y1][:, x1] - c[y0][:, x1] - c[y1][:, x0] + c[y0][:, x0]
+
+    return (box(values) / np.maximum(box(valid.astype(np.float32)), 1e-6)).astype(np.float32)
 
 
 def _fill_small_holes(mask: np.ndarray, max_pixels: int) -> np.ndarray:
@@ -181,27 +223,16 @@ def segment_depth(capture: Capture, prompt: tuple[int, int] | None, params: Segm
     jump = max(params.depth_jump, 8.0 * noise)
     dz_u = np.abs(np.diff(z, axis=1))
     dz_v = np.abs(np.diff(z, axis=0))
-    # allow steep but continuous slopes: compare to the neighbours' own depth trend
+    # the step allowed grows with distance, as depth noise does
     link_u = valid[:, 1:] & valid[:, :-1] & (dz_u < jump * np.maximum(1.0, z[:, 1:] / 0.5))
     link_v = valid[1:] & valid[:-1] & (dz_v < jump * np.maximum(1.0, z[1:] / 0.5))
-
-    # normal continuity
-    n = _normals(z, valid, capture)
-    cos_max = np.cos(np.radians(params.normal_angle))
-    s = 2
-    ok_u = np.ones_like(valid)
-    ok_v = np.ones_like(valid)
-    ok_u[:, :-s] = np.sum(n[:, :-s] * n[:, s:], axis=-1) > cos_max
-    ok_v[:-s] = np.sum(n[:-s] * n[s:], axis=-1) > cos_max
 
     edge = ~valid
     edge[:, 1:] |= ~link_u
     edge[:, :-1] |= ~link_u
     edge[1:] |= ~link_v
     edge[:-1] |= ~link_v
-    crease = ~(ok_u & ok_v)
-    crease[:, s:] |= ~ok_u[:, :-s]
-    crease[s:] |= ~ok_v[:-s]
+    crease = _creases(z, valid, capture, params.normal_angle)
     # normals are smoothed across depth steps, so creases only count away from them
     crease &= ~ndimage.binary_dilation(edge, iterations=6)
 

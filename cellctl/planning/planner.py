@@ -45,7 +45,7 @@ class PlanParams:
     workspace_min: tuple[float, float, float] | None = None
     workspace_max: tuple[float, float, float] | None = None
     robot_base: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    focus_samples: int = 9
+    focus_samples: int = 7
     min_tile_area: float = 0.002  # of the square: a tile covering less part than this is dropped
     gap_fill: bool = True
 
@@ -155,7 +155,7 @@ def grid_tiles(surface: Surface, params: PlanParams, s_dir: np.ndarray, t_dir: n
     dom_ab = _to_ab(surface.domain, s_dir, t_dir)
     minx, miny, maxx, maxy = dom_ab.bounds
     area = (maxx - minx + 2 * S) * (maxy - miny + 2 * S)
-    h = float(np.clip(np.sqrt(area / 6e5), 0.001, 0.01))
+    h = float(np.clip(np.sqrt(area / 2e5), 0.001, 0.01))
     A = np.arange(minx - S, maxx + S + h, h)
     B = np.arange(miny - S, maxy + S + h, h)
     AA, BB = np.meshgrid(A, B, indexing="ij")
@@ -400,22 +400,54 @@ def coverage(samples: Samples, tiles: list[_Tile], dof: float) -> np.ndarray:
     if not tiles:
         return count
     P = np.array([t.p for t in tiles])
-    tree = cKDTree(samples.p)
-    radius = max(t.size for t in tiles) * 0.75
-    lists = tree.query_ball_point(P, radius, return_sorted=False)
-    for i, (t, idx) in enumerate(zip(tiles, lists)):
-        if not idx:
+    X = np.array([t.x for t in tiles])
+    Y = np.array([t.y for t in tiles])
+    N = np.array([t.n for t in tiles])
+    half = np.array([t.size / 2 for t in tiles])
+    focus = np.array([t.focus_offset for t in tiles])
+    # each sample against its nearest tile centres: arrays all the way, no per-tile lists
+    k = min(len(tiles), 8)
+    dist, ti = cKDTree(P).query(samples.p, k=k, distance_upper_bound=float(half.max() * 1.5))
+    dist, ti = dist.reshape(len(samples.p), -1), ti.reshape(len(samples.p), -1)
+    hit = np.isfinite(dist)
+    idx = np.repeat(np.arange(len(samples.p)), hit.sum(axis=1))
+    ti = ti[hit]
+    order = np.argsort(ti, kind="stable")
+    idx, ti = idx[order], ti[order]
+    d = samples.p[idx] - P[ti]
+    x = np.einsum("ij,ij->i", d, X[ti])
+    y = np.einsum("ij,ij->i", d, Y[ti])
+    h = np.einsum("ij,ij->i", d, N[ti])
+    inside = (np.abs(x) <= half[ti]) & (np.abs(y) <= half[ti]) & (np.abs(h - focus[ti]) <= dof / 2 + 1e-6)
+    starts = np.searchsorted(ti, np.arange(len(tiles) + 1))
+    for k, t in enumerate(tiles):
+        if t.clip is None or starts[k] == starts[k + 1]:
             continue
-        idx = np.asarray(idx)
-        d = samples.p[idx] - t.p
-        x, y, hh = d @ t.x, d @ t.y, d @ t.n
-        half = t.size / 2
-        inside = (np.abs(x) <= half) & (np.abs(y) <= half) & (np.abs(hh - t.focus_offset) <= dof / 2 + 1e-6)
-        if t.clip is not None and inside.any():
-            sel = np.flatnonzero(inside)
-            inside[sel] = shapely.contains_xy(t.part, x[sel], y[sel]) | shapely.intersects_xy(t.part.boundary, x[sel], y[sel])
-        count[idx[inside]] += 1
+        sel = np.flatnonzero(inside[starts[k]:starts[k + 1]]) + starts[k]
+        if sel.size:
+            inside[sel] = shapely.contains_xy(t.part, x[sel], y[sel]) | shapely.intersects_xy(
+                t.part.boundary, x[sel], y[sel])
+    np.add.at(count, idx[inside], 1)
     return count
+
+
+def _significant_gaps(samples: Samples, gap: np.ndarray, min_area: float) -> np.ndarray:
+    """Indices of uncovered samples in gaps worth a tile: slivers along an edge, thinner than the
+    outline's own uncertainty, are not."""
+    from scipy import ndimage
+
+    idx = np.flatnonzero(gap)
+    if idx.size == 0:
+        return idx
+    uv = samples.uv[idx]
+    step = float(np.sqrt(np.median(samples.weight)))  # the sampling pitch (near enough)
+    ij = np.round((uv - uv.min(axis=0)) / step).astype(int)
+    raster = np.zeros(ij.max(axis=0) + 1, dtype=bool)
+    raster[ij[:, 0], ij[:, 1]] = True
+    labels, n = ndimage.label(raster, structure=np.ones((3, 3)))
+    lab = labels[ij[:, 0], ij[:, 1]]
+    area = np.bincount(lab, weights=samples.weight[idx], minlength=n + 1)
+    return idx[area[lab] >= min_area]
 
 
 def fill_gaps(surface: Surface, samples: Samples, tiles: list[_Tile], params: PlanParams,
@@ -426,10 +458,9 @@ def fill_gaps(surface: Surface, samples: Samples, tiles: list[_Tile], params: Pl
     total = float(samples.weight.sum())
     for rnd in range(max_rounds):
         cov = coverage(samples, tiles + added, params.depth_of_field)
-        gap = cov == 0
-        if samples.weight[gap].sum() <= 1e-4 * total:
+        free = _significant_gaps(samples, cov == 0, 0.02 * params.tile_size**2)
+        if samples.weight[free].sum() <= 1e-4 * total:
             break
-        free = np.flatnonzero(gap)
         tree = cKDTree(samples.uv[free])
         taken = np.zeros(len(free), dtype=bool)
         new: list[_Tile] = []
@@ -502,7 +533,7 @@ def _pose(t: _Tile, focal_length: float) -> tuple[float, ...]:
 
 
 def plan_surface(surface: Surface, params: PlanParams, reach: ReachCheck | None = None,
-                 sample_budget: int = 400_000) -> Plan:
+                 sample_budget: int = 150_000) -> Plan:
     """Plan the tiles for one surface model. Raises PlanError when nothing is plannable."""
     if surface.domain is None or surface.domain.is_empty:
         raise PlanError("the surface model has no outline to plan on")
