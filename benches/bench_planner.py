@@ -11,8 +11,6 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
-import shapely
 from shapely.geometry import box
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
@@ -21,27 +19,12 @@ from benches.reference import reference_plan  # noqa: E402
 from cellctl import geometry, log  # noqa: E402
 from cellctl.config import load_config  # noqa: E402
 from cellctl.perception.pipeline import perceive  # noqa: E402
-from cellctl.perception.surface import FitDiagnostics, Surface  # noqa: E402
+from cellctl.perception.surface import Surface  # noqa: E402
 from cellctl.planning.planner import PlanParams, plan_surface  # noqa: E402
 from fakes.plan_score import score  # noqa: E402
 from fakes.scenes import Cylinder, Scene, fixture_pose, make_scene, render  # noqa: E402
 
 SCENES = ["bent_coupon", "rotated_coupon", "saddle_panel", "steep_bend", "holes_panel", "l_panel", "ripple_coupon"]
-
-
-class AnalyticField:
-    """A scene's exact height field as a surface model: planning time without perception."""
-
-    name = "analytic"
-
-    def __init__(self, surface):
-        self.s = surface
-
-    def height(self, u, v):
-        return self.s.height(np.asarray(u, float), np.asarray(v, float))
-
-    def gradient(self, u, v):
-        return self.s.gradient(np.asarray(u, float), np.asarray(v, float))
 
 
 def quality(cfg, quick: bool) -> None:
@@ -72,8 +55,7 @@ def quality(cfg, quick: bool) -> None:
 def panel(width: float, height: float) -> Surface:
     """A gently curved panel's exact surface model (radius 3 m), for timing the planner alone."""
     scene = Scene("panel", Cylinder(3.0), box(-width / 2, -height / 2, width / 2, height / 2), T_base_part=fixture_pose())
-    return Surface(T_base_local=scene.T_base_part, field=AnalyticField(scene.surface),
-                   fit=FitDiagnostics(0.0, 0.0, 0.0, 0), domain=scene.outline)
+    return scene.surface_model()
 
 
 def timing(cfg, quick: bool) -> None:

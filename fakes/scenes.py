@@ -227,6 +227,26 @@ class Scene:
     def with_pose(self, T_base_part: np.ndarray) -> "Scene":
         return replace(self, T_base_part=T_base_part)
 
+    def surface_model(self):
+        """The exact surface as a cellctl surface model: plans without perception in between."""
+        from cellctl.perception.surface import FitDiagnostics, Surface
+
+        return Surface(T_base_local=self.T_base_part, field=_ExactField(self.surface),
+                       fit=FitDiagnostics(0.0, 0.0, 0.0, 0), domain=self.outline)
+
+
+class _ExactField:
+    name = "exact"
+
+    def __init__(self, surface: Surface):
+        self.surface = surface
+
+    def height(self, u, v):
+        return self.surface.height(np.asarray(u, dtype=float), np.asarray(v, dtype=float))
+
+    def gradient(self, u, v):
+        return self.surface.gradient(np.asarray(u, dtype=float), np.asarray(v, dtype=float))
+
 
 def _rect(w: float, h: float) -> Polygon:
     return box(-w / 2, -h / 2, w / 2, h / 2)

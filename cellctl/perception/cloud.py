@@ -75,12 +75,108 @@ def remove_outliers(points: np.ndarray, neighbors: int = 20, std_ratio: float = 
     return points[kept], report
 
 
+def icp_point_to_plane(src: np.ndarray, dst: np.ndarray, dst_normals: np.ndarray, max_distance: float,
+                       iterations: int = 40, damping: float = 1e-3) -> np.ndarray:
+    """Point-to-plane ICP from the identity, damped: each step solves the linearised problem
+    with a small ridge on the motion, scaled to the cloud, so directions the geometry cannot pin
+    down (sliding along a cylinder's axis, across a flat panel) stay where the robot's pose put
+    them instead of wandering. Returns the 4x4 correction for ``src``."""
+    from scipy.spatial import cKDTree
+
+    tree = cKDTree(dst)
+    c = src.mean(axis=0)
+    L = max(float(np.linalg.norm(src - c, axis=1).max()), 1e-3)
+    S = np.diag([L] * 3 + [1.0] * 3)  # rotation as arc length at the cloud's size
+    Si = np.linalg.inv(S)
+    T = np.eye(4)
+    for _ in range(iterations):
+        p = geometry.transform_points(T, src)
+        d, j = tree.query(p, distance_upper_bound=max_distance)
+        ok = np.isfinite(d)
+        if ok.sum() < 6:
+            break
+        pk, q, n = p[ok] - c, dst[j[ok]] - c, dst_normals[j[ok]]
+        A = np.hstack([np.cross(pk, n), n])  # d(residual)/d(rotation about c, translation)
+        r = np.einsum("ij,ij->i", q - pk, n)
+        Hs = Si @ (A.T @ A) @ Si
+        mu = damping * float(np.linalg.eigvalsh(Hs).max())
+        xi = Si @ np.linalg.solve(Hs + mu * np.eye(6), Si @ (A.T @ r))
+        dT = np.eye(4)
+        dT[:3, :3] = geometry.rotvec_to_matrix(xi[:3])
+        dT[:3, 3] = xi[3:] + c - dT[:3, :3] @ c
+        T = dT @ T
+        if np.linalg.norm(xi[3:]) < 1e-7 and np.linalg.norm(xi[:3]) < 1e-8:
+            break
+    return T
+
+
 @dataclass(frozen=True)
 class Registration:
     view: int
     fitness: float
     rmse: float
     T_correction: np.ndarray  # applied to the view's base-frame cloud (and camera pose)
+
+
+def icp_point_to_plane(src: np.ndarray, dst: np.ndarray, dst_normals: np.ndarray, max_distance: float,
+                       iterations: int = 40, damping: float = 1e-3) -> np.ndarray:
+    """Point-to-plane ICP from the identity, damped: each step solves the linearised problem
+    with a small ridge on the motion, scaled to the cloud, so directions the geometry cannot pin
+    down (sliding along a cylinder's axis, across a flat panel) stay where the robot's pose put
+    them instead of wandering. Returns the 4x4 correction for ``src``."""
+    from scipy.spatial import cKDTree
+
+    tree = cKDTree(dst)
+    c = src.mean(axis=0)
+    L = max(float(np.linalg.norm(src - c, axis=1).max()), 1e-3)
+    S = np.diag([L] * 3 + [1.0] * 3)  # rotation as arc length at the cloud's size
+    Si = np.linalg.inv(S)
+    T = np.eye(4)
+    for _ in range(iterations):
+        p = geometry.transform_points(T, src)
+        d, j = tree.query(p, distance_upper_bound=max_distance)
+        ok = np.isfinite(d)
+        if ok.sum() < 6:
+            break
+        pk, q, n = p[ok] - c, dst[j[ok]] - c, dst_normals[j[ok]]
+        A = np.hstack([np.cross(pk, n), n])  # d(residual)/d(rotation about c, translation)
+        r = np.einsum("ij,ij->i", q - pk, n)
+        Hs = Si @ (A.T @ A) @ Si
+        mu = damping * float(np.linalg.eigvalsh(Hs).max())
+        xi = Si @ np.linalg.solve(Hs + mu * np.eye(6), Si @ (A.T @ r))
+        dT = np.eye(4)
+        dT[:3, :3] = geometry.rotvec_to_matrix(xi[:3])
+        dT[:3, 3] = xi[3:] + c - dT[:3, :3] @ c
+        T = dT @ T
+        if np.linalg.norm(xi[3:]) < 1e-7 and np.linalg.norm(xi[:3]) < 1e-8:
+            break
+    return T
+
+
+@dataclass(frozen=True)
+class Registration:
+    view: int
+    fitness: float
+    rmse: float
+    T_correction: np.ndarray  # applied to the view's base-frame cloud (and camera pose)
+
+
+def _observable_part(T: np.ndarray, information: np.ndarray, points: np.ndarray, ratio: float = 0.02) -> np.ndarray:
+    """Keep only the part of an ICP correction that the geometry pins down. Sliding along a
+    cylinder's axis or across a flat panel leaves point-to-plane ICP free to wander; in those
+    directions the robot's pose is the better estimate, so the correction is dropped there."""
+    L = max(float(np.linalg.norm(points - points.mean(axis=0), axis=1).max()), 1e-3)
+    S = np.diag([L, L, L, 1.0, 1.0, 1.0])  # rotations as arc lengths at the cloud's size: one unit
+    Si = np.linalg.inv(S)
+    info = Si @ np.asarray(information) @ Si
+    w, V = np.linalg.eigh(info)
+    keep = w >= ratio * w.max()
+    xi = S @ np.concatenate([geometry.matrix_to_rotvec(T[:3, :3]), T[:3, 3]])
+    xi = Si @ (V @ (keep * (V.T @ xi)))
+    out = np.eye(4)
+    out[:3, :3] = geometry.rotvec_to_matrix(xi[:3])
+    out[:3, 3] = xi[3:]
+    return out
 
 
 def register_views(clouds: list[np.ndarray], max_distance: float, min_fitness: float,
@@ -93,21 +189,18 @@ def register_views(clouds: list[np.ndarray], max_distance: float, min_fitness: f
     results = [Registration(0, 1.0, 0.0, np.eye(4))]
     reference = voxel_downsample(clouds[0], voxel)
     for i in range(1, len(clouds)):
-        src = _pcd(voxel_downsample(clouds[i], voxel))
-        dst = _pcd(reference)
-        search = o3d.geometry.KDTreeSearchParamHybrid(radius=4 * voxel, max_nn=30)
-        dst.estimate_normals(search)
-        r = reg.registration_icp(
-            src, dst, max_distance, np.eye(4), reg.TransformationEstimationPointToPlane(),
-            reg.ICPConvergenceCriteria(max_iteration=40, relative_fitness=1e-7, relative_rmse=1e-7),
-        )
+        src_pts = voxel_downsample(clouds[i], voxel)
+        src, dst = _pcd(src_pts), _pcd(reference)
+        # normals over a wide patch: the sensor noise must not steer point-to-plane ICP
+        dst.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=max(0.01, 5 * voxel), max_nn=60))
+        T = icp_point_to_plane(src_pts, reference, np.asarray(dst.normals), max_distance)
+        r = reg.evaluate_registration(src, dst, max_distance, T)
         # fitness is the share of the view that overlaps the others; judge it on the overlap
         if r.fitness < min_fitness:
             raise CaptureError(
                 f"{sources[i]}: view does not register with the views before it "
                 f"(ICP fitness {r.fitness:.2f} < {min_fitness:.2f}, RMSE {r.inlier_rmse * 1000:.2f} mm)"
             )
-        T = np.asarray(r.transformation)
         results.append(Registration(i, float(r.fitness), float(r.inlier_rmse), T))
         _log.info("view registered", view=sources[i], fitness=round(r.fitness, 3),
                   rmse_mm=round(r.inlier_rmse * 1000, 3))

@@ -138,8 +138,8 @@ def _creases(z: np.ndarray, valid: np.ndarray, capture: Capture, normal_angle: f
 
 def _background_plane(P: np.ndarray, valid: np.ndarray, prompt: tuple[int, int], noise: float,
                       rng: np.random.Generator) -> np.ndarray | None:
-    """Pixels on the dominant plane of the image border, or None when there is no such plane
-    or the prompt itself lies on it (then the part *is* that plane)."""
+    """Pixels on the dominant plane of the image border (the table or fixture plate), or None
+    when the border shows no such plane."""
     h, w = valid.shape
     b = max(2, min(h, w) // 40)
     ring = np.zeros_like(valid)
@@ -171,9 +171,6 @@ def _background_plane(P: np.ndarray, valid: np.ndarray, prompt: tuple[int, int],
     # average the distance over a small window: the plane test then beats the pixel noise
     dist_s = _box_mean(np.where(valid, dist, np.float32(0)), valid, 2)
     tol_s = max(0.0008, 0.8 * noise)  # the 5x5 mean has a fifth of the pixel noise
-    u, v = prompt
-    if abs(dist_s[v, u]) < tol_s:
-        return None
     return valid & (np.abs(dist_s) < tol_s)
 
 
@@ -203,6 +200,35 @@ def _fill_small_holes(mask: np.ndarray, max_pixels: int) -> np.ndarray:
     small[0] = False
     small[border] = False
     return mask | small[labels]
+
+
+def _component_at(labels: np.ndarray, pixel: tuple[int, int]) -> np.ndarray:
+    u, v = pixel
+    label = labels[v, u]
+    if label == 0:  # the prompt sits on an edge pixel: take the nearest labelled pixel
+        _, (iv, iu) = ndimage.distance_transform_edt(labels == 0, return_indices=True)
+        label = labels[iv[v, u], iu[v, u]]
+    return labels == label
+
+
+def _nearest_region(labels: np.ndarray, pixel: tuple[int, int], min_size: int,
+                    exclude: np.ndarray | None = None) -> int | None:
+    """The label of the nearest region of at least ``min_size`` pixels that is not background-like
+    (touching three or more image sides)."""
+    u, v = pixel
+    sizes = np.bincount(labels.ravel())
+    best: tuple[float, int] | None = None
+    for k in np.argsort(-sizes[1:])[:20] + 1:
+        if sizes[k] < min_size:
+            break
+        ck = labels == k
+        if exclude is not None and (ck & exclude).any() or _touching_sides(ck) >= 3:
+            continue
+        vv, uu = np.nonzero(ck)
+        d = float(np.min((vv - v) ** 2 + (uu - u) ** 2))
+        if best is None or d < best[0]:
+            best = (d, int(k))
+    return None if best is None else best[1]
 
 
 def _touching_sides(comp: np.ndarray) -> int:
@@ -236,35 +262,34 @@ def segment_depth(capture: Capture, prompt: tuple[int, int] | None, params: Segm
     # normals are smoothed across depth steps, so creases only count away from them
     crease &= ~ndimage.binary_dilation(edge, iterations=6)
 
+    blocked = edge | crease
     background = None
     if params.background_plane:
         background = _background_plane(P, valid, (u, v), noise, np.random.default_rng(0))
-    blocked = edge | crease
+    min_part = max(50, int(0.002 * valid.size))
     if background is not None:
-        blocked |= background
-
-    labels, count = ndimage.label(~blocked)
-    label = labels[v, u]
-    if label == 0:  # the prompt sits on an edge pixel: take the nearest labelled pixel
-        dist, (iv, iu) = ndimage.distance_transform_edt(labels == 0, return_indices=True)
-        label = labels[iv[v, u], iu[v, u]]
-    comp = labels == label
-    sizes = np.bincount(labels.ravel())
-    if _touching_sides(comp) >= 3 and count > 1:
-        # the prompt fell on the background (say through a hole): take the nearest part-like region
-        cand = [k for k in np.argsort(-sizes[1:]) + 1 if k != label and sizes[k] > 0.002 * valid.size]
-        best = None
-        for k in cand[:20]:
-            ck = labels == k
-            if _touching_sides(ck) >= 3:
-                continue
-            vv, uu = np.nonzero(ck)
-            d = float(np.min((vv - v) ** 2 + (uu - u) ** 2))
-            if best is None or d < best[0]:
-                best = (d, k)
-        if best is not None:
-            _log.warning("prompt on background, using nearest part region", source=capture.source, prompt=(u, v))
-            comp = labels == best[1]
+        labels, count = ndimage.label(~(blocked | background))
+        if background[v, u]:
+            # the prompt is on the table's plane: through a hole, past an edge, or the part is
+            # itself flush with that plane; a part region off the plane nearby means the former
+            best = _nearest_region(labels, (u, v), min_part)
+            if best is None:
+                background = None
+            else:
+                _log.warning("prompt on the background plane, using the nearest part region",
+                             source=capture.source, prompt=(u, v))
+                comp = labels == best
+        if background is not None and not background[v, u]:
+            comp = _component_at(labels, (u, v))
+    if background is None:
+        labels, count = ndimage.label(~blocked)
+        comp = _component_at(labels, (u, v))
+        if _touching_sides(comp) >= 3 and count > 1:
+            # the prompt fell on the background (say through a hole): take the nearest part-like region
+            best = _nearest_region(labels, (u, v), min_part, exclude=comp)
+            if best is not None:
+                _log.warning("prompt on background, using nearest part region", source=capture.source, prompt=(u, v))
+                comp = labels == best
 
     # win back the pixels that edge and crease marking ate along the part's border, but only
     # across depth-continuous links and never onto the background plane
@@ -314,8 +339,9 @@ def segment_kdtree(capture: Capture, prompt: tuple[int, int] | None, params: Seg
 
 def segment_sam(capture: Capture, prompt: tuple[int, int] | None, params: SegmentParams,
                 predictor_factory: Callable[[SegmentParams], object] | None = None) -> Segmentation:
-    """Segment Anything from the prompt point; its mask keeps only the depth components it mostly
-    covers, so a hole SAM paints over (it sees paint colour around it) stays out."""
+    """Segment Anything from the prompt point, intersected with the depth region: SAM sharpens the
+    edges where depth alone cannot tell part from table, and a hole SAM paints over (it sees paint
+    all around it) stays out because the depth region leaves it out."""
     valid = capture.depth > 0
     u, v = _prompt_pixel(capture, prompt, valid)
     predictor = (predictor_factory or _sam_predictor)(params)
@@ -327,28 +353,9 @@ def segment_sam(capture: Capture, prompt: tuple[int, int] | None, params: Segmen
     sam_mask = np.asarray(masks[best], dtype=bool)
     stability = _stability_score(np.asarray(logits[best], dtype=float))
     depth_seg = segment_depth(capture, (u, v), SegmentParams(**{**params.__dict__, "method": "depth"}))
-    labels, _ = ndimage.label(valid & ~_edges_only(capture, params, depth_seg.noise))
-    keep = np.zeros(labels.max() + 1, dtype=bool)
-    sizes = np.bincount(labels.ravel(), minlength=len(keep))
-    inside = np.bincount(labels[sam_mask].ravel(), minlength=len(keep))
-    keep[1:] = inside[1:] > 0.5 * np.maximum(sizes[1:], 1)
-    mask = sam_mask & keep[labels]
+    mask = sam_mask & depth_seg.mask
     return _result(mask, (u, v), "sam", predicted_iou=float(scores[best]), stability_score=stability,
                    noise=depth_seg.noise)
-
-
-def _edges_only(capture: Capture, params: SegmentParams, noise: float) -> np.ndarray:
-    z = capture.depth_m()
-    valid = capture.depth > 0
-    jump = max(params.depth_jump, 8.0 * noise)
-    e = np.zeros_like(valid)
-    du = np.abs(np.diff(z, axis=1)) >= jump
-    dv = np.abs(np.diff(z, axis=0)) >= jump
-    e[:, 1:] |= du
-    e[:, :-1] |= du
-    e[1:] |= dv
-    e[:-1] |= dv
-    return e
 
 
 def _stability_score(logits: np.ndarray, threshold: float = 0.0, offset: float = 1.0) -> float:
