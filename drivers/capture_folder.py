@@ -42,15 +42,21 @@ def _read_png(path: Path, what: str) -> np.ndarray:
         raise CaptureError(f"{path}: not a readable PNG ({exc})") from None
 
 
-def read_camera_json(path: Path) -> dict[str, Any]:
+def read_json_object(path: Path, what: str) -> dict[str, Any]:
+    """A JSON object from ``path``; ``what`` says what the file is for in the missing-file error."""
     if not path.is_file():
-        raise CaptureError(f"{path}: missing (camera intrinsics and pose)")
+        raise CaptureError(f"{path}: missing ({what})")
     try:
         data = json.loads(path.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise CaptureError(f"{path}: not valid JSON ({exc})") from None
     if not isinstance(data, dict):
         raise CaptureError(f"{path}: must hold a JSON object")
+    return data
+
+
+def read_camera_json(path: Path) -> dict[str, Any]:
+    data = read_json_object(path, "camera intrinsics and pose")
     missing = [k for k in CAMERA_KEYS if k not in data]
     if missing:
         raise CaptureError(f"{path}: missing key {missing[0]!r} (needs {', '.join(CAMERA_KEYS)})")
