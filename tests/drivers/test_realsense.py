@@ -227,27 +227,36 @@ def test_recording_without_colour_stream(tmp_path, capture_320):
     assert one_line(exc) == f"{path}: the recording has no colour stream (it holds: depth)"
 
 
-def test_stalled_playback_times_out(tmp_path):
-    frames = [scene_capture("flat_coupon", width=64, height=48, seed=s) for s in range(6)]
-    path = write_recording(frames, tmp_path / "six.db3")
-    cam = RealSenseCamera.from_recording(path)
+class SilentPipeline:
+    """The real pipeline, except that no frameset ever comes, as from a camera that hangs.
+    (Pausing the playback instead blocks up to 10 s inside librealsense while frames are queued.)"""
+
+    def __init__(self, pipeline):
+        self._pipeline = pipeline
+
+    def try_wait_for_frames(self, timeout_ms):
+        time.sleep(timeout_ms / 1000)
+        return False, None
+
+    def __getattr__(self, name):
+        return getattr(self._pipeline, name)
+
+
+def test_silent_camera_times_out(tmp_path):
+    # frames enough that the playback, never read from, waits on a full queue rather than ending
+    frames = [scene_capture("flat_coupon", width=64, height=48, seed=s) for s in range(8)]
+    recording = write_recording(frames, tmp_path / "eight.db3")
+    cam = RealSenseCamera.from_recording(recording)
     cam.connect()
     try:
-        cam.capture(None, timeout=5.0)
-        cam._playback.pause()  # frames stop coming, as from a camera that hangs
-        for _ in range(len(frames) - 1):  # what the pipeline had queued before the pause still comes out
-            t0 = time.monotonic()
-            try:
-                cam.capture(None, timeout=0.3)
-            except DeviceTimeout as exc:
-                error = exc
-                break
-        else:
-            pytest.fail("no timeout with the playback paused")
-        assert 0.3 <= time.monotonic() - t0 < 2.0
+        cam._pipeline = SilentPipeline(cam._pipeline)
+        t0 = time.monotonic()
+        with pytest.raises(DeviceTimeout) as exc:
+            cam.capture(None, timeout=0.3)
+        assert 0.3 <= time.monotonic() - t0 < 1.0
     finally:
         cam.close()
-    assert str(error) == f"camera: {path}: no frame with depth and colour within 0.3 s"
+    assert one_line(exc) == f"camera: {recording}: no frame with depth and colour within 0.3 s"
 
 
 def test_capture_before_connect(recording):
