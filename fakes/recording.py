@@ -24,7 +24,6 @@ if TYPE_CHECKING:
 
 COLOR_FORMATS = ("rgb8", "bgr8", "rgba8", "bgra8", "yuyv")
 _BPP = {"rgb8": 3, "bgr8": 3, "rgba8": 4, "bgra8": 4, "yuyv": 2}
-_IDENTITY = [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]
 
 
 def _records_bag() -> bool:
@@ -89,15 +88,33 @@ def write_recording(
     path: str | Path,
     *,
     color_format: str = "rgb8",
+    depth_from: Capture | Sequence[Capture] | None = None,
     streams: Sequence[str] = ("depth", "color"),
     fps: int = 30,
 ) -> Path:
     """Record ``captures`` as consecutive frames of one recording and write its pose sidecar.
 
     All captures must share intrinsics, depth scale and pose (one recording, one camera pose).
+    ``depth_from`` gives the depth stream its own captures, intrinsics and pose, as on a D400 whose
+    depth camera sits beside the colour one; by default depth comes from ``captures``, registered.
     ``streams`` may leave one out, to make the broken recordings that error tests need.
     """
     path = Path(path)
+    frames = _frames(captures)
+    depth_frames = frames if depth_from is None else _frames(depth_from)
+    if len(depth_frames) != len(frames):
+        raise ValueError(f"depth_from has {len(depth_frames)} captures for {len(frames)} colour frames")
+    if color_format not in COLOR_FORMATS:
+        raise ValueError(f"color_format must be one of {', '.join(COLOR_FORMATS)}, got {color_format!r}")
+    _check_suffix(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.unlink(missing_ok=True)
+    _record(require("pyrealsense2"), frames, depth_frames, path, color_format, tuple(streams), fps)
+    write_pose_sidecar(path, frames[0].T_base_camera)
+    return path
+
+
+def _frames(captures: Capture | Sequence[Capture]) -> list[Capture]:
     frames = [captures] if isinstance(captures, Capture) else list(captures)
     if not frames:
         raise ValueError("write_recording needs at least one capture")
@@ -107,17 +124,23 @@ def write_recording(
             c.T_base_camera, first.T_base_camera
         ):
             raise ValueError("one recording holds one camera: captures differ in intrinsics, depth scale or pose")
-    if color_format not in COLOR_FORMATS:
-        raise ValueError(f"color_format must be one of {', '.join(COLOR_FORMATS)}, got {color_format!r}")
-    _check_suffix(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.unlink(missing_ok=True)
-    _record(require("pyrealsense2"), frames, path, color_format, tuple(streams), fps)
-    write_pose_sidecar(path, first.T_base_camera)
-    return path
+    return frames
 
 
-def _record(rs: Any, frames: list[Capture], path: Path, color_format: str, streams: tuple[str, ...], fps: int) -> None:
+def _extrinsics(rs: Any, T_base_depth: np.ndarray, T_base_color: np.ndarray) -> Any:
+    """Depth to colour, p_color = R p_depth + t; librealsense keeps R column-major. The rotation is
+    never all zeros: all-zero extrinsics make rs.align write zeros."""
+    T_color_depth = np.linalg.inv(T_base_color) @ T_base_depth
+    out = rs.extrinsics()
+    out.rotation = [float(v) for v in T_color_depth[:3, :3].flatten(order="F")]
+    out.translation = [float(v) for v in T_color_depth[:3, 3]]
+    return out
+
+
+def _record(
+    rs: Any, frames: list[Capture], depth_frames: list[Capture], path: Path, color_format: str,
+    streams: tuple[str, ...], fps: int,
+) -> None:
     """Every SDK object lives in this frame only: the file is complete once they are all gone."""
     intr = frames[0].intrinsics
     dev = rs.software_device()
@@ -126,8 +149,8 @@ def _record(rs: Any, frames: list[Capture], path: Path, color_format: str, strea
     sensors: list[tuple[Any, Any, str]] = []
     if "depth" in streams:
         depth_sensor = dev.add_sensor("Depth")
-        depth_sensor.add_read_only_option(rs.option.depth_units, frames[0].depth_scale)
-        vs = _video_stream(rs, rs.stream.depth, 0, rs.format.z16, 2, intr, fps)
+        depth_sensor.add_read_only_option(rs.option.depth_units, depth_frames[0].depth_scale)
+        vs = _video_stream(rs, rs.stream.depth, 0, rs.format.z16, 2, depth_frames[0].intrinsics, fps)
         sensors.append((depth_sensor, depth_sensor.add_video_stream(vs, True), "depth"))
     if "color" in streams:
         color_sensor = dev.add_sensor("Color")
@@ -135,9 +158,7 @@ def _record(rs: Any, frames: list[Capture], path: Path, color_format: str, strea
         vs = _video_stream(rs, rs.stream.color, 1, getattr(rs.format, color_format), bpp, intr, fps)
         sensors.append((color_sensor, color_sensor.add_video_stream(vs, True), "color"))
     if len(sensors) == 2:
-        # identity, not zeros: all-zero extrinsics make rs.align write zeros
-        extrinsics = rs.extrinsics()
-        extrinsics.rotation, extrinsics.translation = _IDENTITY, [0.0, 0.0, 0.0]
+        extrinsics = _extrinsics(rs, depth_frames[0].T_base_camera, frames[0].T_base_camera)
         sensors[0][1].register_extrinsics_to(sensors[1][1], extrinsics)
 
     recorder = rs.recorder(str(path), dev)
@@ -146,23 +167,23 @@ def _record(rs: Any, frames: list[Capture], path: Path, color_format: str, strea
     for rec_sensor in recording_sensors:
         rec_sensor.open(rec_sensor.get_stream_profiles()[0])
         rec_sensor.start(queue)
-    for n, capture in enumerate(frames):
+    for n, (capture, depth_capture) in enumerate(zip(frames, depth_frames)):
         for sensor, profile, kind in sensors:
             if kind == "depth":
-                pixels, bpp = np.ascontiguousarray(capture.depth, dtype=np.uint16), 2
+                pixels, bpp = np.ascontiguousarray(depth_capture.depth, dtype=np.uint16), 2
             else:
                 pixels = np.ascontiguousarray(_color_pixels(np.asarray(capture.color, dtype=np.uint8), color_format))
                 bpp = pixels.shape[2]
             frame = rs.software_video_frame()
             frame.pixels = pixels
             frame.bpp = bpp
-            frame.stride = intr.width * bpp
+            frame.stride = pixels.shape[1] * bpp
             frame.timestamp = n * 1000.0 / fps
             frame.domain = rs.timestamp_domain.hardware_clock
             frame.frame_number = n
             frame.profile = profile.as_video_stream_profile()
             if kind == "depth" and hasattr(frame, "depth_units"):  # 2.54 has only the sensor's option
-                frame.depth_units = capture.depth_scale
+                frame.depth_units = depth_capture.depth_scale
             sensor.on_video_frame(frame)
     for rec_sensor in recording_sensors:
         rec_sensor.stop()

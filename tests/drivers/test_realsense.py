@@ -17,6 +17,7 @@ from drivers.base import CaptureError, ConfigError, DeviceTimeout, DeviceUnavail
 from drivers.capture_folder import read_capture, write_capture
 from drivers.realsense import EndOfRecording, RealSenseCamera, float32_value, read_recording, sidecar_path
 from fakes.recording import scene_capture, write_recording
+from fakes.scenes import intrinsics_for, make_scene, render
 
 DATA = Path(__file__).resolve().parent.parent / "data"
 
@@ -128,6 +129,25 @@ def test_rs_align_on_identical_geometry_drops_and_shifts_pixels(capture_320, rec
     lost = np.mean(~written & (want != 0))
     exact = np.mean(d == want)
     assert 0 < lost < 0.1 and exact > 0.85, (lost, exact)
+
+
+def test_depth_camera_beside_colour_is_aligned_by_rs_align(tmp_path):
+    """As on a D400: depth at half the colour resolution, from a camera 15 mm to the side. rs.align
+    brings it onto the colour pixels; it matches a depth render from the colour camera."""
+    scene = make_scene("bent_coupon")
+    color = scene_capture(scene, width=320, height=240, depth_noise=0.0)
+    T_color_depth = np.eye(4)
+    T_color_depth[0, 3] = -0.015
+    depth = render(scene, color.T_base_camera @ T_color_depth, intrinsics_for(160, 120), depth_noise=0.0)
+    (got,) = read_recording(write_recording(color, tmp_path / "d400.db3", depth_from=depth))
+    assert got.meta["alignment"] == "rs.align"
+    assert got.depth.shape == (240, 320) and got.intrinsics.width == 320
+    want = color.depth.astype(int)
+    both = (want > 0) & (got.depth > 0)
+    error = np.abs(got.depth.astype(int) - want)[both]
+    assert both.sum() / (want > 0).sum() > 0.95
+    # a depth pixel covers 2x2 colour pixels; the misses are at the part's silhouette
+    assert np.percentile(error, 95) <= 2 and np.percentile(error, 99) <= 8
 
 
 @pytest.mark.slow
