@@ -26,20 +26,26 @@ COLOR_FORMATS = ("rgb8", "bgr8", "rgba8", "bgra8", "yuyv")
 _BPP = {"rgb8": 3, "bgr8": 3, "rgba8": 4, "bgra8": 4, "yuyv": 2}
 
 
-def _records_bag() -> bool:
+def _sdk_version() -> str:
+    try:
+        return importlib.metadata.version("pyrealsense2")
+    except importlib.metadata.PackageNotFoundError:
+        return "not installed"
+
+
+def records_bag() -> bool:
     """pyrealsense2 before 2.55 writes ROS1 .bag files; later ones ROS2 .db3 only."""
     try:
-        major, minor = (int(p) for p in importlib.metadata.version("pyrealsense2").split(".")[:2])
-    except (importlib.metadata.PackageNotFoundError, ValueError):
+        major, minor = (int(p) for p in _sdk_version().split(".")[:2])
+    except ValueError:
         return False
     return (major, minor) < (2, 55)
 
 
 def _check_suffix(path: Path) -> None:
-    want = ".bag" if _records_bag() else ".db3"
+    want = ".bag" if records_bag() else ".db3"
     if path.suffix.lower() != want:
-        installed = importlib.metadata.version("pyrealsense2")
-        raise ValueError(f"{path}: pyrealsense2 {installed} records {want} files only")
+        raise ValueError(f"{path}: pyrealsense2 {_sdk_version()} records {want} files only")
 
 
 def _intrinsics(rs: Any, i: CameraIntrinsics) -> Any:

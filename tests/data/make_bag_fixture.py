@@ -11,12 +11,12 @@ The second venv needs only pyrealsense2==2.54.2.5684, numpy, pillow, pydantic an
 from pathlib import Path
 
 from drivers.capture_folder import read_capture
-from fakes.recording import _records_bag, write_recording
+from fakes.recording import records_bag, write_recording
 
 HERE = Path(__file__).resolve().parent
 FOLDER = HERE / "bent-64x48"
 
-if _records_bag():
+if records_bag():
     capture = read_capture(FOLDER)
     write_recording([capture, capture], HERE / "bent-64x48.bag")
     write_recording(capture, HERE / "one-frame.bag")
