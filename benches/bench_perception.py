@@ -21,13 +21,12 @@ from benches.reference import reference_perceive  # noqa: E402
 from cellctl import geometry, log  # noqa: E402
 from cellctl.config import load_config  # noqa: E402
 from cellctl.perception.pipeline import perceive  # noqa: E402
-from fakes.scenes import intrinsics_for, make_scene, render  # noqa: E402
+from fakes.scenes import make_scene, scene_capture  # noqa: E402
 
 
 def capture(scene_name: str, w: int, h: int, noise: float = 0.0005, view: int = 0, views: int = 1, seed: int = 0):
     scene = make_scene(scene_name)
-    eye, target = scene.views(views)[view]
-    return scene, render(scene, geometry.look_at(eye, target, [0, 0, 1]), intrinsics_for(w, h), depth_noise=noise, seed=seed)
+    return scene, scene_capture(scene, width=w, height=h, view=view, views=views, depth_noise=noise, seed=seed)
 
 
 def timed(fn, repeat: int) -> float:

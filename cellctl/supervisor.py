@@ -883,6 +883,8 @@ class Supervisor:
             if not ls.busy:
                 self.laser_off()
                 self._in_doubt(seq, "the laser stopped before the tile completed")
+                if self._await_trip():  # the hardwired chain cut it: the monitor names the cause
+                    raise _Interrupted("laser cut by a trip")
                 raise _Fault("laser_enable", "the laser stopped before the tile completed")
             ok, why = self.monitor.fresh_ok()
             rs = self.monitor.robot_state
@@ -901,6 +903,15 @@ class Supervisor:
                 self._in_doubt(seq, "the laser did not report the tile complete in time")
                 raise _Fault("laser_timeout", f"tile not complete after {self.config.laser.fire_timeout:g} s")
             time.sleep(0.001)
+
+    def _await_trip(self) -> bool:
+        """Give the interlock monitor a few of its periods to report what the job thread saw."""
+        deadline = time.monotonic() + 3.0 / self.config.interlocks.rate + self.config.interlocks.stale_after
+        while time.monotonic() < deadline:
+            if self._trip.is_set() or self.machine.state != State.EXECUTE:
+                return True
+            time.sleep(0.001)
+        return False
 
     def _move_and_settle(self, pose: Sequence[float]) -> None:
         d = self.devices

@@ -199,25 +199,7 @@ def _record(
 # --- from a scene -----------------------------------------------------------------------------------
 
 
-def scene_capture(
-    scene: "Scene | str",
-    *,
-    width: int = 1024,
-    height: int = 768,
-    view: int = 0,
-    views: int = 1,
-    depth_noise: float = 0.0005,
-    seed: int = 0,
-) -> Capture:
-    """A rendered frame of ``scene`` from one of its standard views, as the fake camera sees it."""
-    from cellctl import geometry
-    from fakes.scenes import L515_DEPTH_SCALE, intrinsics_for, make_scene, render
-
-    scene = make_scene(scene) if isinstance(scene, str) else scene
-    eye, target = scene.views(views)[view]
-    T_base_camera = geometry.look_at(eye, target, (0.0, 0.0, 1.0))
-    return render(scene, T_base_camera, intrinsics_for(width, height), depth_scale=L515_DEPTH_SCALE,
-                  depth_noise=depth_noise, seed=seed)
+from fakes.scenes import scene_capture  # noqa: E402  (kept importable from here)
 
 
 def write_scene_capture(scene: "Scene | str", dest: str | Path, *, frames: int = 1, **kwargs: Any) -> Path:

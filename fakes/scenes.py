@@ -382,6 +382,24 @@ def render(
     )
 
 
+def scene_capture(
+    scene: "Scene | str",
+    *,
+    width: int = 1024,
+    height: int = 768,
+    view: int = 0,
+    views: int = 1,
+    depth_noise: float = 0.0005,
+    seed: int = 0,
+) -> Capture:
+    """A rendered frame of ``scene`` from one of its standard views, as the fake camera sees it."""
+    scene = make_scene(scene) if isinstance(scene, str) else scene
+    eye, target = scene.views(views)[view]
+    T_base_camera = geometry.look_at(eye, target, (0.0, 0.0, 1.0))
+    return render(scene, T_base_camera, intrinsics_for(width, height), depth_scale=L515_DEPTH_SCALE,
+                  depth_noise=depth_noise, seed=seed)
+
+
 def _cast_part(scene: Scene, o: np.ndarray, d: np.ndarray, zmin: float, zmax: float, samples: int = 80) -> np.ndarray:
     """Ray parameter of the first crossing of z = f(x, y) that lies inside the outline, or nan."""
     n = d.shape[0]

@@ -72,3 +72,19 @@ def test_plan_with_corrupt_capture_names_the_file(tmp_path, capsys):
     assert main(["plan", "--capture", str(caps), "--out", str(tmp_path / "p")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "depth.png: not a readable PNG" in err[0]
+
+
+def test_plan_from_a_realsense_recording_matches_the_capture_folder(tmp_path):
+    pytest.importorskip("pyrealsense2")
+    folder, rec = tmp_path / "folder", tmp_path / "rec.db3"
+    for out in (folder, rec):
+        assert main(["fake", "capture", "--scene", "bent_coupon", "--out", str(out), "--width", "320", "--height", "240"]) == 0
+    assert (tmp_path / "rec.pose.json").exists()
+    plans = []
+    for src in (folder, rec):
+        out = tmp_path / f"plan-{src.name}"
+        assert main(["plan", "--capture", str(src), "--out", str(out)]) == 0
+        plans.append(json.loads((out / "plan.json").read_text()))
+    a, b = plans
+    assert [t["id"] for t in a["tiles"]] == [t["id"] for t in b["tiles"]]
+    assert all(abs(x - y) < 1e-6 for ta, tb in zip(a["tiles"], b["tiles"]) for x, y in zip(ta["pose"], tb["pose"]))

@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 from cellctl import geometry
-from fakes.scenes import intrinsics_for, make_scene, render
+from fakes.scenes import make_scene, scene_capture
 
 
 @pytest.fixture(scope="module")
@@ -14,9 +14,8 @@ def capture_of():
         key = (name, w, h, noise, view, views)
         if key not in cache:
             scene = make_scene(name)
-            eye, target = scene.views(views)[view]
-            cache[key] = (scene, render(scene, geometry.look_at(eye, target, [0, 0, 1]), intrinsics_for(w, h),
-                                        depth_noise=noise, seed=view))
+            cache[key] = (scene, scene_capture(scene, width=w, height=h, view=view, views=views,
+                                               depth_noise=noise, seed=view))
         return cache[key]
 
     return get
