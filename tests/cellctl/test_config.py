@@ -109,3 +109,12 @@ def test_reactions_merge_defaults(sim_config_path):
     assert c.interlocks.reactions["estop_ok"] == "abort"
     with pytest.raises(ConfigError, match="unknown trip 'door'"):
         load_config(sim_config_path, ["interlocks.reactions={door='abort'}"])
+
+
+def test_example_config_is_valid_and_every_key_is_commented(repo_root):
+    path = repo_root / "config" / "cell.example.toml"
+    load_config(path)
+    for line in path.read_text().splitlines():
+        s = line.strip()
+        if s and not s.startswith(("#", "[", "{", "]")) and "=" in s and not s.endswith(("[", "{")):
+            assert "#" in s, f"uncommented key in cell.example.toml: {s}"
