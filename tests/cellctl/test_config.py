@@ -114,7 +114,11 @@ def test_reactions_merge_defaults(sim_config_path):
 def test_example_config_is_valid_and_every_key_is_commented(repo_root):
     path = repo_root / "config" / "cell.example.toml"
     load_config(path)
+    previous = ""
     for line in path.read_text().splitlines():
         s = line.strip()
-        if s and not s.startswith(("#", "[", "{", "]")) and "=" in s and not s.endswith(("[", "{")):
-            assert "#" in s, f"uncommented key in cell.example.toml: {s}"
+        is_key = s and not s.startswith(("#", "[", "{", "]")) and "=" in s
+        if is_key:
+            assert "#" in s or previous.startswith("#"), f"uncommented key in cell.example.toml: {s}"
+        if s:
+            previous = s
