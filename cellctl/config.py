@@ -107,7 +107,7 @@ class PerceptionSection(Section):
     surface_model: Literal["spline", "poly3"] = "spline"
     knot_spacing: float = Field(0.025, gt=0)
     smoothing: float = Field(1e-4, ge=0)
-    fit_tolerance: float = Field(0.001, gt=0)  # max RMS residual in metres before planning refuses
+    fit_tolerance: float = Field(0.0005, gt=0)  # systematic misfit (RMS, metres) above which planning refuses
     max_residual: float = Field(0.01, gt=0)
     icp_max_distance: float = Field(0.01, gt=0)
     icp_min_fitness: float = Field(0.5, gt=0, le=1)

@@ -99,15 +99,18 @@ def perceive(captures: Sequence[Capture], p, prompts: Sequence[tuple[int, int] |
 
 
 def check_fit(surface: Surface, p) -> None:
-    """Refuse to plan on a surface the cloud does not support."""
-    if surface.fit.rms > p.fit_tolerance:
+    """Refuse to plan on a surface the cloud does not support. The test is on the residual's
+    systematic part (the model failing to follow the part), not on sensor noise, and on the
+    99.9th percentile rather than one stray point."""
+    fit = surface.fit
+    if fit.misfit > p.fit_tolerance:
         raise PlanError(
-            f"surface fit RMS residual {surface.fit.rms * 1000:.2f} mm exceeds perception.fit_tolerance "
-            f"{p.fit_tolerance * 1000:.2f} mm ({surface.model} model): the part is not a smooth height field "
-            "from this view, or the capture is noisy"
+            f"surface fit misfit {fit.misfit * 1000:.2f} mm RMS (residual {fit.rms * 1000:.2f} mm RMS) exceeds "
+            f"perception.fit_tolerance {p.fit_tolerance * 1000:.2f} mm ({surface.model} model): the model cannot "
+            "follow the part's shape"
         )
-    if surface.fit.max > p.max_residual:
+    if fit.p999 > p.max_residual:
         raise PlanError(
-            f"surface fit max residual {surface.fit.max * 1000:.2f} mm exceeds perception.max_residual "
-            f"{p.max_residual * 1000:.2f} mm ({surface.model} model)"
+            f"surface fit residual {fit.p999 * 1000:.2f} mm at the 99.9th percentile exceeds perception.max_residual "
+            f"{p.max_residual * 1000:.2f} mm ({surface.model} model): something off the part is in the cloud"
         )

@@ -31,10 +31,26 @@ class HeightField(Protocol):
 
 @dataclass(frozen=True)
 class FitDiagnostics:
-    rms: float  # metres, residual along the local normal
+    rms: float  # metres, residual along the local normal (sensor noise included)
     max: float
     p99: float
     points: int
+    misfit: float = 0.0  # RMS of the residual's systematic part: the model, not the sensor
+    p999: float = 0.0
+
+
+def misfit(uv: np.ndarray, resid: np.ndarray, cell: float = 0.01) -> float:
+    """RMS of the residual averaged over small cells, less what noise alone leaves in a cell mean:
+    a model that cannot follow the part leaves structure; a good one leaves only noise."""
+    ij = np.floor((uv - uv.min(axis=0)) / cell).astype(np.int64)
+    key = ij[:, 0] * (ij[:, 1].max() + 1) + ij[:, 1]
+    _, inv, n = np.unique(key, return_inverse=True, return_counts=True)
+    mean = np.bincount(inv, weights=resid) / n
+    var = float(np.mean(resid**2))
+    ok = n >= 5
+    if not ok.any():
+        return 0.0
+    return float(np.sqrt(max(0.0, float(np.mean(mean[ok] ** 2 - var / n[ok])))))
 
 
 @dataclass(frozen=True, eq=False)
@@ -274,5 +290,6 @@ def fit_surface(points_base: np.ndarray, toward: np.ndarray, model: str = "splin
     resid = uvw[:, 2] - fld.height(uvw[:, 0], uvw[:, 1])
     a = np.abs(resid)
     fit = FitDiagnostics(rms=float(np.sqrt(np.mean(resid**2))), max=float(a.max()),
-                         p99=float(np.percentile(a, 99)), points=len(resid))
+                         p99=float(np.percentile(a, 99)), points=len(resid),
+                         misfit=misfit(uvw[:, :2], resid), p999=float(np.percentile(a, 99.9)))
     return Surface(T_base_local=T, field=fld, fit=fit)

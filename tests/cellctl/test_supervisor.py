@@ -106,7 +106,7 @@ def test_estop_aborts_and_needs_clear_then_reset(sim_cell):
 
 
 def test_plan_over_fit_tolerance_is_refused_and_robot_never_moves_to_a_tile(sim_cell):
-    with sim_cell("perception.fit_tolerance=0.00001") as cell:
+    with sim_cell("perception.fit_tolerance=0.00001", "perception.surface_model='poly3'") as cell:
         final = run_job(cell, timeout=60)
         sup = cell.supervisor
         assert final == State.STOPPED

@@ -74,7 +74,7 @@ def test_outline_has_the_holes(capture_of, pcfg):
 def test_fit_over_tolerance_is_refused(capture_of, pcfg):
     _, cap = capture_of("steep_bend", 320, 240)
     poly = perceive([cap], pcfg.model_copy(update={"surface_model": "poly3"})).surface
-    with pytest.raises(PlanError, match=r"surface fit RMS residual .* exceeds perception.fit_tolerance"):
+    with pytest.raises(PlanError, match=r"surface fit misfit .* exceeds perception.fit_tolerance"):
         check_fit(poly, pcfg)
 
 
@@ -88,3 +88,11 @@ def test_three_views_fuse(capture_of, pcfg):
     r = perceive(caps, pcfg)
     assert [v.registration.fitness > 0.9 for v in r.views[1:]] == [True, True]
     assert r.surface.fit.rms < 0.001
+
+
+def test_noise_alone_is_no_misfit(capture_of, pcfg):
+    """A noisy capture of a smooth part is planned on; a model that cannot follow the part is not."""
+    _, noisy = capture_of("bent_coupon", 320, 240, noise=0.002)
+    s = perceive([noisy], pcfg).surface
+    assert s.fit.rms > 0.0015 and s.fit.misfit < 0.0002
+    check_fit(s, pcfg)
