@@ -1,0 +1,289 @@
+"""A serial laser-source simulator on a pseudo-terminal, for the real serial driver.
+
+It opens a pty with ``os.openpty()`` and puts a symlink to its terminal at the device path of the
+config's ``devices.laser_source`` URL (``serial:///tmp/cellctl-sim/laser``), so the driver opens it
+by path as it would ``/dev/ttyUSB0``. It speaks the command set of ``[driver.laser_source]``: it
+recognises each command's ``send`` line and answers with the command's ``example`` reply, so the
+driver and the simulator agree by construction, for the default set and any other.
+
+Behaviour mirrors ``fakes.laser.FakeLaserSource``: emission shows in the status word and the output
+power only while the hardwired laser enable of the simulated cell is on (``SimWorld.laser_enable``).
+Faults: ``source_fault`` sets a fault bit and latches emission off (emission on is refused while it
+lasts), ``source_no_reply`` ignores every line, ``source_garbled`` carries out commands but garbles
+the replies, ``source_unplugged`` closes the pty and removes the link until the fault ends.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import re
+import select
+import signal
+import threading
+import tty
+from pathlib import Path
+
+from pydantic import ValidationError
+
+from cellctl import log
+from drivers.base import CellError, ConfigError
+from drivers.registry import parse_url
+from drivers.serial_laser import SerialCommand, SerialLaserOptions
+from fakes.world import Faults, SimClock, SimWorld
+
+_log = log.get(__name__)
+
+SERIAL_FAULTS: tuple[str, ...] = ("source_fault", "source_no_reply", "source_garbled", "source_unplugged")
+DEFAULT_LINK = "/tmp/cellctl-sim/laser"
+NOMINAL_POWER = 100.0  # watts at full set-point
+
+
+def _matcher(cmd: SerialCommand) -> re.Pattern[str]:
+    """A pattern for the line the driver sends: the template, with {value...} as a number."""
+    if not cmd.takes_value:
+        return re.compile(re.escape(cmd.send))
+    head, _, rest = cmd.send.partition("{value")
+    _, _, tail = rest.partition("}")
+    return re.compile(re.escape(head) + r"(?P<value>[-+]?[0-9]*\.?[0-9]+(?:[eE][-+]?[0-9]+)?)" + re.escape(tail))
+
+
+class SerialLaserSimulator:
+    """A fibre-laser source behind a pty; ``start()`` opens it, ``stop()`` releases everything."""
+
+    def __init__(self, config, world: SimWorld, *, link: str | None = None) -> None:
+        self.world = world
+        url = parse_url(config.devices.laser_source)
+        if url.scheme == "serial":
+            try:
+                self.options = SerialLaserOptions.model_validate(config.driver.get("laser_source", {}))
+            except ValidationError as exc:
+                raise ConfigError(f"sim laser: driver.laser_source: {exc.errors()[0]['msg']}") from None
+            path = url.target
+        else:
+            self.options = SerialLaserOptions()
+            path = DEFAULT_LINK
+        self.path = Path(link or path)
+        self.faults = Faults(world.clock, "laser_source", SERIAL_FAULTS)
+        self._lock = threading.Lock()
+        self._matchers = {name: _matcher(cmd) for name, cmd in self.options.commands}
+        self._emission = False
+        self._setpoint = 0.0  # in set-point units (percent by default)
+        self._aiming = False
+        self.received: list[str] = []  # every line the driver sent, for tests
+        self._master: int | None = None
+        self._slave: int | None = None
+        self._wake: tuple[int, int] | None = None
+        self._thread: threading.Thread | None = None
+        self._stopping = threading.Event()
+        fault_bits = sorted(self.options.fault_bits)
+        self.fault_bit = 3 if 3 in fault_bits else fault_bits[0] if fault_bits else None
+
+    # --- what tests and tools use --------------------------------------------------------------------
+    def inject(self, kind: str, at: float = 0.0, duration: float | None = None) -> None:
+        self.faults.inject(kind, at=at, duration=duration)
+
+    def emitting(self) -> bool:
+        """Ground truth: is the source emitting right now."""
+        with self._lock:
+            self._update()
+            return self._emission and not self.faults.active("source_fault") and self.world.laser_enable()
+
+    @property
+    def emission_requested(self) -> bool:
+        with self._lock:
+            self._update()
+            return self._emission
+
+    # --- lifecycle -----------------------------------------------------------------------------------
+    def start(self) -> None:
+        if self._thread is not None:
+            return
+        self._wake = os.pipe()
+        try:
+            self._open_pty()
+        except BaseException:
+            self._close_fds()
+            raise
+        self._stopping.clear()
+        self._thread = threading.Thread(target=self._serve, name="sim-serial-laser", daemon=True)
+        self._thread.start()
+        _log.info("serial laser simulator ready", link=str(self.path))
+
+    def stop(self) -> None:
+        thread, self._thread = self._thread, None
+        if thread is not None:
+            self._stopping.set()
+            if self._wake is not None:
+                os.write(self._wake[1], b"x")
+            thread.join(5.0)
+        self._close_pty()
+        self._close_fds()
+
+    def _open_pty(self) -> None:
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        if self.path.is_symlink():
+            self.path.unlink()
+        elif self.path.exists():
+            raise CellError(f"sim laser: {self.path} exists and is not a link; refusing to replace it")
+        master, slave = os.openpty()
+        try:
+            tty.setraw(slave)  # no echo, no line editing: the driver's own settings apply once it opens the port
+            os.set_blocking(master, False)
+            os.symlink(os.ttyname(slave), self.path)
+        except BaseException:
+            os.close(master)
+            os.close(slave)
+            raise
+        self._master, self._slave = master, slave
+
+    def _close_pty(self) -> None:
+        for fd in (self._master, self._slave):
+            if fd is not None:
+                os.close(fd)
+        self._master = self._slave = None
+        if self.path.is_symlink():
+            self.path.unlink()
+
+    def _close_fds(self) -> None:
+        if self._wake is not None:
+            for fd in self._wake:
+                os.close(fd)
+            self._wake = None
+
+    # --- the line ------------------------------------------------------------------------------------
+    def _serve(self) -> None:
+        term = self.options.terminator.encode(self.options.encoding)
+        buf = bytearray()
+        assert self._wake is not None
+        while not self._stopping.is_set():
+            unplugged = self.faults.active("source_unplugged")
+            if unplugged and self._master is not None:
+                _log.info("sim laser: unplugged")
+                self._close_pty()
+                buf.clear()
+            elif not unplugged and self._master is None:
+                try:
+                    self._open_pty()
+                    _log.info("sim laser: plugged in again")
+                except (OSError, CellError) as exc:
+                    _log.warning("sim laser: cannot restore the pty", error=str(exc))
+            fds = [self._wake[0]] + ([self._master] if self._master is not None else [])
+            ready, _, _ = select.select(fds, [], [], 0.01)
+            if self._master is None or self._master not in ready:
+                continue
+            try:
+                data = os.read(self._master, 4096)
+            except (BlockingIOError, InterruptedError):
+                continue
+            except OSError:
+                continue
+            buf += data
+            while (end := buf.find(term)) >= 0:
+                line = bytes(buf[:end]).decode(self.options.encoding, errors="replace").strip()
+                del buf[: end + len(term)]
+                if line:
+                    self._answer(line)
+
+    def _answer(self, line: str) -> None:
+        self.received.append(line)
+        if self.faults.active("source_no_reply"):
+            return
+        reply = self.handle(line)
+        data = reply.encode(self.options.encoding, errors="replace")
+        if self.faults.active("source_garbled"):
+            data = _garble(data, self.options.reply_terminator.encode(self.options.encoding))
+        try:
+            if self._master is not None:
+                os.write(self._master, data + self.options.reply_terminator.encode(self.options.encoding))
+        except OSError as exc:
+            _log.warning("sim laser: reply not sent", error=str(exc))
+
+    def handle(self, line: str) -> str:
+        """The reply to one command line."""
+        o, c = self.options, self.options.commands
+        found = next(((n, m) for n, p in self._matchers.items() if (m := p.fullmatch(line))), None)
+        if found is None:
+            return o.error_example.format(value=f"unknown command {line}")
+        name, m = found
+        with self._lock:
+            self._update()
+            fault = self.faults.active("source_fault")
+            if name == "emission_on":
+                if fault:
+                    return o.error_example.format(value="emission not possible, fault present")
+                self._emission = True
+            elif name == "emission_off":
+                self._emission = False
+            elif name == "set_power":
+                value = float(m.group("value"))
+                if not 0.0 <= value <= o.power_full_scale:
+                    return o.error_example.format(value=f"set-point {value} out of range")
+                self._setpoint = value
+                return c.set_power.example.format(value=f"{value:.1f}")
+            elif name == "read_setpoint":
+                return c.read_setpoint.example.format(value=f"{self._setpoint:.1f}")
+            elif name == "aiming_on":
+                self._aiming = True
+            elif name == "aiming_off":
+                self._aiming = False
+            elif name == "status":
+                on = self._emission and not fault and self.world.laser_enable()
+                word = (int(on) << o.emission_bit) | (int(self._aiming) << o.aiming_bit)
+                if fault and self.fault_bit is not None:
+                    word |= 1 << self.fault_bit
+                return c.status.example.format(value=word)
+            elif name == "output_power":
+                on = self._emission and not fault and self.world.laser_enable()
+                watts = self._setpoint / o.power_full_scale * NOMINAL_POWER if on else 0.0
+                text = f"{watts:.1f}" if watts > 0 or not o.off_words else o.off_words[0]
+                return c.output_power.example.format(value=text)
+            return getattr(c, name).example.format(value="")
+
+    def _update(self) -> None:
+        if self.faults.active("source_fault"):
+            self._emission = False  # a source fault latches emission off until commanded on again
+
+
+def _garble(data: bytes, terminator: bytes) -> bytes:
+    """What a reply looks like through a wrong baud rate or a bad cable: bytes flipped, never the terminator."""
+    out = bytearray(b ^ 0x5A if i % 2 else b for i, b in enumerate(data))
+    return bytes(ord("?") if b in terminator else b for b in out)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """`cellctl fake laser`: serve the simulated laser source on a pty until SIGINT or SIGTERM."""
+    from cellctl.config import load_config
+    from cellctl.log import configure
+    from fakes.modbus_sim import parse_fault
+
+    p = argparse.ArgumentParser(
+        prog="cellctl fake laser",
+        description="Serial laser-source simulator on a pseudo-terminal, speaking the config's "
+        "[driver.laser_source] command set; the link is the device path of devices.laser_source.",
+    )
+    p.add_argument("--config", "-c", default=None, help="cell config TOML (default: the simulated cell)")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+    p.add_argument("--link", default=None, help=f"path of the symlink to the pty (default: from the config, else {DEFAULT_LINK})")
+    p.add_argument("--fault", action="append", default=[], metavar="KIND[@AT[+DURATION]]",
+                   help=f"inject a fault, times in simulated seconds; kinds: {', '.join(SERIAL_FAULTS)}")
+    args = p.parse_args(argv)
+    configure("info")
+    config = load_config(args.config, args.overrides).config
+    world = SimWorld(clock=SimClock(config.sim.time_scale), sim=config.sim)
+    sim = SerialLaserSimulator(config, world, link=args.link)
+    for spec in args.fault:
+        kind, at, duration = parse_fault(spec)
+        sim.inject(kind, at=at, duration=duration)
+    done = threading.Event()
+    previous = {s: signal.signal(s, lambda *_: done.set()) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        sim.start()
+        print(f"laser source  serial://{sim.path}?baud={sim.options.baud}", flush=True)
+        while not done.wait(0.2):
+            pass
+    finally:
+        sim.stop()
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+    return 0
