@@ -1,0 +1,649 @@
+"""A Modbus TCP simulator of the enclosure PLC and the scan-head controller, for the real drivers.
+
+It serves the PLC map and the scan-head map that the config gives the drivers (``[driver.enclosure]``
+and ``[driver.laser]``; the defaults when a device is not on ``modbus-tcp://``), each as its own unit
+id, on the host and port of the devices' URLs, so driver and simulator agree by construction. Both
+maps have behaviour, mirroring ``fakes.enclosure`` and ``fakes.laser``:
+
+- laser enable = cellctl's permit AND a fresh heartbeat AND every interlock input OK; the
+  heartbeat watchdog runs in real seconds (``watchdog_timeout``), because the heartbeat crosses a
+  real link at a real rate whatever the simulated time scale;
+- a fired tile takes ``laser.tile_time * passes * area / tile_size**2`` simulated seconds with
+  busy set, and laser enable dropping mid-tile interrupts it (tile_done stays false);
+- faults: the enclosure's input faults flip inputs; ``plc_link_down`` closes the PLC's port and its
+  connections and refuses new ones until the fault ends; ``laser_fault`` latches a fault code;
+  ``laser_no_reply`` makes the scan-head unit ignore requests.
+
+The simulator is the simulated cell's enclosure: it registers as ``enclosure`` in the SimWorld
+unless an enclosure fake already did, so other fakes and the serial laser simulator see its laser
+enable. Run standalone with ``cellctl fake plc --port 5020``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import math
+import signal
+import threading
+import time
+from collections import deque
+from contextlib import suppress
+from dataclasses import dataclass, field
+from typing import Any, Callable, Sequence
+
+from pydantic import ValidationError
+
+from cellctl import log
+from drivers.base import INTERLOCK_INPUTS, CellError, ConfigError, TilePattern
+from drivers.modbus_enclosure import EnclosureOutputs, ModbusEnclosureOptions
+from drivers.modbus_map import BIT_TABLES, Number, Signal, from_registers, to_registers
+from drivers.modbus_scanhead import ModbusScanHeadOptions
+from drivers.registry import parse_url
+from fakes.enclosure import ENCLOSURE_FAULTS
+from fakes.laser import LASER_FAULTS
+from fakes.world import Faults, SimClock, SimWorld
+
+_log = log.get(__name__)
+
+SIM_FAULTS: tuple[str, ...] = tuple(ENCLOSURE_FAULTS) + LASER_FAULTS
+DEFAULT_HOST = "127.0.0.1"
+DEFAULT_PORT = 5020
+SIM_FAULT_CODE = 42  # the code laser_fault raises (galvo servo error in the default fault table)
+
+_FC_TABLE = {1: "coil", 5: "coil", 15: "coil", 2: "discrete_input", 3: "holding_register", 6: "holding_register",
+             16: "holding_register", 22: "holding_register", 23: "holding_register", 4: "input_register"}
+_TABLE_INDEX = {"coil": 0, "discrete_input": 1, "holding_register": 2, "input_register": 3}
+
+
+class PlcModel:
+    """The enclosure PLC program: inputs, outputs cellctl writes, the heartbeat watchdog."""
+
+    def __init__(self, options: ModbusEnclosureOptions, faults: Faults, lock: threading.RLock) -> None:
+        self.options = options
+        self.faults = faults
+        self._lock = lock
+        self.coils: dict[int, bool] = {}
+        self.holding: dict[int, int] = {}
+        self.outputs: dict[str, bool] = {name: False for name in EnclosureOutputs.model_fields}
+        self._heartbeat: int | float | None = None
+        self._heartbeat_at: float | None = None
+        self.heartbeats = 0
+        self.signals: dict[str, Signal] = {n: getattr(options.inputs, n) for n in INTERLOCK_INPUTS}
+        self.signals["laser_enable"] = options.laser_enable
+        self.forced: dict[str, bool] = {}  # inputs a test or an operator forced, name -> OK
+
+    def items(self) -> list[tuple[str, int, int]]:
+        o = self.options
+        outs = [getattr(o.outputs, n) for n in EnclosureOutputs.model_fields]
+        return [(s.table, s.address, 1) for s in (*self.signals.values(), *outs)] + [
+            (o.heartbeat.table, o.heartbeat.address, o.heartbeat.width)
+        ]
+
+    def inputs(self) -> dict[str, bool]:
+        with self._lock:
+            values = {name: True for name in INTERLOCK_INPUTS}
+            for kind, broken in ENCLOSURE_FAULTS.items():
+                if broken and self.faults.active(kind):
+                    for name in broken:
+                        values[name] = False
+            values.update(self.forced)
+            if not (self.outputs["door_lock"] and values["door_closed"]):
+                values["door_locked"] = False
+            return values
+
+    def heartbeat_ok(self) -> bool:
+        with self._lock:
+            at = self._heartbeat_at
+            return at is not None and time.monotonic() - at <= self.options.watchdog_timeout
+
+    def laser_enable(self) -> bool:
+        with self._lock:
+            return self.outputs["laser_permit"] and self.heartbeat_ok() and all(self.inputs().values())
+
+    def write(self, table: str, address: int, values: Sequence[Any]) -> None:
+        with self._lock:
+            store = self.coils if table == "coil" else self.holding
+            for i, v in enumerate(values):
+                store[address + i] = bool(v) if table == "coil" else int(v) & 0xFFFF
+            for name in EnclosureOutputs.model_fields:
+                out = getattr(self.options.outputs, name)
+                if out.table == table and address <= out.address < address + len(values):
+                    self.outputs[name] = out.decode(store[out.address])
+            hb = self.options.heartbeat
+            if table == "holding_register" and address < hb.address + hb.width and hb.address < address + len(values):
+                value = from_registers([self.holding.get(hb.address + i, 0) for i in range(hb.width)], hb.type, self.options.word_order)
+                if value != self._heartbeat:
+                    self._heartbeat, self._heartbeat_at = value, time.monotonic()
+                    self.heartbeats += 1
+
+    def image(self) -> dict[tuple[str, int], bool | int]:
+        with self._lock:
+            out: dict[tuple[str, int], bool | int] = {("coil", a): v for a, v in self.coils.items()}
+            out.update({("holding_register", a): v for a, v in self.holding.items()})
+            values = {**self.inputs(), "laser_enable": self.laser_enable()}
+            for name, s in self.signals.items():
+                _put_signal(out, s, values[name])
+            return out
+
+
+class ScanHeadModel:
+    """The scan-head controller: pattern registers, the command handshake, tile timing."""
+
+    def __init__(self, options: ModbusScanHeadOptions, faults: Faults, world: SimWorld, tile_time: float,
+                 tile_size: float, lock: threading.RLock) -> None:
+        self.options = options
+        self.faults = faults
+        self.world = world
+        self.clock: SimClock = world.clock
+        self.tile_time = tile_time
+        self.tile_size = tile_size
+        self._lock = lock
+        self.holding: dict[int, int] = {}
+        self.pattern: TilePattern | None = None
+        self.armed = False
+        self._fire_t0: float | None = None
+        self._fire_duration = 0.0
+        self.tile_done = False
+        self.fault_code = 0
+        self.result = options.results.ok
+        self.result_sequence = 0
+        self.fired: list[TilePattern] = []
+        self.emission_log: list[tuple[float, float | None]] = []  # (start, end) real instants
+        self.commands: deque[tuple[float, str]] = deque(maxlen=1000)  # (real instant, command name) executed
+        self.command_latency = 0.0  # real seconds a command waits for the controller's next cycle
+        self._pending: tuple[float, int, int] | None = None  # (due instant, code, sequence)
+
+    def items(self) -> list[tuple[str, int, int]]:
+        r, o = self.options.registers, self.options
+        numbers = [r.command, r.sequence, r.size, r.passes, r.vertex_count, r.status, r.fault_code, r.result, r.result_sequence]
+        corners = ("holding_register", r.vertices, 2 * r.size.width * o.max_vertices)
+        return [(n.table, n.address, n.width) for n in numbers] + [corners]
+
+    def enabled(self) -> bool:
+        return self.world.laser_enable()
+
+    def emitting(self) -> bool:
+        """Ground truth for tests: is the beam on right now."""
+        with self._lock:
+            self._update()
+            return self._fire_t0 is not None
+
+    def write(self, table: str, address: int, values: Sequence[Any]) -> None:
+        r = self.options.registers
+        with self._lock:
+            for i, v in enumerate(values):
+                self.holding[address + i] = int(v) & 0xFFFF
+            if address <= r.command.address < address + len(values):
+                code, seq = int(self._number(r.command)), int(self._number(r.sequence))
+                if self.command_latency > 0:
+                    self._pending = (time.monotonic() + self.command_latency, code, seq)
+                else:
+                    self._execute(code, seq)
+
+    def image(self) -> dict[tuple[str, int], bool | int]:
+        r, b, o = self.options.registers, self.options.status_bits, self.options
+        with self._lock:
+            self._update()
+            out: dict[tuple[str, int], bool | int] = {("holding_register", a): v for a, v in self.holding.items()}
+            bits = {
+                b.enabled: self.enabled(),
+                b.armed: self.armed,
+                b.emitting: self._fire_t0 is not None,
+                b.busy: self._fire_t0 is not None,
+                b.tile_done: self.tile_done,
+                b.fault: self.fault_code != 0,
+            }
+            word = sum(1 << n for n, on in bits.items() if on)
+            for n, value in ((r.status, word), (r.fault_code, self.fault_code), (r.result, self.result),
+                             (r.result_sequence, self.result_sequence)):
+                _put_number(out, n, value, o.word_order)
+            return out
+
+    # --- behaviour (call with the lock held) ---------------------------------------------------------
+    def _number(self, n: Number) -> float | int:
+        return from_registers([self.holding.get(n.address + i, 0) for i in range(n.width)], n.type, self.options.word_order)
+
+    def _execute(self, code: int, seq: int) -> None:
+        c, res = self.options.commands, self.options.results
+        self._update()
+        names = {c.load: "load", c.arm: "arm", c.fire: "fire", c.stop: "stop", c.reset_fault: "reset_fault"}
+        name = names.get(code, "unknown")
+        result = getattr(self, f"_cmd_{name}")() if name != "unknown" else res.unknown_command
+        self.result, self.result_sequence = result, seq
+        self.commands.append((time.monotonic(), name))
+
+    def _cmd_load(self) -> int:
+        r, o, res = self.options.registers, self.options, self.options.results
+        if self._fire_t0 is not None:
+            return res.busy
+        size = float(self._number(r.size)) * o.length_unit
+        passes = int(self._number(r.passes))
+        count = int(self._number(r.vertex_count))
+        if not (math.isfinite(size) and size > 0) or passes < 1 or count > o.max_vertices or 0 < count < 3:
+            return res.bad_pattern
+        clip = None
+        if count:
+            width = r.size.width
+            corners = []
+            for i in range(count):
+                base = r.vertices + 2 * width * i
+                x = self._number(Number(table="holding_register", address=base, type=r.size.type))
+                y = self._number(Number(table="holding_register", address=base + width, type=r.size.type))
+                corners.append((float(x) * o.length_unit, float(y) * o.length_unit))
+            clip = tuple(corners)
+        self.pattern = TilePattern(size=size, clip=clip, passes=passes)
+        self.tile_done = False
+        return res.ok
+
+    def _cmd_arm(self) -> int:
+        res = self.options.results
+        if self.fault_code:
+            return res.fault
+        if not self.enabled():
+            return res.not_enabled
+        self.armed = True
+        return res.ok
+
+    def _cmd_fire(self) -> int:
+        res = self.options.results
+        if self._fire_t0 is not None:
+            return res.busy
+        if not self.armed:
+            return res.not_armed
+        if self.pattern is None:
+            return res.no_pattern
+        p = self.pattern
+        self._fire_duration = self.tile_time * p.passes * p.area() / (self.tile_size**2)
+        self._fire_t0 = self.clock.now()
+        self.tile_done = False
+        self.fired.append(p)
+        self.emission_log.append((self._fire_t0, None))
+        return res.ok
+
+    def _cmd_stop(self) -> int:
+        if self._fire_t0 is not None:
+            self._end_fire(self.clock.now(), completed=False)
+        self.armed = False
+        return self.options.results.ok
+
+    def _cmd_reset_fault(self) -> int:
+        if self.faults.active("laser_fault"):
+            return self.options.results.fault
+        self.fault_code = 0
+        return self.options.results.ok
+
+    def _update(self) -> None:
+        if self._pending is not None and time.monotonic() >= self._pending[0]:
+            _, code, seq = self._pending
+            self._pending = None
+            self._execute(code, seq)
+        now = self.clock.now()
+        since = self.faults.since("laser_fault")
+        if since is not None and not self.fault_code:
+            self.fault_code = SIM_FAULT_CODE
+            if self._fire_t0 is not None:
+                self._end_fire(min(since, now), completed=False)
+            self.armed = False
+        if self._fire_t0 is None:
+            return
+        if not self.enabled():
+            self._end_fire(now, completed=False)
+            self.armed = False
+        elif self.clock.elapsed(self._fire_t0) >= self._fire_duration:
+            self._end_fire(self._fire_t0 + self.clock.real(self._fire_duration), completed=True)
+
+    def _end_fire(self, t: float, completed: bool) -> None:
+        self._fire_t0 = None
+        self.tile_done = completed
+        if self.emission_log and self.emission_log[-1][1] is None:
+            self.emission_log[-1] = (self.emission_log[-1][0], t)
+
+
+def _put_signal(out: dict[tuple[str, int], bool | int], s: Signal, on: bool) -> None:
+    level = s.level(on)
+    key = (s.table, s.address)
+    if s.table in BIT_TABLES:
+        out[key] = level
+    elif s.bit is None:
+        out[key] = int(level)
+    else:
+        word = int(out.get(key, 0)) & ~(1 << s.bit)
+        out[key] = word | (int(level) << s.bit)
+
+
+def _put_number(out: dict[tuple[str, int], bool | int], n: Number, value: float, word_order: str) -> None:
+    for i, reg in enumerate(to_registers(value, n.type, word_order)):  # type: ignore[arg-type]
+        out[(n.table, n.address + i)] = reg
+
+
+@dataclass
+class _Unit:
+    name: str  # "enclosure" | "laser"
+    host: str
+    port: int
+    unit: int
+    model: Any
+
+
+@dataclass
+class _Listener:
+    host: str
+    port: int  # 0 until bound
+    units: list[_Unit] = field(default_factory=list)
+    server: Any = None
+    cut: bool = False
+    closed: list[Any] = field(default_factory=list)  # servers shut down by a cut, swept for late connections
+
+
+class ModbusCellSimulator:
+    """The PLC and the scan head on Modbus TCP; ``start()`` binds, ``stop()`` releases everything."""
+
+    def __init__(self, config, world: SimWorld, *, host: str | None = None, port: int | None = None) -> None:
+        self.config = config
+        self.world = world
+        self.faults = Faults(world.clock, "plc", SIM_FAULTS)
+        self._lock = threading.RLock()
+        enc_host, enc_port, enc_unit, enc_opts = _endpoint(config, "enclosure", 1, ModbusEnclosureOptions)
+        las_host, las_port, las_unit, las_opts = _endpoint(config, "laser", 2, ModbusScanHeadOptions)
+        if host is not None:
+            enc_host = las_host = host
+        if port is not None:
+            enc_port = las_port = port
+        self.plc = PlcModel(enc_opts, self.faults, self._lock)
+        self.scanhead = ScanHeadModel(las_opts, self.faults, world, config.laser.tile_time, config.laser.tile_size, self._lock)
+        units = [_Unit("enclosure", enc_host, enc_port, enc_unit, self.plc),
+                 _Unit("laser", las_host, las_port, las_unit, self.scanhead)]
+        self._listeners: list[_Listener] = []
+        for u in units:
+            lst = next((x for x in self._listeners if (x.host, x.port) == (u.host, u.port)), None)
+            if lst is None:
+                lst = _Listener(u.host, u.port)
+                self._listeners.append(lst)
+            if any(other.unit == u.unit for other in lst.units):
+                raise ConfigError(f"sim plc: enclosure and laser both at unit {u.unit} on {u.host}:{u.port}")
+            lst.units.append(u)
+        self._units = {u.name: u for u in units}
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._thread: threading.Thread | None = None
+        self._ticker: asyncio.Task | None = None
+        self._registered = False
+
+    # --- what tests and tools use --------------------------------------------------------------------
+    def inject(self, kind: str, at: float = 0.0, duration: float | None = None) -> None:
+        self.faults.inject(kind, at=at, duration=duration)
+
+    def laser_enable(self) -> bool:
+        return self.plc.laser_enable()
+
+    @property
+    def port(self) -> int:
+        """The PLC's bound port (the scan head's too, unless the config puts it elsewhere)."""
+        return self._listener_of("enclosure").port
+
+    def url(self, kind: str) -> str:
+        """The driver URL that reaches ``kind`` ("enclosure" or "laser") on this simulator."""
+        u = self._units[kind]
+        return f"modbus-tcp://{u.host}:{self._listener_of(kind).port}?unit={u.unit}"
+
+    def _listener_of(self, kind: str) -> _Listener:
+        return next(x for x in self._listeners if self._units[kind] in x.units)
+
+    # --- lifecycle -----------------------------------------------------------------------------------
+    def start(self) -> None:
+        if self._loop is not None:
+            return
+        require_pymodbus()
+        loop = asyncio.new_event_loop()
+        ready = threading.Event()
+        error: list[BaseException] = []
+
+        def run() -> None:
+            asyncio.set_event_loop(loop)
+
+            async def boot() -> None:
+                try:
+                    for lst in self._listeners:
+                        await self._listen(lst)
+                    self._ticker = asyncio.ensure_future(self._tick())
+                except BaseException as exc:  # reported to start()'s caller
+                    error.append(exc)
+                finally:
+                    ready.set()
+
+            loop.create_task(boot())
+            try:
+                loop.run_forever()
+            finally:
+                tasks = asyncio.all_tasks(loop)
+                for t in tasks:
+                    t.cancel()
+                loop.run_until_complete(asyncio.gather(*tasks, return_exceptions=True))
+                loop.run_until_complete(loop.shutdown_asyncgens())
+                loop.close()
+
+        self._loop = loop
+        self._thread = threading.Thread(target=run, name="sim-modbus", daemon=True)
+        self._thread.start()
+        if not ready.wait(10.0) or error:
+            self.stop()
+            raise CellError(f"sim plc: cannot start: {error[0] if error else 'timed out'}")
+        if "enclosure" not in self.world.devices:
+            self.world.register("enclosure", self)
+            self._registered = True
+        _log.info("modbus simulator listening", enclosure=self.url("enclosure"), laser=self.url("laser"))
+
+    def stop(self) -> None:
+        loop, thread = self._loop, self._thread
+        self._loop = self._thread = None
+        if self._registered and self.world.devices.get("enclosure") is self:
+            del self.world.devices["enclosure"]
+        self._registered = False
+        if loop is None or thread is None:
+            return
+        with suppress(Exception):
+            asyncio.run_coroutine_threadsafe(self._shutdown(), loop).result(5.0)
+        with suppress(RuntimeError):
+            loop.call_soon_threadsafe(loop.stop)
+        thread.join(5.0)
+
+    # --- on the loop ---------------------------------------------------------------------------------
+    async def _listen(self, lst: _Listener) -> None:
+        from pymodbus.server import ModbusTcpServer
+        from pymodbus.simulator import SimDevice
+
+        devices = [SimDevice(id=u.unit, simdata=_blocks(u.model.items()), action=self._action(u)) for u in lst.units]
+        server = ModbusTcpServer(devices, address=(lst.host, lst.port), trace_pdu=self._trace(lst))
+        try:
+            await server.serve_forever(background=True)
+        except RuntimeError:
+            await server.shutdown()
+            raise CellError(f"cannot listen on {lst.host}:{lst.port} (in use, or not allowed)") from None
+        if lst.port == 0:
+            lst.port = server.transport.sockets[0].getsockname()[1]
+        lst.server, lst.cut = server, False
+
+    async def _close(self, lst: _Listener) -> None:
+        server, lst.server = lst.server, None
+        if server is not None:
+            await server.shutdown()
+            lst.closed.append(server)
+            await asyncio.sleep(0)
+
+    @staticmethod
+    def _sweep(lst: _Listener) -> None:
+        """Close connections that asyncio finished accepting after their listener was shut down."""
+        for server in lst.closed:
+            for conn in list(server.active_connections.values()):
+                conn.close()
+            server.active_connections = {}
+
+    async def _shutdown(self) -> None:
+        if self._ticker is not None:
+            self._ticker.cancel()
+            with suppress(asyncio.CancelledError):
+                await self._ticker
+        for lst in self._listeners:
+            await self._close(lst)
+            self._sweep(lst)
+            lst.closed.clear()
+        for _ in range(3):
+            await asyncio.sleep(0)
+        from pymodbus.server import ModbusTcpServer
+
+        ModbusTcpServer.active_server = None
+
+    async def _tick(self) -> None:
+        """Cut and restore the PLC's link as the plc_link_down fault comes and goes."""
+        plc = self._listener_of("enclosure")
+        while True:
+            down = self.faults.active("plc_link_down")
+            if down and not plc.cut:
+                _log.info("sim plc: link cut", port=plc.port)
+                plc.cut = True
+                await self._close(plc)
+            elif not down and plc.cut:
+                try:
+                    await self._listen(plc)
+                    _log.info("sim plc: link restored", port=plc.port)
+                except CellError as exc:  # the port may be briefly unavailable; try again next tick
+                    _log.warning("sim plc: cannot restore the link yet", error=str(exc))
+            for lst in self._listeners:
+                self._sweep(lst)
+            await asyncio.sleep(0.005)
+
+    def _trace(self, lst: _Listener) -> Callable[[bool, Any], Any]:
+        laser = self._units["laser"]
+
+        def trace(sending: bool, pdu: Any) -> Any:
+            if sending:
+                return pdu
+            if lst.cut:
+                return None  # a connection asyncio accepted just before the cut: as dead as the rest
+            if laser in lst.units and pdu.dev_id == laser.unit and self.faults.active("laser_no_reply"):
+                return None  # dropped: no reply at all, as from a controller that hung
+            return pdu
+
+        return trace
+
+    def _action(self, unit: _Unit) -> Callable[..., Any]:
+        async def action(fc: int, start: int, address: int, count: int, registers: list[int], values: Any) -> None:
+            table = _FC_TABLE[fc]
+            if values is not None:
+                unit.model.write(table, address, list(values))
+            _fill(registers, start, table, unit.model.image())
+            return None
+
+        return action
+
+
+def _fill(registers: list[int], start: int, table: str, image: dict[tuple[str, int], bool | int]) -> None:
+    """Copy the model's image of ``table`` into pymodbus's block (bits packed 16 to a register)."""
+    bits = table in BIT_TABLES
+    for (t, address), value in image.items():
+        if t != table:
+            continue
+        if bits:
+            i, b = address // 16 - start, address % 16
+            if 0 <= i < len(registers):
+                registers[i] = (registers[i] & ~(1 << b)) | (int(bool(value)) << b)
+        else:
+            i = address - start
+            if 0 <= i < len(registers):
+                registers[i] = int(value) & 0xFFFF
+
+
+def _blocks(items: list[tuple[str, int, int]]) -> tuple[list, list, list, list]:
+    """One contiguous block per table covering every mapped address (gaps read as 0, like a PLC)."""
+    from pymodbus.simulator import DataType, SimData
+
+    spans: dict[str, tuple[int, int]] = {}
+    for table, address, width in items:
+        lo, hi = spans.get(table, (address, address + width))
+        spans[table] = (min(lo, address), max(hi, address + width))
+    blocks: tuple[list, list, list, list] = ([], [], [], [])
+    for table, index in _TABLE_INDEX.items():
+        if table in spans:
+            lo, hi = spans[table]
+            if table in BIT_TABLES:
+                blocks[index].append(SimData(lo, count=hi - lo, values=False, datatype=DataType.BITS))
+            else:
+                blocks[index].append(SimData(lo, count=hi - lo, values=0, datatype=DataType.REGISTERS))
+        elif table in BIT_TABLES:  # pymodbus needs a block per table; an unmapped one holds one bit
+            blocks[index].append(SimData(0, count=1, values=False, datatype=DataType.BITS))
+        else:
+            blocks[index].append(SimData(0, count=1, datatype=DataType.INVALID))
+    return blocks
+
+
+def _endpoint(config, kind: str, default_unit: int, options_model) -> tuple[str, int, int, Any]:
+    url = parse_url(getattr(config.devices, kind))
+    if url.scheme != "modbus-tcp":
+        return DEFAULT_HOST, DEFAULT_PORT, default_unit, options_model()
+    try:
+        options = options_model.model_validate(config.driver.get(kind, {}))
+    except ValidationError as exc:
+        raise ConfigError(f"sim plc: driver.{kind}: {exc.errors()[0]['msg']}") from None
+    return url.host or DEFAULT_HOST, 502 if url.port is None else url.port, url.param("unit", default_unit, int), options
+
+
+def require_pymodbus() -> None:
+    from drivers.registry import require
+
+    require("pymodbus.server")
+    require("pymodbus.simulator")
+
+
+# --- standalone ------------------------------------------------------------------------------------
+
+
+def main(argv: list[str] | None = None) -> int:
+    """`cellctl fake plc`: serve the simulated PLC and scan head until SIGINT or SIGTERM."""
+    from cellctl.config import load_config
+    from cellctl.log import configure
+
+    p = argparse.ArgumentParser(
+        prog="cellctl fake plc",
+        description="Modbus TCP simulator of the enclosure PLC (unit 1) and the scan-head controller (unit 2), "
+        "with the register maps of the config's [driver.enclosure] and [driver.laser] tables.",
+    )
+    p.add_argument("--config", "-c", default=None, help="cell config TOML (default: the simulated cell)")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+    p.add_argument("--host", default=None, help=f"address to listen on (default: from the config's URLs, else {DEFAULT_HOST})")
+    p.add_argument("--port", type=int, default=None, help=f"TCP port (default: from the config's URLs, else {DEFAULT_PORT})")
+    p.add_argument("--time-scale", type=float, default=None, help="real seconds per simulated second (default: sim.time_scale)")
+    p.add_argument("--fault", action="append", default=[], metavar="KIND[@AT[+DURATION]]",
+                   help=f"inject a fault, times in simulated seconds; kinds: {', '.join(SIM_FAULTS)}")
+    args = p.parse_args(argv)
+    configure("info")
+    loaded = load_config(args.config, args.overrides)
+    config = loaded.config
+    scale = config.sim.time_scale if args.time_scale is None else args.time_scale
+    world = SimWorld(clock=SimClock(scale), sim=config.sim)
+    sim = ModbusCellSimulator(config, world, host=args.host, port=args.port)
+    for spec in args.fault:
+        kind, at, duration = parse_fault(spec)
+        sim.inject(kind, at=at, duration=duration)
+    done = threading.Event()
+    previous = {s: signal.signal(s, lambda *_: done.set()) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        sim.start()
+        print(f"enclosure PLC  {sim.url('enclosure')}", flush=True)
+        print(f"scan head      {sim.url('laser')}", flush=True)
+        while not done.wait(0.2):
+            pass
+    finally:
+        sim.stop()
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+    return 0
+
+
+def parse_fault(spec: str) -> tuple[str, float, float | None]:
+    """``door_open@2+1.5`` -> ("door_open", 2.0, 1.5): from 2 s on, for 1.5 s (simulated seconds)."""
+    kind, _, when = spec.partition("@")
+    at_text, _, dur_text = when.partition("+")
+    try:
+        return kind, float(at_text or 0.0), float(dur_text) if dur_text else None
+    except ValueError:
+        raise ConfigError(f"--fault {spec!r}: expected KIND[@AT[+DURATION]] with times in seconds") from None
