@@ -1,0 +1,164 @@
+"""One contract for the Enclosure, Laser and LaserSource Protocols, run against the in-memory fakes
+and against the real Modbus and serial drivers on their protocol simulators."""
+
+from __future__ import annotations
+
+from types import SimpleNamespace
+
+import pytest
+
+from cellctl.config import load_config
+from drivers.base import (
+    DeviceError,
+    DeviceFault,
+    DeviceTimeout,
+    DeviceUnavailable,
+    Enclosure,
+    Laser,
+    LaserSource,
+    TilePattern,
+)
+from drivers.registry import DriverContext, parse_url
+from fakes.enclosure import FakeEnclosure, FakeEnclosureOptions
+from fakes.laser import FakeLaser, FakeLaserSource
+from fakes.protocol_cell import (
+    QUICK,
+    ProtocolCell,
+    heartbeat,
+    protocol_config,
+    wait_until,
+)
+from fakes.world import SimWorld
+
+
+@pytest.fixture(params=["fake", "protocol"])
+def devices(request, tmp_path):
+    if request.param == "fake":
+        config = load_config(None).config
+        ctx = DriverContext(config)
+        world = SimWorld.of(ctx)
+        fake = parse_url("fake://")
+        # heartbeat_timeout is in simulated seconds: 0.5 s real at the simulated cell's time scale
+        hb = FakeEnclosureOptions(heartbeat_timeout=0.5 / config.sim.time_scale)
+        ns = SimpleNamespace(
+            enclosure=FakeEnclosure(fake, hb, ctx), laser=FakeLaser(fake, None, ctx),
+            source=FakeLaserSource(fake, None, ctx), world=world, config=config,
+        )
+        for d in (ns.enclosure, ns.laser, ns.source):
+            d.connect()
+        yield ns
+        for d in (ns.source, ns.laser, ns.enclosure):
+            d.close()
+    else:
+        cell = ProtocolCell(protocol_config(tmp_path / "laser", QUICK)).start()
+        try:
+            yield SimpleNamespace(enclosure=cell.enclosure, laser=cell.laser, source=cell.laser_source,
+                                  world=cell.world, config=cell.config)
+        finally:
+            cell.close()
+
+
+def _ready(d) -> None:
+    d.enclosure.lock_door(True)
+    d.enclosure.set_laser_permit(True)
+    d.enclosure.write_heartbeat()
+
+
+def _fails(call) -> bool:
+    try:
+        call()
+        return False
+    except DeviceError:
+        return True
+
+
+def test_they_are_the_protocols(devices):
+    assert isinstance(devices.enclosure, Enclosure)
+    assert isinstance(devices.laser, Laser)
+    assert isinstance(devices.source, LaserSource)
+
+
+def test_enclosure_contract(devices):
+    enc, world = devices.enclosure, devices.world
+    r = enc.read_interlocks()
+    assert r.failed() == ("door_locked",) and not r.laser_enable
+    _ready(devices)
+    r = enc.read_interlocks()
+    assert r.all_ok() and r.laser_enable
+    world.inject("door_open")
+    r = enc.read_interlocks()
+    assert r.failed() == ("door_closed", "door_locked") and not r.laser_enable
+    world.clear()
+    enc.write_heartbeat()
+    assert enc.read_interlocks().laser_enable
+    world.inject("plc_link_down")
+    assert wait_until(lambda: _fails(enc.read_interlocks), timeout=1.0)
+    with pytest.raises(DeviceUnavailable):
+        enc.read_interlocks()
+    world.clear()
+    assert wait_until(lambda: not _fails(enc.read_interlocks), timeout=2.0)
+
+
+def test_laser_contract(devices):
+    laser, world = devices.laser, devices.world
+    laser.load_pattern(TilePattern(size=devices.config.laser.tile_size))
+    with pytest.raises(DeviceFault):
+        laser.arm()  # laser enable is off
+    _ready(devices)
+    with heartbeat(devices.enclosure):
+        laser.arm()
+        laser.fire()
+        s = laser.read_state()
+        assert s.busy and s.emitting and not s.tile_done
+        assert wait_until(lambda: not laser.read_state().busy, timeout=5.0)
+        assert laser.read_state().tile_done
+        laser.emission_off()
+        laser.emission_off()
+        assert not laser.read_state().armed
+        with pytest.raises(DeviceFault):
+            laser.fire()
+        # laser enable dropping mid-tile interrupts it
+        laser.load_pattern(TilePattern(size=devices.config.laser.tile_size, passes=40))
+        laser.arm()
+        laser.fire()
+        world.inject("estop")
+        s = laser.read_state()
+        assert not s.emitting and not s.tile_done
+        world.clear()
+    world.inject("laser_fault")
+    assert laser.read_state().fault
+    with pytest.raises(DeviceFault):
+        laser.reset_fault()
+    world.clear()
+    laser.reset_fault()
+    assert laser.read_state().fault is None
+    world.inject("laser_no_reply")
+    with pytest.raises(DeviceTimeout):
+        laser.read_state()
+    world.clear()
+
+
+def test_source_contract(devices):
+    src, world = devices.source, devices.world
+    _ready(devices)
+    with heartbeat(devices.enclosure):
+        src.set_power(0.5)
+        src.emission_on()
+        src.aiming_beam(True)
+        s = src.read_state()
+        assert s.emission and s.aiming_beam and s.fault is None
+        assert s.power_setpoint == pytest.approx(0.5) and s.output_power > 0
+        src.emission_off()
+        src.emission_off()
+        assert not src.read_state().emission
+        with pytest.raises(DeviceFault):
+            src.set_power(1.5)
+        world.inject("source_fault")
+        with pytest.raises(DeviceFault):
+            src.emission_on()
+        assert src.read_state().fault
+        world.clear()
+        world.inject("source_no_reply")
+        with pytest.raises(DeviceTimeout):
+            src.read_state()
+        world.clear()
