@@ -54,6 +54,20 @@ class LinkOptions(BaseModel):
         return self
 
 
+def run_loop(loop: asyncio.AbstractEventLoop) -> None:
+    """Run ``loop`` in this thread until it is stopped, then cancel what is left and close it."""
+    asyncio.set_event_loop(loop)
+    try:
+        loop.run_forever()
+    finally:
+        tasks = asyncio.all_tasks(loop)
+        for task in tasks:
+            task.cancel()
+        loop.run_until_complete(asyncio.gather(*tasks, return_exceptions=True))
+        loop.run_until_complete(loop.shutdown_asyncgens())
+        loop.close()
+
+
 class ModbusIO:
     """Requests on the live connection with errors in the cell's terms; used on the link's loop only."""
 
@@ -160,7 +174,7 @@ class ModbusLink:
         with self._lifecycle:
             if self._loop is None:
                 loop = asyncio.new_event_loop()
-                thread = threading.Thread(target=self._run_loop, args=(loop,), name=f"modbus-{self.device}", daemon=True)
+                thread = threading.Thread(target=run_loop, args=(loop,), name=f"modbus-{self.device}", daemon=True)
                 thread.start()
                 self._loop, self._thread = loop, thread
         try:
@@ -217,19 +231,6 @@ class ModbusLink:
             raise DeviceTimeout(f"{what}: no answer within {budget:.2f} s", device=self.device) from None
         except concurrent.futures.CancelledError:
             raise DeviceUnavailable(f"{what}: link closed while the call was in flight", device=self.device) from None
-
-    @staticmethod
-    def _run_loop(loop: asyncio.AbstractEventLoop) -> None:
-        asyncio.set_event_loop(loop)
-        try:
-            loop.run_forever()
-        finally:
-            tasks = asyncio.all_tasks(loop)
-            for task in tasks:
-                task.cancel()
-            loop.run_until_complete(asyncio.gather(*tasks, return_exceptions=True))
-            loop.run_until_complete(loop.shutdown_asyncgens())
-            loop.close()
 
     # --- on the loop -----------------------------------------------------------------------------
     async def _connect_now(self) -> None:

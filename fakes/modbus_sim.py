@@ -21,10 +21,8 @@ enable. Run standalone with ``cellctl fake plc --port 5020``.
 
 from __future__ import annotations
 
-import argparse
 import asyncio
 import math
-import signal
 import threading
 import time
 from collections import deque
@@ -37,9 +35,11 @@ from pydantic import ValidationError
 from cellctl import log
 from drivers.base import INTERLOCK_INPUTS, CellError, ConfigError, TilePattern
 from drivers.modbus_enclosure import EnclosureOutputs, ModbusEnclosureOptions
+from drivers.modbus_link import run_loop
 from drivers.modbus_map import BIT_TABLES, Number, Signal, from_registers, to_registers
 from drivers.modbus_scanhead import ModbusScanHeadOptions
 from drivers.registry import parse_url
+from fakes import standalone
 from fakes.enclosure import ENCLOSURE_FAULTS
 from fakes.laser import LASER_FAULTS
 from fakes.world import Faults, SimClock, SimWorld
@@ -398,32 +398,19 @@ class ModbusCellSimulator:
         ready = threading.Event()
         error: list[BaseException] = []
 
-        def run() -> None:
-            asyncio.set_event_loop(loop)
-
-            async def boot() -> None:
-                try:
-                    for lst in self._listeners:
-                        await self._listen(lst)
-                    self._ticker = asyncio.ensure_future(self._tick())
-                except BaseException as exc:  # reported to start()'s caller
-                    error.append(exc)
-                finally:
-                    ready.set()
-
-            loop.create_task(boot())
+        async def boot() -> None:
             try:
-                loop.run_forever()
+                for lst in self._listeners:
+                    await self._listen(lst)
+                self._ticker = asyncio.ensure_future(self._tick())
+            except BaseException as exc:  # reported to start()'s caller
+                error.append(exc)
             finally:
-                tasks = asyncio.all_tasks(loop)
-                for t in tasks:
-                    t.cancel()
-                loop.run_until_complete(asyncio.gather(*tasks, return_exceptions=True))
-                loop.run_until_complete(loop.shutdown_asyncgens())
-                loop.close()
+                ready.set()
 
+        loop.call_soon(loop.create_task, boot())
         self._loop = loop
-        self._thread = threading.Thread(target=run, name="sim-modbus", daemon=True)
+        self._thread = threading.Thread(target=run_loop, args=(loop,), name="sim-modbus", daemon=True)
         self._thread.start()
         if not ready.wait(10.0) or error:
             self.stop()
@@ -599,51 +586,15 @@ def require_pymodbus() -> None:
 
 def main(argv: list[str] | None = None) -> int:
     """`cellctl fake plc`: serve the simulated PLC and scan head until SIGINT or SIGTERM."""
-    from cellctl.config import load_config
-    from cellctl.log import configure
-
-    p = argparse.ArgumentParser(
-        prog="cellctl fake plc",
-        description="Modbus TCP simulator of the enclosure PLC (unit 1) and the scan-head controller (unit 2), "
+    p = standalone.parser(
+        "cellctl fake plc",
+        "Modbus TCP simulator of the enclosure PLC (unit 1) and the scan-head controller (unit 2), "
         "with the register maps of the config's [driver.enclosure] and [driver.laser] tables.",
+        SIM_FAULTS,
     )
-    p.add_argument("--config", "-c", default=None, help="cell config TOML (default: the simulated cell)")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
     p.add_argument("--host", default=None, help=f"address to listen on (default: from the config's URLs, else {DEFAULT_HOST})")
     p.add_argument("--port", type=int, default=None, help=f"TCP port (default: from the config's URLs, else {DEFAULT_PORT})")
-    p.add_argument("--time-scale", type=float, default=None, help="real seconds per simulated second (default: sim.time_scale)")
-    p.add_argument("--fault", action="append", default=[], metavar="KIND[@AT[+DURATION]]",
-                   help=f"inject a fault, times in simulated seconds; kinds: {', '.join(SIM_FAULTS)}")
     args = p.parse_args(argv)
-    configure("info")
-    loaded = load_config(args.config, args.overrides)
-    config = loaded.config
-    scale = config.sim.time_scale if args.time_scale is None else args.time_scale
-    world = SimWorld(clock=SimClock(scale), sim=config.sim)
+    config, world = standalone.cell(args)
     sim = ModbusCellSimulator(config, world, host=args.host, port=args.port)
-    for spec in args.fault:
-        kind, at, duration = parse_fault(spec)
-        sim.inject(kind, at=at, duration=duration)
-    done = threading.Event()
-    previous = {s: signal.signal(s, lambda *_: done.set()) for s in (signal.SIGINT, signal.SIGTERM)}
-    try:
-        sim.start()
-        print(f"enclosure PLC  {sim.url('enclosure')}", flush=True)
-        print(f"scan head      {sim.url('laser')}", flush=True)
-        while not done.wait(0.2):
-            pass
-    finally:
-        sim.stop()
-        for s, handler in previous.items():
-            signal.signal(s, handler)
-    return 0
-
-
-def parse_fault(spec: str) -> tuple[str, float, float | None]:
-    """``door_open@2+1.5`` -> ("door_open", 2.0, 1.5): from 2 s on, for 1.5 s (simulated seconds)."""
-    kind, _, when = spec.partition("@")
-    at_text, _, dur_text = when.partition("+")
-    try:
-        return kind, float(at_text or 0.0), float(dur_text) if dur_text else None
-    except ValueError:
-        raise ConfigError(f"--fault {spec!r}: expected KIND[@AT[+DURATION]] with times in seconds") from None
+    return standalone.serve(sim, args, lambda: [f"enclosure PLC  {sim.url('enclosure')}", f"scan head      {sim.url('laser')}"])

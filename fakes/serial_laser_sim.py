@@ -15,11 +15,9 @@ the replies, ``source_unplugged`` closes the pty and removes the link until the 
 
 from __future__ import annotations
 
-import argparse
 import os
 import re
 import select
-import signal
 import threading
 import tty
 from pathlib import Path
@@ -30,7 +28,8 @@ from cellctl import log
 from drivers.base import CellError, ConfigError
 from drivers.registry import parse_url
 from drivers.serial_laser import SerialCommand, SerialLaserOptions
-from fakes.world import Faults, SimClock, SimWorld
+from fakes import standalone
+from fakes.world import Faults, SimWorld
 
 _log = log.get(__name__)
 
@@ -253,37 +252,14 @@ def _garble(data: bytes, terminator: bytes) -> bytes:
 
 def main(argv: list[str] | None = None) -> int:
     """`cellctl fake laser`: serve the simulated laser source on a pty until SIGINT or SIGTERM."""
-    from cellctl.config import load_config
-    from cellctl.log import configure
-    from fakes.modbus_sim import parse_fault
-
-    p = argparse.ArgumentParser(
-        prog="cellctl fake laser",
-        description="Serial laser-source simulator on a pseudo-terminal, speaking the config's "
-        "[driver.laser_source] command set; the link is the device path of devices.laser_source.",
+    p = standalone.parser(
+        "cellctl fake laser",
+        "Serial laser-source simulator on a pseudo-terminal, speaking the config's [driver.laser_source] "
+        "command set; the link is the device path of devices.laser_source.",
+        SERIAL_FAULTS,
     )
-    p.add_argument("--config", "-c", default=None, help="cell config TOML (default: the simulated cell)")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
     p.add_argument("--link", default=None, help=f"path of the symlink to the pty (default: from the config, else {DEFAULT_LINK})")
-    p.add_argument("--fault", action="append", default=[], metavar="KIND[@AT[+DURATION]]",
-                   help=f"inject a fault, times in simulated seconds; kinds: {', '.join(SERIAL_FAULTS)}")
     args = p.parse_args(argv)
-    configure("info")
-    config = load_config(args.config, args.overrides).config
-    world = SimWorld(clock=SimClock(config.sim.time_scale), sim=config.sim)
+    config, world = standalone.cell(args)
     sim = SerialLaserSimulator(config, world, link=args.link)
-    for spec in args.fault:
-        kind, at, duration = parse_fault(spec)
-        sim.inject(kind, at=at, duration=duration)
-    done = threading.Event()
-    previous = {s: signal.signal(s, lambda *_: done.set()) for s in (signal.SIGINT, signal.SIGTERM)}
-    try:
-        sim.start()
-        print(f"laser source  serial://{sim.path}?baud={sim.options.baud}", flush=True)
-        while not done.wait(0.2):
-            pass
-    finally:
-        sim.stop()
-        for s, handler in previous.items():
-            signal.signal(s, handler)
-    return 0
+    return standalone.serve(sim, args, lambda: [f"laser source  serial://{sim.path}?baud={sim.options.baud}"])

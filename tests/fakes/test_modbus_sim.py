@@ -15,8 +15,9 @@ from pymodbus.exceptions import ConnectionException, ModbusIOException
 
 from cellctl.config import load_config
 from drivers.base import CellError, ConfigError
-from fakes.modbus_sim import ModbusCellSimulator, main, parse_fault
+from fakes.modbus_sim import ModbusCellSimulator, main
 from fakes.protocol_cell import wait_until
+from fakes.standalone import parse_fault
 from fakes.world import SimClock, SimWorld
 
 
