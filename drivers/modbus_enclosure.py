@@ -115,7 +115,7 @@ class ModbusEnclosure:
     def close(self) -> None:
         if self._link.is_open:
             try:
-                self.set_laser_permit(False)
+                self._write("withdraw laser permit", [(self.options.outputs.laser_permit, False)], now=True)
             except DeviceError as exc:
                 _log.warning("could not withdraw the laser permit on close", error=str(exc))
         self._link.close()
@@ -155,7 +155,7 @@ class ModbusEnclosure:
         self._link.call("write heartbeat", write)
 
     # --- helpers -----------------------------------------------------------------------------------
-    def _write(self, what: str, outputs: list[tuple[Output, bool]]) -> None:
+    def _write(self, what: str, outputs: list[tuple[Output, bool]], now: bool = False) -> None:
         coils = {o.address: o.raw(on) for o, on in outputs if o.table == "coil"}
         registers = {o.address: int(o.raw(on)) for o, on in outputs if o.table == "holding_register"}
         runs = _runs(coils)
@@ -166,7 +166,7 @@ class ModbusEnclosure:
             for address, value in sorted(registers.items()):
                 await io.write_registers(address, [value])
 
-        self._link.call(what, write, requests=len(runs) + len(registers))
+        self._link.call(what, write, requests=len(runs) + len(registers), now=now)
 
     async def _withdraw_permit(self, io: ModbusIO) -> None:
         permit = self.options.outputs.laser_permit

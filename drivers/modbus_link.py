@@ -207,10 +207,13 @@ class ModbusLink:
     def is_open(self) -> bool:
         return self._loop is not None
 
-    def call(self, what: str, fn: Callable[[ModbusIO], Awaitable[T]], requests: int = 1, extra: float = 0.0) -> T:
-        """Run ``fn`` on the live connection; ``requests`` (and ``extra`` seconds) bound the caller's wait."""
+    def call(
+        self, what: str, fn: Callable[[ModbusIO], Awaitable[T]], requests: int = 1, extra: float = 0.0, now: bool = False
+    ) -> T:
+        """Run ``fn`` on the live connection; ``requests`` (and ``extra`` seconds) bound the caller's wait.
+        ``now`` reconnects at once if the link is down, back-off or not (for the last step at close)."""
         budget = self.options.connect_timeout + self.options.timeout * (requests + 4) + extra + self._on_connect_budget + 1.0
-        return self._submit(self._run(what, fn), budget, what)
+        return self._submit(self._run(what, fn, now), budget, what)
 
     def _submit(self, coro: Awaitable[T], budget: float, what: str) -> T:
         loop = self._loop
@@ -305,7 +308,9 @@ class ModbusLink:
             self.connects += 1
             return io
 
-    async def _run(self, what: str, fn: Callable[[ModbusIO], Awaitable[T]]) -> T:
+    async def _run(self, what: str, fn: Callable[[ModbusIO], Awaitable[T]], now: bool = False) -> T:
+        if now:
+            self._next_attempt = 0.0
         io = await self._ensure(what)
         lost = self._lost
         work = asyncio.ensure_future(fn(io))

@@ -194,7 +194,7 @@ class ModbusScanHead:
     def close(self) -> None:
         if self._link.is_open:
             try:
-                self.emission_off()
+                self._stop_now(now=True)
             except DeviceError as exc:
                 _log.warning("could not stop the scan head on close", error=str(exc))
         self._link.close()
@@ -219,11 +219,7 @@ class ModbusScanHead:
         self._run_command("fire", self.options.commands.fire)
 
     def emission_off(self) -> None:
-        async def stop(io: ModbusIO) -> None:
-            async with self._lock():
-                await self._stop(io)
-
-        self._link.call("stop emission", stop, requests=6, extra=2 * self.options.command_timeout)
+        self._stop_now()
 
     def reset_fault(self) -> None:
         self._run_command("reset the fault", self.options.commands.reset_fault)
@@ -233,6 +229,13 @@ class ModbusScanHead:
             return self._state(await io.read_image(self._status_spans))
 
         return self._link.call("read scan-head status", read, requests=len(self._status_spans))
+
+    def _stop_now(self, now: bool = False) -> None:
+        async def stop(io: ModbusIO) -> None:
+            async with self._lock():
+                await self._stop(io)
+
+        self._link.call("stop emission", stop, requests=6, extra=2 * self.options.command_timeout, now=now)
 
     # --- the command handshake, on the link's loop -------------------------------------------------
     def _lock(self) -> asyncio.Lock:

@@ -199,8 +199,10 @@ class SerialLaserSource:
     def close(self) -> None:
         try:
             with self._locked("close"):
-                if self._port is not None:
+                if self._open_once:
+                    self._next_attempt = 0.0  # the last chance to leave the source safe: no back-off
                     try:
+                        self._open()
                         self._exchange("emission_off", None, self.options.timeout)
                     except DeviceError as exc:
                         _log.warning("could not switch emission off on close", error=str(exc))
@@ -237,8 +239,8 @@ class SerialLaserSource:
         with self._locked("read state"):
             word = self._number("status", self._transact("status"), int)
             setpoint = self._number("read_setpoint", self._transact("read_setpoint"), float)
-            rop = self._transact("output_power").group("value")
-        watts = 0.0 if rop in o.off_words else float(rop)
+            rop = self._transact("output_power")
+        watts = 0.0 if rop.group("value") in o.off_words else self._number("output_power", rop, float)
         faults = [name for bit, name in sorted(o.fault_bits.items()) if (word >> bit) & 1]
         return SourceState(
             emission=bool((word >> o.emission_bit) & 1),

@@ -133,6 +133,25 @@ def test_close_withdraws_the_permit_and_connect_opens_again(cell):
     assert cell.enclosure.read_interlocks().inputs["door_locked"]
 
 
+def test_close_withdraws_the_permit_even_while_backing_off(make_cell):
+    cell = make_cell("driver.enclosure.backoff_min=30", "driver.enclosure.backoff_max=30")
+    ready_for_laser(cell)
+    cell.plc_sim.inject("plc_link_down")
+    assert wait_until(lambda: _unavailable(cell.enclosure), timeout=1.0)
+    cell.plc_sim.faults.clear()
+    assert wait_until(lambda: not _refused(cell.plc_sim.port), timeout=1.0)
+    with pytest.raises(DeviceUnavailable, match="next attempt in"):
+        cell.enclosure.read_interlocks()
+    assert cell.plc_sim.plc.outputs["laser_permit"]  # the PLC kept it through the cut
+    cell.enclosure.close()
+    assert not cell.plc_sim.plc.outputs["laser_permit"]
+
+
+def _refused(port: int) -> bool:
+    with socket.socket() as s:
+        return s.connect_ex(("127.0.0.1", port)) != 0
+
+
 def test_an_exception_response_is_quoted(cell):
     wrong = ModbusEnclosureOptions.model_validate({"laser_enable": {"address": 300}})
     enc = ModbusEnclosure(parse_url(cell.plc_sim.url("enclosure")), wrong, DriverContext(cell.config))

@@ -227,6 +227,22 @@ def test_close_stops_the_head_and_it_connects_again(cell):
     assert cell.laser.read_state().armed
 
 
+def test_close_stops_the_head_even_while_backing_off(make_cell):
+    cell = make_cell("driver.laser.backoff_min=30", "driver.laser.backoff_max=30")
+    ready_for_laser(cell)
+    cell.laser.load_pattern(SQUARE)
+    cell.laser.arm()
+    cell.plc_sim.inject("laser_no_reply")
+    with pytest.raises(DeviceTimeout):
+        cell.laser.read_state()
+    cell.plc_sim.faults.clear()
+    with pytest.raises(DeviceUnavailable, match="next attempt in"):
+        cell.laser.read_state()
+    assert cell.plc_sim.scanhead.armed
+    cell.laser.close()
+    assert not cell.plc_sim.scanhead.armed
+
+
 def test_a_pattern_the_controller_cannot_hold_is_refused_before_anything_is_sent(cell):
     corners = tuple((0.01 * i, 0.001 * i * i) for i in range(40))
     with pytest.raises(DeviceFault, match="40 corners; the controller holds at most 32"):

@@ -108,6 +108,23 @@ def test_an_unplugged_line_is_unavailable_then_reopened_with_emission_off(cell):
     assert not src.read_state().emission
 
 
+def test_close_switches_emission_off_even_while_backing_off(make_cell):
+    cell = make_cell("driver.laser_source.backoff_min=30", "driver.laser_source.backoff_max=30")
+    src, sim = cell.laser_source, cell.serial_sim
+    src.emission_on()
+    sim.inject("source_unplugged")
+    assert wait_until(lambda: not sim.path.exists(), timeout=1.0)
+    with pytest.raises(DeviceUnavailable):
+        src.read_state()
+    sim.faults.clear()
+    assert wait_until(lambda: sim.path.exists(), timeout=1.0)
+    with pytest.raises(DeviceUnavailable, match="next attempt in"):
+        src.read_state()
+    assert sim.emission_requested
+    src.close()
+    assert not sim.emission_requested
+
+
 def _answers(src) -> bool:
     try:
         src.read_state()
