@@ -11,10 +11,17 @@ from typing import IO, Any
 import structlog
 
 _LEVELS = {"debug": logging.DEBUG, "info": logging.INFO, "warning": logging.WARNING, "error": logging.ERROR}
+_current: dict[str, Any] = {"level": "info", "fmt": "auto", "file": None}
+
+
+def current() -> dict[str, Any]:
+    """How logging was last configured, for a child process to log the same way."""
+    return dict(_current)
 
 
 def configure(level: str = "info", fmt: str = "auto", stream: IO[str] | None = None, file: Path | None = None) -> None:
     """Logs go to ``stream`` (stderr) at ``level``; with ``file``, everything at debug too, as JSON."""
+    _current.update(level=level, fmt=fmt, file=str(file) if file else None)
     stream = stream or sys.stderr
     console = fmt == "console" or (fmt == "auto" and stream.isatty())
     shared: list[Any] = [

@@ -160,6 +160,9 @@ class Supervisor:
         self.monitor = InterlockMonitor(self.devices, self.config.interlocks, lambda: self.machine.state,
                                         lambda: self._permit, self._on_trip)
         self.job: JobRun | None = None
+        from cellctl.planning.worker import PlanWorker
+
+        self.planner = PlanWorker()
         self._listeners: list[Listener] = []
         self._cv = threading.Condition()
         self._trip = threading.Event()
@@ -175,6 +178,7 @@ class Supervisor:
     # --- lifecycle -----------------------------------------------------------------------------
     def start(self) -> None:
         """Connect the devices, start the monitor and the sequencer, reopen an unfinished job."""
+        self.planner.start()
         self.devices.connect()
         self.devices.robot.set_tool(self.config.T_flange_laser, self.config.limits.payload)
         _quiet(self.devices.enclosure.set_laser_permit, False)
@@ -193,6 +197,7 @@ class Supervisor:
             self._thread.join(timeout=10.0)
             self._thread = None
         self.monitor.stop()
+        self.planner.close()
         if self.job is not None and self.machine.state not in (State.COMPLETE, State.STOPPED, State.ABORTED, State.IDLE):
             self.journal.event(self.job.id, "note", f"cellctl stopped during {self.machine.state.label}", durable=True)
         self.devices.close()
@@ -682,20 +687,26 @@ class Supervisor:
         return captures
 
     def _plan(self, captures) -> None:
-        from cellctl.perception.pipeline import check_fit, perceive
-        from cellctl.planning.outputs import write_plan_files
-        from cellctl.planning.planner import PlanParams, plan_surface
+        from cellctl.planning.planner import PlanParams, apply_reach
+        from cellctl.planning.worker import Interrupted, PlanRequest
 
         job = self.job
         assert job is not None
         self._checkpoint()
         self.journal.set_status(job.id, "planning")
         prompts = list(job.spec.prompts) if job.spec.prompts else [self.config.camera.prompt] * len(captures)
+        req = PlanRequest(captures=list(captures), config=self.config, prompts=prompts, out_dir=str(self.job_dir()),
+                          title=f"Plan for job {job.spec.name} ({job.id})")
+        going = lambda: not self._shutdown.is_set() and self.machine.state not in (  # noqa: E731
+            State.STOPPING, State.STOPPED, State.ABORTING, State.ABORTED)
         try:
-            result = perceive(captures, self.config.perception, prompts)
-            check_fit(result.surface, self.config.perception)
-            plan = plan_surface(result.surface, PlanParams.from_config(self.config),
-                                reach=self.devices.robot.check_reachable)
+            result = self.planner.run(req, going)
+            plan = apply_reach(result.plan, result.surface, PlanParams.from_config(self.config),
+                               self.devices.robot.check_reachable)
+            if plan is not result.plan:
+                plan.save(Path(result.files["plan"]))
+        except Interrupted:
+            raise _Interrupted("planning interrupted") from None
         except (PlanError, CaptureError) as exc:
             job.rejected = str(exc)
             job.phase = "rejected"
@@ -706,10 +717,10 @@ class Supervisor:
             _quiet(self.machine.command, Command.STOP)
             raise _Interrupted("plan refused") from None
         job.plan = plan
-        files = write_plan_files(plan, self.job_dir(), self.config, result.cloud, f"Plan for job {job.spec.name} ({job.id})")
-        job.plan_files = {k: str(v) for k, v in files.items()}
+        job.plan_files = result.files
         self.journal.store_plan(job.id, plan.to_json(), [(t.id, t.pass_) for t in plan.tiles])
         self.journal.set_status(job.id, "awaiting_approval")
+        _log.info("plan stored", job=job.id, tiles=len(plan.tiles), seconds=round(result.seconds, 2))
         self._emit("plan", {"job": job.id, "plan": plan.to_json(), "files": job.plan_files})
 
     def job_dir(self) -> Path:

@@ -34,8 +34,18 @@ def _children() -> set[int]:
     return kids
 
 
+@pytest.fixture(scope="session", autouse=True)
+def _resource_tracker():
+    """multiprocessing's resource tracker lives as long as the interpreter once anything spawns;
+    start it up front so it is not counted against the first test that plans in a worker."""
+    from multiprocessing import resource_tracker
+
+    resource_tracker.ensure_running()
+    yield
+
+
 @pytest.fixture(autouse=True)
-def no_leaks():
+def no_leaks(_resource_tracker):
     threads = set(threading.enumerate())
     sockets = _socket_inodes()
     children = _children()

@@ -608,6 +608,39 @@ def plan_surface(surface: Surface, params: PlanParams, reach: ReachCheck | None 
     )
 
 
+def _from_plan_tile(t: Tile) -> _Tile:
+    T = t.T_base_tool()
+    square = box(-t.size / 2, -t.size / 2, t.size / 2, t.size / 2)
+    part = square if t.clip is None else shapely.make_valid(Polygon(t.clip)).intersection(square)
+    w = np.asarray(t.waypoint)
+    return _Tile(row=t.row, col="", uv=np.zeros(2), size=t.size, ab=np.zeros(2), parent_ab=np.zeros(2),
+                 x_hint=T[:3, 0], p=w, n=np.asarray(t.normal), x=T[:3, 0], y=T[:3, 1],
+                 clip=None if t.clip is None else np.asarray(t.clip), part=part,
+                 on_part=t.area or float(part.area), focus_offset=t.focus_offset, focus_error=t.focus_error)
+
+
+def apply_reach(plan: Plan, surface: Surface, params: PlanParams, reach: ReachCheck,
+                sample_budget: int = 150_000) -> Plan:
+    """Ask the robot about every pose (a check only the daemon, which holds the robot, can make),
+    move unreachable tiles to ``rejected`` and recompute the metrics without them."""
+    from dataclasses import replace
+
+    bad = {t.id: why for t in plan.tiles if t.pass_ == 1 for why in [reach(t.pose)] if why}
+    if not bad:
+        return plan
+    kept = tuple(t for t in plan.tiles if t.id not in bad)
+    if not kept:
+        raise PlanError(f"no plannable tile ({len(bad)} unreachable; first: {next(iter(bad.values()))})")
+    rejected = plan.rejected + tuple(Rejected(t.id, f"unreachable: {bad[t.id]}", t.waypoint)
+                                     for t in plan.tiles if t.pass_ == 1 and t.id in bad)
+    work = [_from_plan_tile(t) for t in kept if t.pass_ == 1]
+    spacing = max(0.002, params.tile_size / 25, np.sqrt(surface.domain.area / sample_budget))
+    samples = sample_part(surface, spacing)
+    metrics = {**plan.metrics, **_metrics(samples, work, coverage(samples, work, params.depth_of_field), params, surface),
+               "rejected_tiles": len(rejected)}
+    return replace(plan, tiles=kept, rejected=rejected, metrics=metrics)
+
+
 def _reach_problem(pose: Sequence[float], params: PlanParams, reach: ReachCheck | None) -> str | None:
     p = np.asarray(pose[:3])
     if params.workspace_min is not None and params.workspace_max is not None:
