@@ -111,14 +111,7 @@ def test_reactions_merge_defaults(sim_config_path):
         load_config(sim_config_path, ["interlocks.reactions={door='abort'}"])
 
 
-def test_example_config_is_valid_and_every_key_is_commented(repo_root):
-    path = repo_root / "config" / "cell.example.toml"
-    load_config(path)
-    previous = ""
-    for line in path.read_text().splitlines():
-        s = line.strip()
-        is_key = s and not s.startswith(("#", "[", "{", "]")) and "=" in s
-        if is_key:
-            assert "#" in s or previous.startswith("#"), f"uncommented key in cell.example.toml: {s}"
-        if s:
-            previous = s
+def test_example_config_is_valid(repo_root):
+    """Every key of it is commented: tests/drivers/test_config_fragments.py checks the whole file."""
+    config = load_config(repo_root / "config" / "cell.example.toml").config
+    assert config.devices.robot.startswith("ur-rtde://")

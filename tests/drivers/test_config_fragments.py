@@ -1,4 +1,5 @@
-"""The config fragments for the Modbus and serial drivers: valid, complete, and runnable."""
+"""The Modbus and serial drivers' tables in config/cell.example.toml and config/sim-protocol.toml:
+valid, complete, and runnable."""
 
 from __future__ import annotations
 
@@ -15,7 +16,8 @@ from drivers.registry import validate_driver_options
 from drivers.serial_laser import SerialLaserOptions
 from fakes.protocol_cell import ProtocolCell
 
-FRAGMENTS = Path(__file__).resolve().parents[2] / "config" / "cell.example.d"
+CONFIG = Path(__file__).resolve().parents[2] / "config"
+EXAMPLE = CONFIG / "cell.example.toml"
 MODELS = {"enclosure": ModbusEnclosureOptions, "laser": ModbusScanHeadOptions, "laser_source": SerialLaserOptions}
 
 
@@ -31,16 +33,9 @@ def _keys(data: Any, prefix: str = "") -> set[str]:
     return out
 
 
-def _merge(base: dict, extra: dict) -> dict:
-    out = dict(base)
-    for k, v in extra.items():
-        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
-    return out
-
-
 @pytest.mark.parametrize("kind", MODELS)
 def test_the_example_documents_every_key_at_its_default(kind):
-    table = tomllib.loads((FRAGMENTS / "laser-enclosure.toml").read_text())["driver"][kind]
+    table = tomllib.loads(EXAMPLE.read_text())["driver"][kind]
     model = MODELS[kind]
     assert model.model_validate(table) == model()
     defaults = model().model_dump(mode="json")
@@ -51,7 +46,7 @@ def test_every_key_of_the_example_has_a_comment():
     """On its line, on the line above, or in its table's header (for tables of short codes)."""
     undocumented = []
     previous, header_comment = "", False
-    for line in (FRAGMENTS / "laser-enclosure.toml").read_text().splitlines():
+    for line in EXAMPLE.read_text().splitlines():
         s = line.strip()
         if s.startswith("["):
             header_comment = "#" in s
@@ -63,10 +58,10 @@ def test_every_key_of_the_example_has_a_comment():
     assert not undocumented
 
 
-def test_the_sim_protocol_fragment_runs_the_drivers_on_the_simulators(tmp_path):
-    fragment = tomllib.loads((FRAGMENTS / "sim-protocol-laser-enclosure.toml").read_text())
-    data = _merge(read_toml(FRAGMENTS.parent / "sim.toml"), fragment)
-    assert data["sim"]["servers"] == ["plc", "laser"]
+def test_the_sim_protocol_config_runs_the_drivers_on_the_simulators(tmp_path):
+    data = read_toml(CONFIG / "sim-protocol.toml")
+    fragment = data
+    assert {"plc", "laser"} <= set(data["sim"]["servers"])
     validate_driver_options(validate(data, "sim-protocol"), "sim-protocol")
     # the fragment's fixed port and link, moved out of the way of anything else on this machine
     data = apply_overrides(data, [
