@@ -136,7 +136,6 @@ def cmd_plan(args: argparse.Namespace) -> int:
 
 
 def cmd_journal_show(args: argparse.Namespace) -> int:
-    from datetime import datetime, timezone
 
     from rich.console import Console
     from rich.table import Table

@@ -33,7 +33,6 @@ from drivers.base import (
     DeviceError,
     DeviceTimeout,
     PlanError,
-    Unreachable,
 )
 from drivers.registry import DriverContext, open_device
 

@@ -13,7 +13,6 @@ from typing import Callable
 
 import numpy as np
 import shapely
-from shapely import affinity
 from shapely.geometry import Point, Polygon, box
 
 from cellctl import geometry

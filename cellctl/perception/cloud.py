@@ -118,67 +118,6 @@ class Registration:
     T_correction: np.ndarray  # applied to the view's base-frame cloud (and camera pose)
 
 
-def icp_point_to_plane(src: np.ndarray, dst: np.ndarray, dst_normals: np.ndarray, max_distance: float,
-                       iterations: int = 40, damping: float = 1e-3) -> np.ndarray:
-    """Point-to-plane ICP from the identity, damped: each step solves the linearised problem
-    with a small ridge on the motion, scaled to the cloud, so directions the geometry cannot pin
-    down (sliding along a cylinder's axis, across a flat panel) stay where the robot's pose put
-    them instead of wandering. Returns the 4x4 correction for ``src``."""
-    from scipy.spatial import cKDTree
-
-    tree = cKDTree(dst)
-    c = src.mean(axis=0)
-    L = max(float(np.linalg.norm(src - c, axis=1).max()), 1e-3)
-    S = np.diag([L] * 3 + [1.0] * 3)  # rotation as arc length at the cloud's size
-    Si = np.linalg.inv(S)
-    T = np.eye(4)
-    for _ in range(iterations):
-        p = geometry.transform_points(T, src)
-        d, j = tree.query(p, distance_upper_bound=max_distance)
-        ok = np.isfinite(d)
-        if ok.sum() < 6:
-            break
-        pk, q, n = p[ok] - c, dst[j[ok]] - c, dst_normals[j[ok]]
-        A = np.hstack([np.cross(pk, n), n])  # d(residual)/d(rotation about c, translation)
-        r = np.einsum("ij,ij->i", q - pk, n)
-        Hs = Si @ (A.T @ A) @ Si
-        mu = damping * float(np.linalg.eigvalsh(Hs).max())
-        xi = Si @ np.linalg.solve(Hs + mu * np.eye(6), Si @ (A.T @ r))
-        dT = np.eye(4)
-        dT[:3, :3] = geometry.rotvec_to_matrix(xi[:3])
-        dT[:3, 3] = xi[3:] + c - dT[:3, :3] @ c
-        T = dT @ T
-        if np.linalg.norm(xi[3:]) < 1e-7 and np.linalg.norm(xi[:3]) < 1e-8:
-            break
-    return T
-
-
-@dataclass(frozen=True)
-class Registration:
-    view: int
-    fitness: float
-    rmse: float
-    T_correction: np.ndarray  # applied to the view's base-frame cloud (and camera pose)
-
-
-def _observable_part(T: np.ndarray, information: np.ndarray, points: np.ndarray, ratio: float = 0.02) -> np.ndarray:
-    """Keep only the part of an ICP correction that the geometry pins down. Sliding along a
-    cylinder's axis or across a flat panel leaves point-to-plane ICP free to wander; in those
-    directions the robot's pose is the better estimate, so the correction is dropped there."""
-    L = max(float(np.linalg.norm(points - points.mean(axis=0), axis=1).max()), 1e-3)
-    S = np.diag([L, L, L, 1.0, 1.0, 1.0])  # rotations as arc lengths at the cloud's size: one unit
-    Si = np.linalg.inv(S)
-    info = Si @ np.asarray(information) @ Si
-    w, V = np.linalg.eigh(info)
-    keep = w >= ratio * w.max()
-    xi = S @ np.concatenate([geometry.matrix_to_rotvec(T[:3, :3]), T[:3, 3]])
-    xi = Si @ (V @ (keep * (V.T @ xi)))
-    out = np.eye(4)
-    out[:3, :3] = geometry.rotvec_to_matrix(xi[:3])
-    out[:3, 3] = xi[3:]
-    return out
-
-
 def register_views(clouds: list[np.ndarray], max_distance: float, min_fitness: float,
                    sources: list[str] | None = None, voxel: float = 0.002) -> list[Registration]:
     """Refine each view against the views before it, from their robot-pose alignment, by

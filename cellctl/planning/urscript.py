@@ -30,7 +30,7 @@ def urscript(plan: Plan, T_flange_laser: np.ndarray, speed: float, acceleration:
     if done_input is not None:
         lines += [
             "    sleep(0.05)",
-            f"    t = 0.0",
+            "    t = 0.0",
             f"    while not get_standard_digital_in({done_input}):",
             "      sleep(0.01)",
             "      t = t + 0.01",

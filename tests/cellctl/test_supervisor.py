@@ -2,7 +2,6 @@
 
 import time
 
-import pytest
 
 from cellctl.machine import State
 from cellctl.sim import run_job

@@ -1,6 +1,5 @@
 import numpy as np
 import pytest
-from dataclasses import replace
 
 from cellctl import geometry
 from cellctl.perception import cloud
