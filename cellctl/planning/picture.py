@@ -106,7 +106,7 @@ def draw_plan_3d(plan: Plan, path: str | Path, cloud: np.ndarray | None = None) 
     ax = fig.add_subplot(projection="3d")
     if cloud is not None and len(cloud):
         sel = cloud[:: max(1, len(cloud) // 6000)]
-        ax.scatter(sel[:, 0], sel[:, 1], sel[:, 2], s=0.3, c="#888888", alpha=0.4)
+        ax.scatter(sel[:, 0], sel[:, 1], sel[:, 2], s=0.6, c="#555555", alpha=0.5, depthshade=False)
     T = np.array([t.T_base_tool() for t in tiles])
     ops = T[:, :3, 3]
     beams = T[:, :3, 2] * plan.focal_length
@@ -119,6 +119,10 @@ def draw_plan_3d(plan: Plan, path: str | Path, cloud: np.ndarray | None = None) 
     ax.set_xlim(mid[0] - span, mid[0] + span)
     ax.set_ylim(mid[1] - span, mid[1] + span)
     ax.set_zlim(mid[2] - span, mid[2] + span)
+    n = -beams.mean(axis=0)
+    n /= np.linalg.norm(n)
+    # look across the beams from the side, a little from the laser's side, so they show their length
+    ax.view_init(elev=25.0, azim=float(np.degrees(np.arctan2(n[1], n[0]))) + 60.0)
     ax.set_xlabel("x base (m)")
     ax.set_ylabel("y base (m)")
     ax.set_zlabel("z base (m)")
