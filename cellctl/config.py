@@ -119,6 +119,7 @@ class PlanSection(Section):
     passes: int = Field(1, ge=1)
     clip: bool = True  # per-tile clip polygons; false for heads with one fixed pattern
     max_split_depth: int = Field(3, ge=0, le=6)
+    edge_margin: float = Field(0.0005, ge=0, le=0.005)  # metres ablated past the outline
     approval: Literal["operator", "auto"] = "operator"
 
 

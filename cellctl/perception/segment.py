@@ -171,7 +171,10 @@ def _background_plane(P: np.ndarray, valid: np.ndarray, prompt: tuple[int, int],
     # average the distance over a small window: the plane test then beats the pixel noise
     dist_s = _box_mean(np.where(valid, dist, np.float32(0)), valid, 2)
     tol_s = max(0.0008, 0.8 * noise)  # the 5x5 mean has a fifth of the pixel noise
-    return valid & (np.abs(dist_s) < tol_s)
+    plane = valid & (np.abs(dist_s) < tol_s)
+    # next to a step the window mixes part and plane: take the plane's own pixels there too
+    near = valid & (np.abs(dist) < max(0.001, 3.0 * noise))
+    return plane | (ndimage.binary_dilation(plane, iterations=3) & near)
 
 
 def _box_mean(values: np.ndarray, valid: np.ndarray, r: int) -> np.ndarray:
@@ -218,12 +221,14 @@ def _nearest_region(labels: np.ndarray, pixel: tuple[int, int], min_size: int,
     u, v = pixel
     sizes = np.bincount(labels.ravel())
     best: tuple[float, int] | None = None
+    biggest = 0
     for k in np.argsort(-sizes[1:])[:20] + 1:
-        if sizes[k] < min_size:
+        if sizes[k] < max(min_size, 0.1 * biggest):
             break
         ck = labels == k
         if exclude is not None and (ck & exclude).any() or _touching_sides(ck) >= 3:
             continue
+        biggest = max(biggest, int(sizes[k]))
         vv, uu = np.nonzero(ck)
         d = float(np.min((vv - v) ** 2 + (uu - u) ** 2))
         if best is None or d < best[0]:

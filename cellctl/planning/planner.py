@@ -48,6 +48,7 @@ class PlanParams:
     focus_samples: int = 7
     min_tile_area: float = 0.002  # of the square: a tile covering less part than this is dropped
     gap_fill: bool = True
+    edge_margin: float = 0.0005  # ablate this far past the outline, so its uncertainty leaves no paint
 
     @property
     def pitch(self) -> float:
@@ -60,6 +61,7 @@ class PlanParams:
             focal_length=config.laser.focal_length, depth_of_field=config.laser.depth_of_field,
             clip=config.plan.clip, order=config.plan.order, passes=config.plan.passes,
             max_split_depth=config.plan.max_split_depth, up=tuple(config.frames.up),
+            edge_margin=config.plan.edge_margin,
             workspace_min=tuple(config.limits.workspace_min), workspace_max=tuple(config.limits.workspace_max),
         )
 
@@ -538,6 +540,11 @@ def plan_surface(surface: Surface, params: PlanParams, reach: ReachCheck | None 
     if surface.domain is None or surface.domain.is_empty:
         raise PlanError("the surface model has no outline to plan on")
     t0 = time.perf_counter()
+    measured = surface
+    if params.edge_margin > 0:  # plan on the outline grown by the margin, measure on the outline
+        from dataclasses import replace as _replace
+
+        surface = _replace(surface, domain=surface.domain.buffer(params.edge_margin, join_style="mitre"))
     s_dir, t_dir = grid_axes(surface, np.asarray(params.up), np.asarray(params.robot_base))
     grid, info = grid_tiles(surface, params, s_dir, t_dir)
     t1 = time.perf_counter()
@@ -545,7 +552,7 @@ def plan_surface(surface: Surface, params: PlanParams, reach: ReachCheck | None 
     t2 = time.perf_counter()
 
     spacing = max(0.002, params.tile_size / 25, np.sqrt(surface.domain.area / sample_budget))
-    samples = sample_part(surface, spacing)
+    samples = sample_part(measured, spacing)
     if params.gap_fill and tiles:
         extra, bad = fill_gaps(surface, samples, tiles, params, s_dir, t_dir)
         tiles += extra
@@ -594,7 +601,7 @@ def plan_surface(surface: Surface, params: PlanParams, reach: ReachCheck | None 
                 clip=None if t.clip is None else tuple((float(a), float(b)) for a, b in t.clip),
                 focus_offset=float(t.focus_offset), focus_error=float(t.focus_error), area=float(t.on_part),
             ))
-    outer, holes = _outline_rings(surface)
+    outer, holes = _outline_rings(measured)
     _log.info("plan ready", tiles=len(final), passes=params.passes, rejected=len(rejected),
               coverage=metrics["coverage"], seconds=metrics["timing_s"]["total"])
     return Plan(
