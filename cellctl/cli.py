@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import argparse
+import getpass
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -182,6 +184,111 @@ def _ts(t: float) -> str:
     return datetime.fromtimestamp(t, timezone.utc).strftime("%Y-%m-%d %H:%M:%S.%f")[:-3]
 
 
+def cmd_run(args: argparse.Namespace) -> int:
+    from cellctl import log
+    from cellctl.daemon import Daemon
+
+    loaded = _load(args)
+    log.configure(args.log_level or loaded.config.log.level, loaded.config.log.format)
+    return Daemon(loaded).run()
+
+
+def _add_client_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--cell", default=os.environ.get("CELLCTL_CELL"),
+                   help="cell id (default: $CELLCTL_CELL, else the one cell on the network)")
+    p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
+                   help="Zenoh endpoint of a cell or router (default tcp/127.0.0.1:7447; repeatable)")
+    p.add_argument("--zenoh-config", type=Path, default=os.environ.get("CELLCTL_ZENOH_CONFIG") or None,
+                   help="Zenoh JSON5 file with this client's credentials and TLS (default: $CELLCTL_ZENOH_CONFIG)")
+    p.add_argument("--mode", choices=["client", "peer"], default=None, help="Zenoh mode (default: client)")
+    p.add_argument("--timeout", type=float, default=5.0, help="seconds to wait for a reply (default 5)")
+
+
+def _client(args: argparse.Namespace):
+    from cellctl.hmi.client import HmiClient
+
+    return HmiClient.connect(args.connect or None, mode=args.mode, zenoh_config=args.zenoh_config, timeout=args.timeout)
+
+
+def _login_name() -> str:
+    try:
+        return getpass.getuser()
+    except (KeyError, OSError):
+        return "cellctl"
+
+
+def _pick_cell(client, wanted: str | None) -> str:
+    if wanted:
+        return wanted
+    cells = client.cells()
+    if len(cells) == 1:
+        return cells[0]
+    if not cells:
+        raise CellError("no cell is alive on this network (see --connect, --zenoh-config)")
+    raise CellError(f"{len(cells)} cells on this network ({', '.join(cells)}): pick one with --cell")
+
+
+def _command_args(command: str, pairs: list[str], body: str | None) -> dict:
+    """KEY=VALUE pairs (values in TOML, dotted keys nest) or one JSON object, as the command's arguments."""
+    from cellctl.config import parse_override
+
+    if body is not None:
+        try:
+            args = json.loads(body)
+        except json.JSONDecodeError as exc:
+            raise CellError(f"--json: not JSON: {exc.msg} at column {exc.colno}") from None
+        if not isinstance(args, dict):
+            raise CellError("--json: must be a JSON object")
+    else:
+        args = {}
+    for text in pairs:
+        if "=" not in text:
+            raise CellError(f"{text!r}: arguments are KEY=VALUE, e.g. tile=12 decision=skip")
+        path, value = parse_override(text)
+        node = args
+        for part in path[:-1]:
+            node = node.setdefault(part, {})
+            if not isinstance(node, dict):
+                raise CellError(f"{text!r}: {part} is not an object")
+        node[path[-1]] = value
+    if command == "load" and "job" not in args:  # shorthand: cellctl ctl load name=panel
+        args = {"job": args}
+    return args
+
+
+def cmd_ctl(args: argparse.Namespace) -> int:
+    body = _command_args(args.name, args.args, args.json)
+    with _client(args) as client:
+        cell = _pick_cell(client, args.cell)
+        reply = client.command(cell, args.name, body, args.operator)
+    print(json.dumps(reply, indent=2, default=str))
+    return 0 if reply.get("ok") else 1
+
+
+def cmd_status(args: argparse.Namespace) -> int:
+    import queue
+
+    with _client(args) as client:
+        replies = client.status(args.cell)
+        if not args.watch:
+            if not replies:
+                raise CellError(f"no reply from {'cell ' + args.cell if args.cell else 'any cell'} within {args.timeout:g} s")
+            print(json.dumps(replies[0] if args.cell else replies, indent=2, default=str))
+            return 0
+        inbox: queue.Queue = queue.Queue()
+        client.watch(lambda kind, msg: inbox.put({"kind": kind, **msg}), args.cell)
+        for r in replies:
+            print(json.dumps({"kind": "status", **r}, default=str), flush=True)
+        seen = 0
+        try:
+            while args.count is None or seen < args.count:
+                print(json.dumps(inbox.get(), default=str), flush=True)
+                seen += 1
+        except KeyboardInterrupt:
+            pass
+    return 0
+
+
 def cmd_fake(args: argparse.Namespace) -> int:
     from fakes.servers import run_standalone
 
@@ -235,6 +342,30 @@ def build_parser() -> argparse.ArgumentParser:
     pc.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
     pc.add_argument("--json", action="store_true", help="print the resolved config as JSON")
     pc.set_defaults(handler=cmd_config_check)
+
+    p = sub.add_parser("run", help="the cell daemon: supervisor, Zenoh HMI, systemd notify (Type=notify)")
+    _add_config_args(p)
+    p.set_defaults(handler=cmd_run)
+
+    from cellctl.hmi.keys import COMMANDS
+
+    p = sub.add_parser("ctl", help="send one operator command to a running cell over Zenoh",
+                       description="Send one command; prints the reply, exits 1 when the cell refuses it.",
+                       epilog="examples: cellctl ctl reset; cellctl ctl load name=panel; "
+                              "cellctl ctl decide tile=12 decision=skip; cellctl ctl mode mode=maintenance")
+    _add_client_args(p)
+    p.add_argument("--operator", default=os.environ.get("CELLCTL_OPERATOR") or _login_name(),
+                   help="operator name the journal records (default: $CELLCTL_OPERATOR, else the login name)")
+    p.add_argument("--json", default=None, metavar="OBJECT", help="the command's arguments as one JSON object")
+    p.add_argument("name", metavar="COMMAND", choices=COMMANDS, help=", ".join(COMMANDS))
+    p.add_argument("args", nargs="*", metavar="KEY=VALUE", help="the command's arguments (values in TOML)")
+    p.set_defaults(handler=cmd_ctl)
+
+    p = sub.add_parser("status", help="print a running cell's status, or watch its publications")
+    _add_client_args(p)
+    p.add_argument("--watch", action="store_true", help="then print state, progress, events, plans as JSON lines")
+    p.add_argument("--count", type=int, default=None, help="with --watch: stop after this many messages")
+    p.set_defaults(handler=cmd_status)
 
     p = sub.add_parser("fake", help="run a protocol simulator standalone, or write synthetic captures")
     p.add_argument("name", choices=sorted({*SIM_SERVERS, *FAKE_TOOLS}))

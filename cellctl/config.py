@@ -228,8 +228,28 @@ class HmiSection(Section):
     listen: tuple[str, ...] = ("tcp/127.0.0.1:7447",)
     connect: tuple[str, ...] = ()
     multicast_scouting: bool = False
-    zenoh_config: str | None = None  # a Zenoh JSON5 file for auth, TLS and ACL; wins over the keys above
-    progress_rate: float = Field(4.0, gt=0)
+    # a Zenoh JSON5 file for auth, TLS and ACL (absolute paths inside it); the keys above that this
+    # table sets explicitly override the file's, the others are left as the file has them
+    zenoh_config: str | None = None
+    progress_rate: float = Field(4.0, gt=0, le=50)  # Hz, progress publications while a job runs
+    max_payload: int = Field(65536, ge=1024, le=16 * 1024 * 1024)  # bytes a command or query may carry
+    # refuse to start unless zenoh_config authenticates every peer and denies by default
+    require_access_control: bool = False
+
+    @field_validator("listen", "connect")
+    @classmethod
+    def _endpoints(cls, v: tuple[str, ...]) -> tuple[str, ...]:
+        for e in v:
+            if not isinstance(e, str) or "/" not in e or not e.split("/", 1)[0].replace("-", "").isalpha():
+                raise ValueError(f"must be Zenoh endpoints like 'tcp/127.0.0.1:7447' or 'tls/10.0.0.5:7447', got {e!r}")
+        return v
+
+    @model_validator(mode="after")
+    def _locked_needs_file(self) -> "HmiSection":
+        if self.require_access_control and not self.zenoh_config:
+            raise ValueError("require_access_control needs zenoh_config: a Zenoh JSON5 file with "
+                             "transport/auth and access_control (see config/zenoh-cell.example.json5)")
+        return self
 
 
 class CellConfig(Section):
@@ -349,6 +369,12 @@ def format_error(err: dict[str, Any]) -> str:
         return f"{loc}: must be one of {ctx.get('expected')}, got {_describe(got)}"
     if kind == "string_pattern_mismatch":
         return f"{loc}: must match {ctx.get('pattern')}, got {_describe(got)}"
+    if kind in {"string_too_short", "string_too_long"}:
+        n = ctx.get("min_length", ctx.get("max_length"))
+        bound = "at least" if kind == "string_too_short" else "at most"
+        return f"{loc}: must be {bound} {n} character{'s' if n != 1 else ''} long, got {_describe(got)}"
+    if kind == "list_type":
+        return f"{loc}: must be a list, got {_describe(got)}"
     if kind in {"too_short", "too_long"}:
         return f"{loc}: {err['msg'].lower()}"
     if kind == "value_error":

@@ -41,9 +41,8 @@ class SimCell:
         return importlib.import_module("fakes.world").SimWorld.of(self.supervisor.ctx)
 
     def __enter__(self) -> "SimCell":
-        servers = importlib.import_module("fakes.servers")
         try:
-            self.servers = servers.start_servers(self.loaded.config, self.world())
+            self.servers = start_servers(self.supervisor)
             self.supervisor.start()
         except BaseException:
             self.close()
@@ -54,9 +53,8 @@ class SimCell:
         try:
             self.supervisor.shutdown("simulation finished")
         finally:
-            if self.servers:
-                importlib.import_module("fakes.servers").stop_servers(self.servers)
-                self.servers = []
+            stop_servers(self.servers)
+            self.servers = []
             self.journal.close()
 
     def __exit__(self, *exc) -> None:
@@ -70,6 +68,26 @@ class SimCell:
 
     def wait(self, predicate, timeout: float) -> bool:
         return self.supervisor.wait_until(predicate, timeout)
+
+
+def start_servers(supervisor: Supervisor) -> list[Any]:
+    """Start the protocol simulators the config lists under ``sim.servers``, in the supervisor's
+    simulated world, so its real drivers talk to them (`cellctl sim` and `cellctl run`)."""
+    if not supervisor.config.sim.servers:
+        return []
+    world = importlib.import_module("fakes.world").SimWorld.of(supervisor.ctx)
+    return importlib.import_module("fakes.servers").start_servers(supervisor.config, world)
+
+
+def stop_servers(servers: list[Any]) -> None:
+    if servers:
+        importlib.import_module("fakes.servers").stop_servers(servers)
+
+
+def is_simulated(loaded: LoadedConfig) -> bool:
+    """Whether any device is simulated: only then does ``sim.time_scale`` apply."""
+    c = loaded.config
+    return bool(c.sim.servers) or any(str(url).startswith("fake://") for url in c.devices.model_dump().values())
 
 
 def run_job(cell: SimCell, captures: list[str] | None = None, name: str = "sim job", timeout: float = 600.0,

@@ -197,6 +197,12 @@ class Supervisor:
             self.journal.event(self.job.id, "note", f"cellctl stopped during {self.machine.state.label}", durable=True)
         self.devices.close()
 
+    def threads_alive(self) -> dict[str, bool]:
+        """Whether the sequencer and the interlock monitor threads run (the daemon's watchdog)."""
+        monitor = self.monitor._thread
+        return {"sequencer": self._thread is not None and self._thread.is_alive(),
+                "interlock-monitor": monitor is not None and monitor.is_alive()}
+
     def subscribe(self, listener: Listener) -> None:
         self._listeners.append(listener)
 

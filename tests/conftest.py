@@ -89,3 +89,17 @@ def sim_cell(tmp_path, sim_config_path):
         return SimCell(loaded, tmp_path / "out")
 
     return make
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture
+def free_port():
+    """Factory for free loopback TCP ports, so tests never collide with a cell on 7447."""
+    return _free_port
