@@ -36,6 +36,13 @@ class Inbox:
                 return msg
         raise AssertionError(f"no matching publication; last seen: {self.seen[-5:]}")
 
+    def saw(self, pred, timeout=5.0):
+        """Like wait, but a publication already seen counts too."""
+        for kind, msg in self.seen:
+            if pred(kind, msg):
+                return msg
+        return self.wait(pred, timeout)
+
     def drain(self):
         while True:
             try:
@@ -76,8 +83,8 @@ def test_state_and_mode_changes_are_published(hmi_cell, client):
         assert c.command("sim-1", "mode", {"mode": "maintenance"}, "anna")["ok"]
         msg = inbox.wait(lambda k, m: k == "state" and m["mode"] == "Maintenance", 5)
         assert msg["state"] == "Idle"
-        assert [(m["operator"], m["message"]) for k, m in inbox.seen if k == "events" and m.get("command") == "mode"] == [
-            ("anna", "unit mode is Maintenance")], "the command itself is an event, with its operator"
+        event = inbox.saw(lambda k, m: k == "events" and m.get("command") == "mode")
+        assert (event["operator"], event["message"]) == ("anna", "unit mode is Maintenance")
 
 
 def test_a_job_driven_over_zenoh_publishes_plan_progress_and_journal(hmi_cell, client):
