@@ -13,6 +13,7 @@ checkpointed, exit 0. An unfinished job stays in the journal and is reopened at 
 
 from __future__ import annotations
 
+import faulthandler
 import signal
 import threading
 import time
@@ -59,6 +60,7 @@ class Daemon:
         if install_signals:
             for sig in (signal.SIGTERM, signal.SIGINT):
                 signal.signal(sig, self._on_signal)
+            faulthandler.register(signal.SIGUSR1, all_threads=True)  # kill -USR1: every thread's stack to the log
         t0 = time.monotonic()
         code = EXIT_OK
         try:

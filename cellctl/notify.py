@@ -14,6 +14,8 @@ from cellctl import log
 
 _log = log.get(__name__)
 
+SEND_TIMEOUT = 0.2  # seconds
+
 
 class Notifier:
     """Talks to systemd when started by it (``$NOTIFY_SOCKET`` set); a no-op otherwise."""
@@ -39,6 +41,7 @@ class Notifier:
         data = "\n".join(f.replace("\n", " ") for f in fields).encode()
         try:
             with socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM | socket.SOCK_CLOEXEC) as s:
+                s.settimeout(SEND_TIMEOUT)  # a reader that does not read must not hang the main loop
                 s.connect(addr)
                 s.sendall(data)
             return True

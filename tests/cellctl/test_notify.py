@@ -4,6 +4,7 @@ import os
 import secrets
 import socket
 import tempfile
+import time
 from pathlib import Path
 
 import pytest
@@ -62,3 +63,16 @@ def test_watchdog_interval_is_half_of_watchdog_usec():
     assert watchdog_interval({}) is None
     assert watchdog_interval({"WATCHDOG_USEC": "garbage"}) is None
     assert watchdog_interval({"WATCHDOG_USEC": "0"}) is None
+
+
+def test_a_reader_that_does_not_read_never_blocks_the_sender(listener):
+    sock, path = listener
+    n = Notifier(path)
+    for i in range(10_000):  # until the socket's buffer is full
+        t0 = time.monotonic()
+        if not n.status(f"Execute, tile {i} " + "x" * 500):
+            break
+    else:
+        pytest.fail("the receive buffer never filled")
+    assert time.monotonic() - t0 < 1.0, "gave up after SEND_TIMEOUT, not never"
+    assert sock.recv(4096).startswith(b"STATUS=Execute, tile 0 ")
