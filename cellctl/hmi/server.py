@@ -48,7 +48,7 @@ def _is_wildcard(key: str) -> bool:
 
 class HmiServer:
     def __init__(self, supervisor, conf: zenoh.Config, *, max_payload: int = MAX_PAYLOAD,
-                 progress_rate: float = 4.0, endpoint: str = ""):
+                 progress_rate: float = 4.0, endpoint: str = "", max_queued: int = 256):
         self.sup = supervisor
         self.conf = conf
         self.keys = CellKeys(supervisor.config.cell.id)
@@ -56,7 +56,7 @@ class HmiServer:
         self.progress_period = 1.0 / progress_rate
         self.endpoint = endpoint  # for messages only
         self.session: zenoh.Session | None = None
-        self._inbox: queue.Queue = queue.Queue(maxsize=256)
+        self._inbox: queue.Queue = queue.Queue(maxsize=max_queued)
         self._outbox: queue.Queue = queue.Queue(maxsize=4096)
         self._threads: list[threading.Thread] = []
         self._pubs: dict[str, zenoh.Publisher] = {}
@@ -155,7 +155,7 @@ class HmiServer:
             self._inbox.put_nowait((handler, query))
         except queue.Full:
             try:
-                query.reply_err(dumps({"ok": False, "error": "cell busy: too many requests queued, try again"}), encoding=JSON)
+                self._reply_err(query, "cell busy: too many requests queued, try again")
             finally:
                 query.drop()
 
@@ -174,8 +174,11 @@ class HmiServer:
             self._busy_since = None
             self.handled += 1
 
-    def _reply(self, query: zenoh.Query, key: str, obj: Any) -> None:
-        query.reply(key, dumps(obj), encoding=JSON)
+    def _reply(self, query: zenoh.Query, key: str, obj: dict) -> None:
+        query.reply(key, dumps({"cell": self.keys.cell, **obj}), encoding=JSON)
+
+    def _reply_err(self, query: zenoh.Query, error: str) -> None:
+        query.reply_err(dumps({"cell": self.keys.cell, "ok": False, "error": error}), encoding=JSON)
 
     def _command(self, name: str) -> Callable[[zenoh.Query], None]:
         key = self.keys.cmd(name)
@@ -199,7 +202,7 @@ class HmiServer:
                 else:
                     reply = self.sup.run_command(name, args, operator)
             reply.setdefault("state", self.sup.machine.state.label)
-            self._reply(query, key, {"cell": self.keys.cell, "command": name, **reply})
+            self._reply(query, key, {"command": name, **reply})
 
         return answer
 
@@ -210,8 +213,7 @@ class HmiServer:
         if name in COMMANDS:
             return  # its own queryable answers
         if _is_wildcard(key):
-            query.reply_err(dumps({"ok": False, "error": f"{key}: commands go to one exact key, e.g. "
-                                                          f"{self.keys.cmd('start')}; nothing was done"}), encoding=JSON)
+            self._reply_err(query, f"{key}: commands go to one exact key, e.g. {self.keys.cmd('start')}; nothing was done")
             return
         self._reply(query, key, {"ok": False, "error": f"unknown command {name!r}; known: {', '.join(sorted(COMMANDS))}",
                                  "state": self.sup.machine.state.label})
@@ -242,8 +244,7 @@ class HmiServer:
     def _plan_png(self, query: zenoh.Query) -> None:
         png = self._picture()
         if png is None:
-            query.reply_err(dumps({"ok": False, "error": "no plan picture: the current job has not been planned"}),
-                            encoding=JSON)
+            self._reply_err(query, "no plan picture: the current job has not been planned")
         else:
             query.reply(self.keys.plan_png, png, encoding=PNG)
 
@@ -261,7 +262,7 @@ class HmiServer:
         if not job_id or _is_wildcard(key):
             jobs = [{"id": r.id, "name": r.name, "status": r.status, "created": r.created, "updated": r.updated,
                      "tiles": j.tile_counts(r.id)} for r in j.jobs(limit=limit)]
-            self._reply(query, self.keys.journal, {"ok": True, "cell": self.keys.cell, "jobs": jobs})
+            self._reply(query, self.keys.journal, {"ok": True, "jobs": jobs})
             return
         try:
             rec = j.job(job_id)
@@ -275,15 +276,14 @@ class HmiServer:
                 break
         tiles = j.tiles(job_id)
         self._reply(query, key, {
-            "ok": True, "cell": self.keys.cell, "job": {"id": rec.id, "name": rec.name, "status": rec.status,
+            "ok": True, "job": {"id": rec.id, "name": rec.name, "status": rec.status,
                                                         "created": rec.created, "updated": rec.updated, "spec": rec.spec},
             "tiles": j.tile_counts(job_id), "in_doubt": [t.seq for t in tiles if t.state == "in_doubt"],
             "events": events, "next_after": events[-1]["id"] if len(events) >= limit else None,
         })
 
     def _schema(self, query: zenoh.Query) -> None:
-        self._reply(query, self.keys.schema, {"ok": True, "cell": self.keys.cell, "max_payload": self.max_payload,
-                                              "commands": json_schemas()})
+        self._reply(query, self.keys.schema, {"ok": True, "max_payload": self.max_payload, "commands": json_schemas()})
 
     # --- publications ----------------------------------------------------------------------------
     def _on_supervisor(self, kind: str, data: dict) -> None:

@@ -207,3 +207,32 @@ def test_closing_the_server_takes_the_cell_off_the_network(hmi_cell, client):
         server.close()
         inbox.wait(lambda k, m: k == "alive" and m == {"cell": "sim-1", "alive": False}, 5)
         assert cell.supervisor.machine.state == State.STOPPED
+
+
+def test_a_flood_gets_busy_replies_at_once_and_the_worker_goes_on(sim_cell, free_port, client):
+    from cellctl.hmi.server import HmiServer
+    from cellctl.hmi.zconfig import daemon_config
+
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    with sim_cell(f"hmi.listen=['{ep}']") as cell:
+        release = threading.Event()
+        real_status = cell.supervisor.status
+        cell.supervisor.status = lambda: (release.wait(10), real_status())[1]  # a slow request
+        server = HmiServer(cell.supervisor, daemon_config(cell.loaded)[0], max_queued=2)
+        server.start()
+        try:
+            with client(ep) as c:
+                replies: queue.Queue = queue.Queue()
+                for _ in range(6):
+                    c.session.get(K.status, lambda r: replies.put(r), timeout=10)
+                early = [replies.get(timeout=5) for _ in range(3)]  # while the worker is held up
+                assert all(r.err is not None and b"cell busy" in r.err.payload.to_bytes() for r in early)
+                release.set()
+                rest = [replies.get(timeout=10) for _ in range(3)]
+                answered = [r for r in early + rest if r.ok is not None]
+                assert 2 <= len(answered) <= 3, "the queue's 2, and the one held up if it was taken yet"
+                assert c.status("sim-1")[0]["ok"]
+                assert server.health() == ""
+        finally:
+            release.set()
+            server.close()
