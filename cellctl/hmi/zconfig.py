@@ -56,6 +56,10 @@ def daemon_config(loaded: LoadedConfig) -> tuple[zenoh.Config, str]:
         conf.insert_json5("connect/endpoints", json.dumps(list(hmi.connect)))
     if "multicast_scouting" in explicit:
         conf.insert_json5("scouting/multicast/enabled", json.dumps(hmi.multicast_scouting))
+    if not hmi.zenoh_config:
+        # HMIs reach a cell over the network: no shared-memory pool (tens of MiB once a large
+        # reply goes to a client on the same machine)
+        conf.insert_json5("transport/shared_memory/enabled", "false")
     if _get(conf, "transport/link/rx/max_message_size") == ZENOH_DEFAULT_MAX_MESSAGE:
         # nothing a cell receives is large: do not let a peer make it buffer a gigabyte
         conf.insert_json5("transport/link/rx/max_message_size", str(max(1 << 20, 4 * hmi.max_payload)))
