@@ -194,6 +194,7 @@ def test_a_whole_job_driven_over_zenoh_with_hold_and_unhold(daemons, tmp_path):
         assert final["job"]["status"] == "complete" and final["tiles"] == {"done": at_hold["tiles"]}
         commands = [(e["data"]["operator"], e["data"]["command"]) for e in final["events"] if e["kind"] == "command"]
         assert commands == [("anna", c) for c in ("load", "start", "approve", "hold", "unhold")]
+        inbox.wait(lambda k, m: k == "progress" and m.get("job") == job and m["tile"] == at_hold["tiles"], 10)
         progress = [m["tile"] for k, m in inbox.drain() if k == "progress" and m.get("job") == job]
         assert progress == sorted(progress) and progress[-1] == at_hold["tiles"] and len(set(progress)) > 5
     assert d.notify.wait(lambda m: m.startswith("STATUS=Complete"), 5)

@@ -110,9 +110,11 @@ def test_a_job_driven_over_zenoh_publishes_plan_progress_and_journal(hmi_cell, c
         assert 5 <= len(waiting) <= 15, len(waiting)
         assert c.command("sim-1", "approve", operator="anna")["ok"]
         inbox.wait(lambda k, m: k == "state" and m["state"] == "Complete", 60)
+        total = plan["plan"]["tiles"]
+        # publications on different keys may arrive in another order than they were sent
+        inbox.saw(lambda k, m: k == "progress" and m.get("job") == job and m["tile"] == len(total), 10)
         progress = [m for k, m in inbox.drain() if k == "progress" and m.get("job") == job]
         tiles = [m["tile"] for m in progress]
-        total = plan["plan"]["tiles"]
         assert tiles == sorted(tiles) and tiles[-1] == len(total) > 0, "tile n of N, never backwards"
         assert {m["tiles"] for m in progress if m["phase"] == "tiles"} == {len(total)}
         jobs = c.request(K.journal)
