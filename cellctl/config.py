@@ -232,7 +232,7 @@ class HmiSection(Section):
     # table sets explicitly override the file's, the others are left as the file has them
     zenoh_config: str | None = None
     progress_rate: float = Field(4.0, gt=0, le=50)  # Hz, progress publications while a job runs
-    max_payload: int = Field(65536, ge=1024, le=16 * 1024 * 1024)  # bytes a command or query may carry
+    max_payload: int = Field(65536, ge=1024, le=16 * 1024 * 1024)  # bytes a command may carry
     # refuse to start unless zenoh_config authenticates every peer and denies by default
     require_access_control: bool = False
 

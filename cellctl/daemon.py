@@ -45,7 +45,6 @@ class Daemon:
         self.journal: Journal | None = None
         self.servers: list[Any] = []
         self._devices_up = False
-        self.started = threading.Event()  # READY was sent (for in-process tests)
 
     def request_stop(self, reason: str) -> None:
         if self.stop_reason is None:
@@ -62,24 +61,25 @@ class Daemon:
                 signal.signal(sig, self._on_signal)
             faulthandler.register(signal.SIGUSR1, all_threads=True)  # kill -USR1: every thread's stack to the log
         t0 = time.monotonic()
-        code = EXIT_OK
         try:
             self._start()
-        except (CellError, OSError) as exc:
-            _log.error("cellctl did not start", error=str(exc))
+        except Exception as exc:  # whatever failed, what did start is stopped safely
+            _log.error("cellctl did not start", error=str(exc), exc_info=not isinstance(exc, (CellError, OSError)))
             self.notifier.status(f"failed to start: {exc}")
             self._close(f"start failed: {exc}")
             return EXIT_START_FAILED
         self.notifier.ready(self._status_text())
-        self.started.set()
         _log.info("cellctl ready", cell=self.config.cell.id, seconds=round(time.monotonic() - t0, 3),
                   journal=str(self.journal.path), watchdog_s=self.watchdog)
-        why = self._loop()
+        try:
+            why = self._loop()
+        except Exception as exc:
+            _log.exception("main loop failed")
+            why = f"main loop failed: {exc}"
         if why:
-            code = EXIT_UNHEALTHY
             self.request_stop(why)
         self._close(self.stop_reason or "stopped")
-        return code
+        return EXIT_UNHEALTHY if why else EXIT_OK
 
     def _start(self) -> None:
         from cellctl.sim import is_simulated, start_servers
@@ -154,25 +154,25 @@ class Daemon:
     def _close(self, reason: str) -> None:
         """Everything that was started, in the safe order; each step tried whatever the others do."""
         self.notifier.stopping(f"stopping: {reason}")
-        sup = self.supervisor
-        if self.hmi is not None:
-            self.hmi.stop_commands()
+        sup, hmi = self.supervisor, self.hmi
+        _log.info("cellctl stopping", reason=reason)
+        if hmi is not None:
+            _step("refuse commands", hmi.stop_commands)
         if sup is not None:
-            _log.info("cellctl stopping", reason=reason)
             if self._devices_up:
-                sup.safe_stop(reason)
-                self._record_stop(reason)
-            sup.shutdown(reason)
-        if self.hmi is not None:
-            self.hmi.close()  # after the supervisor: its last state and events still go out
+                _step("safe stop", sup.safe_stop, reason)
+                _step("record the stop", self._record_stop, reason)
+            _step("supervisor shutdown", sup.shutdown, reason)
+        if hmi is not None:
+            _step("HMI close", hmi.close)  # after the supervisor: its last state and events still go out
             self.hmi = None
         if self.servers:
             from cellctl.sim import stop_servers
 
-            stop_servers(self.servers)
+            _step("simulators stop", stop_servers, self.servers)
             self.servers = []
         if self.journal is not None:
-            self.journal.close()
+            _step("journal close", self.journal.close)
         _log.info("cellctl stopped", reason=reason)
 
     def _record_stop(self, reason: str) -> None:
@@ -199,3 +199,10 @@ class Daemon:
         except CellError as exc:
             _log.error("could not journal the stop", error=str(exc))
         (_log.info if off else _log.error)("safe stop checked", **data)
+
+
+def _step(what: str, fn, *args) -> None:
+    try:
+        fn(*args)
+    except Exception:
+        _log.exception("stopping: step failed", step=what)

@@ -48,13 +48,13 @@ def _is_wildcard(key: str) -> bool:
 
 class HmiServer:
     def __init__(self, supervisor, conf: zenoh.Config, *, max_payload: int = MAX_PAYLOAD,
-                 progress_rate: float = 4.0, endpoint: str = "", max_queued: int = 256):
+                 progress_rate: float = 4.0, source: str = "", max_queued: int = 256):
         self.sup = supervisor
         self.conf = conf
         self.keys = CellKeys(supervisor.config.cell.id)
         self.max_payload = max_payload
         self.progress_period = 1.0 / progress_rate
-        self.endpoint = endpoint  # for messages only
+        self.source = source  # where the Zenoh config came from, for messages
         self.session: zenoh.Session | None = None
         self._inbox: queue.Queue = queue.Queue(maxsize=max_queued)
         self._outbox: queue.Queue = queue.Queue(maxsize=4096)
@@ -65,7 +65,6 @@ class HmiServer:
         self._accepting = False
         self._closed = False
         self._busy_since: float | None = None
-        self.handled = 0  # queries answered, for the watchdog and the benches
         self.dropped = 0  # publications dropped because the publisher fell behind
 
     @classmethod
@@ -74,14 +73,14 @@ class HmiServer:
 
         conf, source = daemon_config(loaded)
         hmi = loaded.config.hmi
-        return cls(supervisor, conf, max_payload=hmi.max_payload, progress_rate=hmi.progress_rate, endpoint=source)
+        return cls(supervisor, conf, max_payload=hmi.max_payload, progress_rate=hmi.progress_rate, source=source)
 
     # --- lifecycle -------------------------------------------------------------------------------
     def start(self) -> None:
         try:
             self.session = zenoh.open(self.conf)
         except zenoh.ZError as exc:
-            raise CellError(f"HMI: cannot open the Zenoh session ({self.endpoint}): {str(exc).splitlines()[0]}") from None
+            raise CellError(f"HMI: cannot open the Zenoh session ({self.source}): {str(exc).splitlines()[0]}") from None
         try:
             self._declare()
         except BaseException:
@@ -172,7 +171,6 @@ class HmiServer:
             except Exception:  # whatever a request does, the worker goes on
                 _log.exception("HMI request failed", key=str(getattr(query, "key_expr", "?")))
             self._busy_since = None
-            self.handled += 1
 
     def _reply(self, query: zenoh.Query, key: str, obj: dict) -> None:
         query.reply(key, dumps({"cell": self.keys.cell, **obj}), encoding=JSON)
