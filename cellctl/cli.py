@@ -230,7 +230,7 @@ def _pick_cell(client, wanted: str | None) -> str:
 
 def _command_args(command: str, pairs: list[str], body: str | None) -> dict:
     """KEY=VALUE pairs (values in TOML, dotted keys nest) or one JSON object, as the command's arguments."""
-    from cellctl.config import parse_override
+    from cellctl.config import apply_overrides
 
     if body is not None:
         try:
@@ -241,16 +241,7 @@ def _command_args(command: str, pairs: list[str], body: str | None) -> dict:
             raise CellError("--json: must be a JSON object")
     else:
         args = {}
-    for text in pairs:
-        if "=" not in text:
-            raise CellError(f"{text!r}: arguments are KEY=VALUE, e.g. tile=12 decision=skip")
-        path, value = parse_override(text)
-        node = args
-        for part in path[:-1]:
-            node = node.setdefault(part, {})
-            if not isinstance(node, dict):
-                raise CellError(f"{text!r}: {part} is not an object")
-        node[path[-1]] = value
+    args = apply_overrides(args, pairs, what="argument", example="tile=12 decision=skip")
     if command == "load" and "job" not in args:  # shorthand: cellctl ctl load name=panel
         args = {"job": args}
     return args

@@ -312,12 +312,12 @@ def default_config_path() -> Path:
     return Path(__file__).resolve().parent / "data" / "sim.toml"
 
 
-def parse_override(text: str) -> tuple[list[str], Any]:
+def parse_override(text: str, what: str = "--set", example: str = "laser.tile_size=0.04") -> tuple[list[str], Any]:
     """``laser.tile_size=0.04`` -> (["laser", "tile_size"], 0.04); values are TOML, else strings."""
     key, sep, raw = text.partition("=")
     key = key.strip()
     if not sep or not key:
-        raise ConfigError(f"--set {text!r}: expected KEY=VALUE, e.g. laser.tile_size=0.04")
+        raise ConfigError(f"{what} {text!r}: expected KEY=VALUE, e.g. {example}")
     try:
         value = tomllib.loads(f"v = {raw.strip()}")["v"]
     except tomllib.TOMLDecodeError:
@@ -325,15 +325,17 @@ def parse_override(text: str) -> tuple[list[str], Any]:
     return key.split("."), value
 
 
-def apply_overrides(data: dict[str, Any], overrides: Iterable[str]) -> dict[str, Any]:
+def apply_overrides(data: dict[str, Any], overrides: Iterable[str], what: str = "--set",
+                    example: str = "laser.tile_size=0.04") -> dict[str, Any]:
+    """``data`` with each KEY=VALUE set (dotted keys nest); ``what`` and ``example`` word the errors."""
     data = copy.deepcopy(data)
     for text in overrides:
-        path, value = parse_override(text)
+        path, value = parse_override(text, what, example)
         node = data
         for part in path[:-1]:
             child = node.setdefault(part, {})
             if not isinstance(child, dict):
-                raise ConfigError(f"--set {text!r}: {'.'.join(path[:-1])} is not a table")
+                raise ConfigError(f"{what} {text!r}: {'.'.join(path[:-1])} is not a table")
             node = child
         node[path[-1]] = value
     return data

@@ -4,6 +4,8 @@ an HMI written in Python. Any Zenoh client in any language can do the same with 
 from __future__ import annotations
 
 import json
+import queue
+import time
 from pathlib import Path
 from typing import Any, Callable
 
@@ -123,3 +125,40 @@ class HmiClient:
             callback("alive", {"cell": cell_of(str(s.key_expr)), "alive": s.kind == zenoh.SampleKind.PUT})
 
         self._decls.append(self.session.liveliness().declare_subscriber(k.alive, alive, history=True))
+
+
+class Publications:
+    """A ``watch`` callback that keeps what arrives, for a script or a test to wait on."""
+
+    def __init__(self):
+        self._q: queue.Queue = queue.Queue()
+        self.seen: list[tuple[str, dict]] = []
+
+    def __call__(self, kind: str, msg: dict) -> None:
+        self._q.put((kind, msg))
+
+    def wait(self, pred: Callable[[str, dict], bool], timeout: float = 30.0) -> dict:
+        """The first publication, already seen or arriving within ``timeout``, that ``pred`` accepts.
+        Publications on different keys can arrive in another order than they were sent."""
+        for kind, msg in self.seen:
+            if pred(kind, msg):
+                return msg
+        deadline = time.monotonic() + timeout
+        while True:
+            try:
+                kind, msg = self._q.get(timeout=max(0.0, deadline - time.monotonic()))
+            except queue.Empty:
+                raise TimeoutError(f"no matching publication within {timeout:g} s; last: {self.seen[-4:]}") from None
+            self.seen.append((kind, msg))
+            if pred(kind, msg):
+                return msg
+
+    def drain(self) -> list[tuple[str, dict]]:
+        """What arrived since the last wait or drain (all of it stays in ``seen``)."""
+        new = []
+        while True:
+            try:
+                new.append(self._q.get_nowait())
+            except queue.Empty:
+                self.seen += new
+                return new

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import json
 import os
-import queue
 import signal
 import socket
 import subprocess
@@ -19,7 +18,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from cellctl.hmi.client import HmiClient
+from cellctl.hmi.client import HmiClient, Publications
 from cellctl.hmi.keys import COMMANDS, CellKeys
 from cellctl.journal import ACTIVE_JOB_STATUSES, Journal
 
@@ -53,13 +52,16 @@ class NotifySocket:
         raise AssertionError(f"no such notification; got {[m for _, m in self.messages][-8:]}")
 
     def drain(self) -> list[str]:
+        """The messages that came since the last wait or drain."""
+        new = []
         self.sock.settimeout(0.05)
         try:
             while True:
-                self.messages.append((time.monotonic(), self.sock.recv(65536).decode()))
+                new.append(self.sock.recv(65536).decode())
         except socket.timeout:
             pass
-        return [m for _, m in self.messages]
+        self.messages += [(time.monotonic(), m) for m in new]
+        return new
 
     def close(self):
         self.sock.close()
@@ -126,37 +128,6 @@ def daemons(tmp_path, free_port):
         d.close()
 
 
-class Inbox:
-    def __init__(self):
-        self.q: queue.Queue = queue.Queue()
-        self.seen: list[tuple[str, dict]] = []
-
-    def __call__(self, kind, msg):
-        self.q.put((kind, msg))
-
-    def wait(self, pred, timeout=60.0):
-        for k, m in self.seen:
-            if pred(k, m):
-                return m
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            try:
-                k, m = self.q.get(timeout=max(0.0, deadline - time.monotonic()))
-            except queue.Empty:
-                break
-            self.seen.append((k, m))
-            if pred(k, m):
-                return m
-        raise AssertionError(f"no such publication; last: {self.seen[-4:]}")
-
-    def drain(self):
-        while True:
-            try:
-                self.seen.append(self.q.get_nowait())
-            except queue.Empty:
-                return self.seen
-
-
 def state_is(name):
     return lambda k, m: k == "state" and m.get("state") == name
 
@@ -167,7 +138,7 @@ def test_a_whole_job_driven_over_zenoh_with_hold_and_unhold(daemons, tmp_path):
     assert ready == "READY=1\nSTATUS=Stopped, mode Production"
     K = CellKeys("sim-1")
     with HmiClient.connect([d.endpoint], timeout=5.0) as c:
-        inbox = Inbox()
+        inbox = Publications()
         c.watch(inbox, "sim-1")
         inbox.wait(lambda k, m: k == "alive" and m["alive"], 10)
         assert c.command("sim-1", "reset", operator="anna")["ok"]
@@ -195,7 +166,8 @@ def test_a_whole_job_driven_over_zenoh_with_hold_and_unhold(daemons, tmp_path):
         commands = [(e["data"]["operator"], e["data"]["command"]) for e in final["events"] if e["kind"] == "command"]
         assert commands == [("anna", c) for c in ("load", "start", "approve", "hold", "unhold")]
         inbox.wait(lambda k, m: k == "progress" and m.get("job") == job and m["tile"] == at_hold["tiles"], 10)
-        progress = [m["tile"] for k, m in inbox.drain() if k == "progress" and m.get("job") == job]
+        inbox.drain()
+        progress = [m["tile"] for k, m in inbox.seen if k == "progress" and m.get("job") == job]
         assert progress == sorted(progress) and progress[-1] == at_hold["tiles"] and len(set(progress)) > 5
     assert d.notify.wait(lambda m: m.startswith("STATUS=Complete"), 5)
     assert d.stop() == 0
@@ -207,7 +179,7 @@ def test_sigterm_mid_job_stops_safely_and_the_job_resumes_after_a_restart(daemon
     d = daemons("sim.time_scale=0.02", "plan.approval='auto'", name="first")
     d.wait_ready()
     with HmiClient.connect([d.endpoint], timeout=5.0) as c:
-        inbox = Inbox()
+        inbox = Publications()
         c.watch(inbox, "sim-1")
         c.command("sim-1", "reset", operator="anna")
         inbox.wait(state_is("Idle"), 10)
@@ -237,7 +209,7 @@ def test_sigterm_mid_job_stops_safely_and_the_job_resumes_after_a_restart(daemon
     again = daemons("sim.time_scale=0.02", name="second", state_dir=state)
     again.wait_ready()
     with HmiClient.connect([again.endpoint], timeout=5.0) as c:
-        inbox = Inbox()
+        inbox = Publications()
         c.watch(inbox, "sim-1")
         status = c.status("sim-1")[0]
         assert status["progress"]["job"] == job and status["progress"]["phase"] == "tiles", status
@@ -301,7 +273,7 @@ def test_two_cells_on_one_network_each_commanded_alone(daemons, tmp_path):
     a.wait_ready()
     b.wait_ready()
     with HmiClient.connect([a.endpoint], timeout=5.0) as hmi:  # connected to cell-a only
-        inbox = Inbox()
+        inbox = Publications()
         hmi.watch(inbox)  # every cell
         for cell in ("cell-a", "cell-b"):
             inbox.wait(lambda k, m, cell=cell: k == "alive" and m == {"cell": cell, "alive": True}, 15)

@@ -33,6 +33,8 @@ def test_ctl_prints_the_reply_and_exits_nonzero_on_refusal(hmi_cell, capsys):
         assert printed(capsys)["error"] == "decide: tile: must be an integer, got 'three'"
         ops = [(e.data["operator"], e.data["command"]) for e in cell.journal.events(None) if e.kind == "command"]
         assert ops == [("anna", c) for c in ("reset", "hold", "mode", "load", "decide")]
+        assert main([*base, "decide", "tile"]) == 2
+        assert "argument 'tile': expected KEY=VALUE, e.g. tile=12 decision=skip" in capsys.readouterr().err
         assert main([*base, "--cell", "sim-9", "--timeout", "0.5", "reset"]) == 2
         assert "no reply from cellctl/sim-9/cmd/reset" in capsys.readouterr().err
 

@@ -8,47 +8,11 @@ import time
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from cellctl.hmi.client import Publications
 from cellctl.hmi.keys import COMMANDS, CellKeys
 from cellctl.machine import State
 
 K = CellKeys("sim-1")
-
-
-class Inbox:
-    """Publications a client receives, for waiting on one that matches."""
-
-    def __init__(self):
-        self.q: queue.Queue = queue.Queue()
-        self.seen: list[tuple[str, dict]] = []
-
-    def __call__(self, kind, msg):
-        self.q.put((kind, msg))
-
-    def wait(self, pred, timeout=30.0):
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            try:
-                kind, msg = self.q.get(timeout=max(0.0, deadline - time.monotonic()))
-            except queue.Empty:
-                break
-            self.seen.append((kind, msg))
-            if pred(kind, msg):
-                return msg
-        raise AssertionError(f"no matching publication; last seen: {self.seen[-5:]}")
-
-    def saw(self, pred, timeout=5.0):
-        """Like wait, but a publication already seen counts too."""
-        for kind, msg in self.seen:
-            if pred(kind, msg):
-                return msg
-        return self.wait(pred, timeout)
-
-    def drain(self):
-        while True:
-            try:
-                self.seen.append(self.q.get_nowait())
-            except queue.Empty:
-                return self.seen
 
 
 def commands_in_journal(cell):
@@ -73,7 +37,7 @@ def test_status_and_commands_carry_the_operator_into_the_journal(hmi_cell, clien
 
 def test_state_and_mode_changes_are_published(hmi_cell, client):
     with hmi_cell() as (cell, server, ep), client(ep) as c:
-        inbox = Inbox()
+        inbox = Publications()
         c.watch(inbox, "sim-1")
         inbox.wait(lambda k, m: k == "alive" and m == {"cell": "sim-1", "alive": True}, 5)
         c.command("sim-1", "reset", operator="anna")
@@ -83,14 +47,14 @@ def test_state_and_mode_changes_are_published(hmi_cell, client):
         assert c.command("sim-1", "mode", {"mode": "maintenance"}, "anna")["ok"]
         msg = inbox.wait(lambda k, m: k == "state" and m["mode"] == "Maintenance", 5)
         assert msg["state"] == "Idle"
-        event = inbox.saw(lambda k, m: k == "events" and m.get("command") == "mode")
+        event = inbox.wait(lambda k, m: k == "events" and m.get("command") == "mode")
         assert (event["operator"], event["message"]) == ("anna", "unit mode is Maintenance")
 
 
 def test_a_job_driven_over_zenoh_publishes_plan_progress_and_journal(hmi_cell, client):
     with hmi_cell("plan.approval='operator'", "hmi.progress_rate=20", "sim.time_scale=0.002") as (cell, server, ep), \
             client(ep) as c:
-        inbox = Inbox()
+        inbox = Publications()
         c.watch(inbox, "sim-1")
         assert c.command("sim-1", "reset", operator="anna")["ok"]
         assert cell.wait(lambda s: s == State.IDLE, 5)
@@ -112,8 +76,9 @@ def test_a_job_driven_over_zenoh_publishes_plan_progress_and_journal(hmi_cell, c
         inbox.wait(lambda k, m: k == "state" and m["state"] == "Complete", 60)
         total = plan["plan"]["tiles"]
         # publications on different keys may arrive in another order than they were sent
-        inbox.saw(lambda k, m: k == "progress" and m.get("job") == job and m["tile"] == len(total), 10)
-        progress = [m for k, m in inbox.drain() if k == "progress" and m.get("job") == job]
+        inbox.wait(lambda k, m: k == "progress" and m.get("job") == job and m["tile"] == len(total), 10)
+        inbox.drain()
+        progress = [m for k, m in inbox.seen if k == "progress" and m.get("job") == job]
         tiles = [m["tile"] for m in progress]
         assert tiles == sorted(tiles) and tiles[-1] == len(total) > 0, "tile n of N, never backwards"
         assert {m["tiles"] for m in progress if m["phase"] == "tiles"} == {len(total)}
@@ -201,7 +166,7 @@ def test_fuzzed_payloads_never_stop_the_server(hmi_cell, client):
 
 def test_closing_the_server_takes_the_cell_off_the_network(hmi_cell, client):
     with hmi_cell() as (cell, server, ep), client(ep) as c:
-        inbox = Inbox()
+        inbox = Publications()
         c.watch(inbox, "sim-1")
         inbox.wait(lambda k, m: k == "alive" and m["alive"], 5)
         server.stop_commands()
