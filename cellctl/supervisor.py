@@ -188,8 +188,8 @@ class Supervisor:
 
     def shutdown(self, reason: str = "shutdown") -> None:
         """Laser off, robot stop, threads joined, devices closed. Safe to call twice."""
+        self._shutdown.set()  # first: the sequencer must not start another move or tile
         self.safe_stop(reason)
-        self._shutdown.set()
         with self._cv:
             self._cv.notify_all()
         if self._thread is not None:
@@ -817,13 +817,21 @@ class Supervisor:
                 return self._gate_closed(why)
             self.journal.tile(job.id, seq, "firing", f"tile #{seq} ({tile.id}) firing")
             self._firing_seq = seq
+            step = "arm"
             try:
                 d.laser_source.emission_on()
                 d.laser.arm()
+                step = "fire"
                 d.laser.fire()
             except CellError as exc:
                 self.laser_off()
-                self._in_doubt(seq, f"laser did not start the tile: {exc}")
+                self._firing_seq = None
+                if step == "arm":  # refused before the fire command: nothing was ablated
+                    self.journal.tile(job.id, seq, "planned", f"tile #{seq} not fired: {exc}", durable=True)
+                else:
+                    self._in_doubt(seq, f"laser did not confirm the fire command: {exc}")
+                if self._await_trip():  # e.g. a door opened as the laser armed: the monitor names it
+                    raise _Interrupted("trip while arming") from None
                 raise _Fault("laser_timeout" if isinstance(exc, DeviceTimeout) else "laser_fault", str(exc)) from None
         try:
             self._await_tile(seq, tile)
@@ -935,6 +943,8 @@ class Supervisor:
         why = d.robot.check_reachable(pose)
         if why:
             raise _Fault("move_timeout", f"pose unreachable: {why}")
+        if self._trip.is_set() or self._shutdown.is_set() or self.machine.state != State.EXECUTE:
+            raise _Interrupted("no move: the job is stopping")
         self.current_target = pose
         d.robot.move_linear(pose, lim.speed, lim.acceleration)
         rs = d.robot.read_state()
