@@ -182,13 +182,10 @@ def test_sim_config_is_open_on_loopback_only(sim_config_path):
     assert json.loads(conf.get_json("mode")) == "peer"
 
 
-def test_example_fragment_is_a_valid_hmi_table(sim_config_path):
-    import tomllib
+def test_example_cell_locks_the_hmi_down():
+    from cellctl.config import load_config
 
-    from cellctl.config import read_toml, validate
-
-    fragment = tomllib.loads((CONFIG / "cell.example.d" / "hmi.toml").read_text())
-    config = validate({**read_toml(sim_config_path), **fragment}, "hmi.toml")
+    config = load_config(CONFIG / "cell.example.toml").config
     assert config.hmi.require_access_control and config.hmi.zenoh_config == "/etc/cellctl/zenoh.json5"
     zenoh.Config.from_file(str(CONFIG / "zenoh-client.example.json5"))  # the client example parses too
     conf = zenoh.Config.from_file(str(EXAMPLE))
