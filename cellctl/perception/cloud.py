@@ -27,6 +27,33 @@ def deproject(capture: Capture, mask: np.ndarray, erode: int = 1) -> np.ndarray:
     return np.stack([x, y, z], axis=1)
 
 
+def deproject_blocks(capture: Capture, mask: np.ndarray, spacing: float, erode: int = 1) -> np.ndarray:
+    """Like ``deproject``, then averaged over square pixel blocks about ``spacing`` metres wide on
+    the part: the voxel mean, done on the image grid the points came from, at a fraction of the cost."""
+    if erode > 0:
+        mask = ndimage.binary_erosion(mask, iterations=erode, border_value=0) & mask
+    mask = mask & (capture.depth > 0)
+    i = capture.intrinsics
+    z = capture.depth.astype(np.float64) * capture.depth_scale
+    zm = float(np.median(z[mask])) if mask.any() else 0.0
+    b = max(1, int(round(spacing / max(zm / i.fx, 1e-9)))) if spacing > 0 else 1
+    if b == 1:
+        return deproject(capture, mask, erode=0)
+    h, w = mask.shape
+    H, W = h // b * b, w // b * b
+    m = mask[:H, :W].reshape(H // b, b, W // b, b)
+    zz = np.where(m, z[:H, :W].reshape(H // b, b, W // b, b), 0.0)
+    u = np.arange(W, dtype=np.float64).reshape(1, 1, W // b, b)
+    v = np.arange(H, dtype=np.float64).reshape(H // b, b, 1, 1)
+    n = m.sum(axis=(1, 3))
+    keep = n > 0
+    cnt = n[keep]
+    sz = zz.sum(axis=(1, 3))[keep] / cnt
+    sx = (zz * (u - i.ppx) / i.fx).sum(axis=(1, 3))[keep] / cnt
+    sy = (zz * (v - i.ppy) / i.fy).sum(axis=(1, 3))[keep] / cnt
+    return np.stack([sx, sy, sz], axis=1)
+
+
 def to_base(capture: Capture, p_camera: np.ndarray) -> np.ndarray:
     return geometry.transform_points(capture.T_base_camera, p_camera)
 
@@ -76,11 +103,13 @@ def remove_outliers(points: np.ndarray, neighbors: int = 20, std_ratio: float = 
 
 
 def icp_point_to_plane(src: np.ndarray, dst: np.ndarray, dst_normals: np.ndarray, max_distance: float,
-                       iterations: int = 40, damping: float = 1e-3) -> np.ndarray:
-    """Point-to-plane ICP from the identity, damped: each step solves the linearised problem
-    with a small ridge on the motion, scaled to the cloud, so directions the geometry cannot pin
-    down (sliding along a cylinder's axis, across a flat panel) stay where the robot's pose put
-    them instead of wandering. Returns the 4x4 correction for ``src``."""
+                       spacing: float, iterations: int = 40, prior: float = 1e-3) -> np.ndarray:
+    """Point-to-plane ICP from the robot-pose alignment (identity), returning the 4x4 correction
+    for ``src``. Two guards against the drift plain ICP shows on smooth parts: a source point
+    whose nearest target point lies off to the side (past the edge of what the other views saw)
+    gives no correspondence; and the correction as a whole is held to the robot's pose by a small
+    prior, so a direction the geometry cannot pin down (sliding along a cylinder's axis, across a
+    flat panel) stays where the robot put it."""
     from scipy.spatial import cKDTree
 
     tree = cKDTree(dst)
@@ -88,23 +117,35 @@ def icp_point_to_plane(src: np.ndarray, dst: np.ndarray, dst_normals: np.ndarray
     L = max(float(np.linalg.norm(src - c, axis=1).max()), 1e-3)
     S = np.diag([L] * 3 + [1.0] * 3)  # rotation as arc length at the cloud's size
     Si = np.linalg.inv(S)
+    total = np.zeros(6)  # accumulated correction: rotation vector about c, translation
     T = np.eye(4)
+    reach = max_distance
     for _ in range(iterations):
         p = geometry.transform_points(T, src)
-        d, j = tree.query(p, distance_upper_bound=max_distance)
+        d, j = tree.query(p, distance_upper_bound=reach)
         ok = np.isfinite(d)
         if ok.sum() < 6:
             break
         pk, q, n = p[ok] - c, dst[j[ok]] - c, dst_normals[j[ok]]
+        diff = q - pk
+        normal_part = np.einsum("ij,ij->i", diff, n)
+        side = np.linalg.norm(diff - normal_part[:, None] * n, axis=1)
+        use = side <= 2.0 * spacing
+        if use.sum() < 6:
+            break
+        pk, n, r = pk[use], n[use], normal_part[use]
         A = np.hstack([np.cross(pk, n), n])  # d(residual)/d(rotation about c, translation)
-        r = np.einsum("ij,ij->i", q - pk, n)
         Hs = Si @ (A.T @ A) @ Si
-        mu = damping * float(np.linalg.eigvalsh(Hs).max())
-        xi = Si @ np.linalg.solve(Hs + mu * np.eye(6), Si @ (A.T @ r))
+        mu = prior * float(np.linalg.eigvalsh(Hs).max())
+        g = Si @ (A.T @ r) - mu * (S @ total)
+        xi = Si @ np.linalg.solve(Hs + mu * np.eye(6), g)
+        total = total + xi
         dT = np.eye(4)
         dT[:3, :3] = geometry.rotvec_to_matrix(xi[:3])
         dT[:3, 3] = xi[3:] + c - dT[:3, :3] @ c
         T = dT @ T
+        rms = float(np.sqrt(np.mean(r**2)))
+        reach = max(min(reach, 4.0 * rms + 2.0 * spacing), 2.0 * spacing)
         if np.linalg.norm(xi[3:]) < 1e-7 and np.linalg.norm(xi[:3]) < 1e-8:
             break
     return T
@@ -132,7 +173,7 @@ def register_views(clouds: list[np.ndarray], max_distance: float, min_fitness: f
         src, dst = _pcd(src_pts), _pcd(reference)
         # normals over a wide patch: the sensor noise must not steer point-to-plane ICP
         dst.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=max(0.01, 5 * voxel), max_nn=60))
-        T = icp_point_to_plane(src_pts, reference, np.asarray(dst.normals), max_distance)
+        T = icp_point_to_plane(src_pts, reference, np.asarray(dst.normals), max_distance, voxel)
         r = reg.evaluate_registration(src, dst, max_distance, T)
         # fitness is the share of the view that overlaps the others; judge it on the overlap
         if r.fitness < min_fitness:

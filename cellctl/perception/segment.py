@@ -67,6 +67,7 @@ def camera_points(capture: Capture) -> np.ndarray:
 
 def estimate_noise(z: np.ndarray, valid: np.ndarray) -> float:
     """Depth noise from the second difference along rows, robust to edges (MAD)."""
+    z, valid = z[::3], valid[::3]  # every third row is plenty for a median
     d2 = z[:, 2:] - 2 * z[:, 1:-1] + z[:, :-2]
     ok = valid[:, 2:] & valid[:, 1:-1] & valid[:, :-2]
     vals = np.abs(d2[ok])
@@ -178,16 +179,19 @@ def _background_plane(P: np.ndarray, valid: np.ndarray, prompt: tuple[int, int],
 
 
 def _box_mean(values: np.ndarray, valid: np.ndarray, r: int) -> np.ndarray:
-    """Mean of the valid values in each (2r+1)^2 window, from integral images."""
+    """Mean of the valid values in each (2r+1)^2 window (running sums along each axis)."""
     def box(a: np.ndarray) -> np.ndarray:
-        c = np.zeros((a.shape[0] + 1, a.shape[1] + 1))
-        np.cumsum(np.cumsum(a, axis=0, dtype=np.float64), axis=1, out=c[1:, 1:])
-        h, w = a.shape
-        y0 = np.clip(np.arange(h) - r, 0, h)
-        y1 = np.clip(np.arange(h) + r + 1, 0, h)
-        x0 = np.clip(np.arange(w) - r, 0, w)
-        x1 = np.clip(np.arange(w) + r + 1, 0, w)
-        return c[y1][:, x1] - c[y0][:, x1] - c[y1][:, x0] + c[y0][:, x0]
+        for axis in (0, 1):
+            pad = [(0, 0), (0, 0)]
+            pad[axis] = (r + 1, r)
+            c = np.cumsum(np.pad(a, pad), axis=axis, dtype=np.float64)
+            n = a.shape[axis]
+            hi = [slice(None), slice(None)]
+            lo = [slice(None), slice(None)]
+            hi[axis] = slice(2 * r + 1, 2 * r + 1 + n)
+            lo[axis] = slice(0, n)
+            a = c[tuple(hi)] - c[tuple(lo)]
+        return a
 
     return (box(values) / np.maximum(box(valid.astype(np.float32)), 1e-6)).astype(np.float32)
 
@@ -240,24 +244,39 @@ def _touching_sides(comp: np.ndarray) -> int:
     return int(comp[0].any()) + int(comp[-1].any()) + int(comp[:, 0].any()) + int(comp[:, -1].any())
 
 
-def segment_depth(capture: Capture, prompt: tuple[int, int] | None, params: SegmentParams) -> Segmentation:
-    depth = capture.depth
-    valid = depth > 0
-    if not valid.any():
-        raise CaptureError(f"{capture.source}: the depth image holds no valid depth at all")
+def _links(z: np.ndarray, valid: np.ndarray, noise: float, depth_jump: float) -> tuple[np.ndarray, np.ndarray]:
+    """Which neighbours (along u, along v) are depth-continuous: no jump bigger than the edge step
+    and than the noise allows; the step allowed grows with distance, as depth noise does."""
+    jump = max(depth_jump, 8.0 * noise)
+    link_u = valid[:, 1:] & valid[:, :-1] & (np.abs(np.diff(z, axis=1)) < jump * np.maximum(1.0, z[:, 1:] / 0.5))
+    link_v = valid[1:] & valid[:-1] & (np.abs(np.diff(z, axis=0)) < jump * np.maximum(1.0, z[1:] / 0.5))
+    return link_u, link_v
+
+
+def _grow_back(comp: np.ndarray, link_u: np.ndarray, link_v: np.ndarray, allowed: np.ndarray, steps: int) -> np.ndarray:
+    """Grow a region pixel by pixel across depth-continuous links only, within ``allowed``."""
+    for _ in range(steps):
+        grown = comp.copy()
+        grown[:, 1:] |= comp[:, :-1] & link_u
+        grown[:, :-1] |= comp[:, 1:] & link_u
+        grown[1:] |= comp[:-1] & link_v
+        grown[:-1] |= comp[1:] & link_v
+        grown &= allowed
+        if np.array_equal(grown, comp):
+            break
+        comp = grown
+    return comp
+
+
+def _segment_at(capture: Capture, prompt: tuple[int, int], params: SegmentParams
+                ) -> tuple[np.ndarray, float, np.ndarray | None]:
+    """The part's region at this capture's resolution: (mask, depth noise, background or None)."""
+    valid = capture.depth > 0
     P = camera_points(capture)
     z = P[..., 2]
     noise = estimate_noise(z, valid)
-    u, v = _prompt_pixel(capture, prompt, valid)
-
-    # depth continuity: a jump bigger than the edge step and than the noise allows
-    jump = max(params.depth_jump, 8.0 * noise)
-    dz_u = np.abs(np.diff(z, axis=1))
-    dz_v = np.abs(np.diff(z, axis=0))
-    # the step allowed grows with distance, as depth noise does
-    link_u = valid[:, 1:] & valid[:, :-1] & (dz_u < jump * np.maximum(1.0, z[:, 1:] / 0.5))
-    link_v = valid[1:] & valid[:-1] & (dz_v < jump * np.maximum(1.0, z[1:] / 0.5))
-
+    u, v = prompt
+    link_u, link_v = _links(z, valid, noise, params.depth_jump)
     edge = ~valid
     edge[:, 1:] |= ~link_u
     edge[:, :-1] |= ~link_u
@@ -295,21 +314,56 @@ def segment_depth(capture: Capture, prompt: tuple[int, int] | None, params: Segm
             if best is not None:
                 _log.warning("prompt on background, using nearest part region", source=capture.source, prompt=(u, v))
                 comp = labels == best
-
     # win back the pixels that edge and crease marking ate along the part's border, but only
     # across depth-continuous links and never onto the background plane
-    grow_ok = valid if background is None else valid & ~background
-    for _ in range(3):
-        grown = comp.copy()
-        grown[:, 1:] |= comp[:, :-1] & link_u
-        grown[:, :-1] |= comp[:, 1:] & link_u
-        grown[1:] |= comp[:-1] & link_v
-        grown[:-1] |= comp[1:] & link_v
-        grown &= grow_ok
-        if np.array_equal(grown, comp):
-            break
-        comp = grown
+    allowed = valid if background is None else valid & ~background
+    return _grow_back(comp, link_u, link_v, allowed, 3), noise, background
 
+
+def _half(capture: Capture) -> Capture:
+    """The capture at half resolution: 2x2 blocks, depth the mean of a block's valid pixels
+    (a block needs three), intrinsics for the block centres."""
+    h, w = capture.depth.shape
+    h2, w2 = h // 2 * 2, w // 2 * 2
+    d = capture.depth[:h2, :w2].astype(np.float32).reshape(h2 // 2, 2, w2 // 2, 2)
+    n = (d > 0).sum(axis=(1, 3))
+    depth = np.where(n >= 3, d.sum(axis=(1, 3)) / np.maximum(n, 1), 0).round().astype(np.uint16)
+    i = capture.intrinsics
+    intr = type(i)(width=w2 // 2, height=h2 // 2, fx=i.fx / 2, fy=i.fy / 2, ppx=(i.ppx - 0.5) / 2, ppy=(i.ppy - 0.5) / 2)
+    return Capture(color=capture.color[:h2:2, :w2:2], depth=depth, intrinsics=intr, depth_scale=capture.depth_scale,
+                   T_base_camera=capture.T_base_camera, source=capture.source)
+
+
+def _full_size(mask: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    out = np.zeros(shape, dtype=bool)
+    up = np.repeat(np.repeat(mask, 2, axis=0), 2, axis=1)
+    out[:up.shape[0], :up.shape[1]] = up
+    return out
+
+
+def segment_depth(capture: Capture, prompt: tuple[int, int] | None, params: SegmentParams) -> Segmentation:
+    valid = capture.depth > 0
+    if not valid.any():
+        raise CaptureError(f"{capture.source}: the depth image holds no valid depth at all")
+    u, v = _prompt_pixel(capture, prompt, valid)
+    if capture.depth.size > 350_000:
+        # large frames: find the region at half resolution, then put its border back on the
+        # full-resolution pixels (the border follows full-resolution depth steps)
+        half = _half(capture)
+        hv = half.depth > 0
+        hu, hw = min(u // 2, hv.shape[1] - 1), min(v // 2, hv.shape[0] - 1)
+        if not hv[hw, hu]:
+            hu, hw = _prompt_pixel(half, (hu, hw), hv)
+        comp_h, _, bg_h = _segment_at(half, (hu, hw), params)
+        z = capture.depth_m()
+        noise = estimate_noise(z, valid)
+        link_u, link_v = _links(z, valid, noise, params.depth_jump)
+        comp = ndimage.binary_erosion(_full_size(comp_h, valid.shape) & valid, iterations=1)
+        allowed = valid if bg_h is None else valid & ~_full_size(bg_h, valid.shape)
+        comp = _grow_back(comp, link_u, link_v, allowed, 4)
+    else:
+        comp, noise, _ = _segment_at(capture, (u, v), params)
+        z = capture.depth_m()
     pixel_area = float(np.median(z[comp]) / capture.intrinsics.fx) ** 2 if comp.any() else 1e-6
     comp = _fill_small_holes(comp, int(params.min_hole_area / max(pixel_area, 1e-12)))
     return _result(comp, (u, v), "depth", noise=noise)

@@ -23,7 +23,7 @@ def test_spline_is_within_0_3_mm_rms_on_a_noisy_bent_coupon(capture_of, pcfg):
     s = perceive([cap], pcfg).surface
     rms = float(np.sqrt(np.mean(true_error(scene, s) ** 2)))
     assert rms < 0.0003
-    assert s.fit.rms == pytest.approx(0.0005, rel=0.3)  # the residual is the sensor noise, not misfit
+    assert s.fit.rms < 0.0006 and s.fit.misfit < 0.0001  # the residual is (averaged) sensor noise, not misfit
 
 
 def test_spline_beats_the_cubic_on_a_saddle(capture_of, pcfg):
