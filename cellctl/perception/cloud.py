@@ -33,18 +33,28 @@ def deproject_blocks(capture: Capture, mask: np.ndarray, spacing: float, erode: 
     if erode > 0:
         mask = ndimage.binary_erosion(mask, iterations=erode, border_value=0) & mask
     mask = mask & (capture.depth > 0)
+    if not mask.any():
+        return np.zeros((0, 3))
     i = capture.intrinsics
-    z = capture.depth.astype(np.float64) * capture.depth_scale
-    zm = float(np.median(z[mask])) if mask.any() else 0.0
-    b = max(1, int(round(spacing / max(zm / i.fx, 1e-9)))) if spacing > 0 else 1
+    rows, cols = np.flatnonzero(mask.any(axis=1)), np.flatnonzero(mask.any(axis=0))
+    z_all = capture.depth[mask].astype(np.float64) * capture.depth_scale
+    b = max(1, int(round(spacing / max(float(np.median(z_all)) / i.fx, 1e-9)))) if spacing > 0 else 1
     if b == 1:
         return deproject(capture, mask, erode=0)
-    h, w = mask.shape
-    H, W = h // b * b, w // b * b
-    m = mask[:H, :W].reshape(H // b, b, W // b, b)
-    zz = np.where(m, z[:H, :W].reshape(H // b, b, W // b, b), 0.0)
-    u = np.arange(W, dtype=np.float64).reshape(1, 1, W // b, b)
-    v = np.arange(H, dtype=np.float64).reshape(H // b, b, 1, 1)
+    # work on the mask's bounding box, aligned to the block grid
+    v0, u0 = rows[0] // b * b, cols[0] // b * b
+    v1, u1 = (rows[-1] // b + 1) * b, (cols[-1] // b + 1) * b
+    sub = np.zeros((v1 - v0, u1 - u0), dtype=bool)
+    crop = mask[v0:v1, u0:u1]
+    sub[:crop.shape[0], :crop.shape[1]] = crop
+    zsub = np.zeros(sub.shape)
+    dz = capture.depth[v0:v1, u0:u1].astype(np.float64) * capture.depth_scale
+    zsub[:dz.shape[0], :dz.shape[1]] = dz
+    H, W = sub.shape
+    m = sub.reshape(H // b, b, W // b, b)
+    zz = np.where(m, zsub.reshape(H // b, b, W // b, b), 0.0)
+    u = (u0 + np.arange(W, dtype=np.float64)).reshape(1, 1, W // b, b)
+    v = (v0 + np.arange(H, dtype=np.float64)).reshape(H // b, b, 1, 1)
     n = m.sum(axis=(1, 3))
     keep = n > 0
     cnt = n[keep]

@@ -197,6 +197,18 @@ def _box_mean(values: np.ndarray, valid: np.ndarray, r: int) -> np.ndarray:
 
 
 def _fill_small_holes(mask: np.ndarray, max_pixels: int) -> np.ndarray:
+    rows, cols = np.flatnonzero(mask.any(axis=1)), np.flatnonzero(mask.any(axis=0))
+    if rows.size == 0:
+        return mask
+    # holes lie inside the region's bounding box (grown by one, so the outside stays one piece)
+    v0, v1 = max(rows[0] - 1, 0), min(rows[-1] + 2, mask.shape[0])
+    u0, u1 = max(cols[0] - 1, 0), min(cols[-1] + 2, mask.shape[1])
+    out = mask.copy()
+    out[v0:v1, u0:u1] = _fill_small_holes_in(mask[v0:v1, u0:u1], max_pixels)
+    return out
+
+
+def _fill_small_holes_in(mask: np.ndarray, max_pixels: int) -> np.ndarray:
     holes = ~mask
     labels, n = ndimage.label(holes)
     if n == 0:
