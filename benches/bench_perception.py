@@ -42,6 +42,7 @@ def speed(cfg, quick: bool) -> None:
     print("== one frame to a surface model (bent coupon, outlier removal included), median seconds ==")
     print(f"{'frame':>10s} {'pixels':>8s} {'cellctl':>8s} {'reference':>10s} {'speed-up':>9s}")
     perceive([capture("bent_coupon", 320, 240)[1]], cfg.perception)  # warm up imports and caches
+    reference_perceive(capture("bent_coupon", 320, 240)[1])
     for w, h in ((320, 240), (640, 480), (1024, 768)):
         _, cap = capture("bent_coupon", w, h)
         ours = timed(lambda: perceive([cap], cfg.perception), 3 if quick else 7)

@@ -27,20 +27,31 @@ def deproject(capture: Capture, mask: np.ndarray, erode: int = 1) -> np.ndarray:
     return np.stack([x, y, z], axis=1)
 
 
-def deproject_blocks(capture: Capture, mask: np.ndarray, spacing: float, erode: int = 1) -> np.ndarray:
-    """Like ``deproject``, then averaged over square pixel blocks about ``spacing`` metres wide on
-    the part: the voxel mean, done on the image grid the points came from, at a fraction of the cost."""
+def _box3(a: np.ndarray) -> np.ndarray:
+    """Sum over each cell's 3x3 neighbourhood (zero beyond the grid)."""
+    p = np.pad(a, 1)
+    return (p[:-2, :-2] + p[:-2, 1:-1] + p[:-2, 2:] + p[1:-1, :-2] + p[1:-1, 1:-1] + p[1:-1, 2:]
+            + p[2:, :-2] + p[2:, 1:-1] + p[2:, 2:])
+
+
+def block_cloud(capture: Capture, mask: np.ndarray, spacing: float, std_ratio: float = 2.0,
+                erode: int = 1) -> tuple[np.ndarray, OutlierReport]:
+    """The view's cloud in the camera frame: pixels averaged over square blocks about ``spacing``
+    metres wide on the part (the voxel mean, done on the image grid the points came from), then
+    statistical outlier removal along the surface normal with each block's grid neighbours as
+    its neighbourhood: each point's distance from the plane of the eight around it, against the
+    mean and spread of that distance over the view. Unlike the usual test on neighbour distances,
+    it does not thin out areas that are merely sparse (a flange seen at 50 degrees), while
+    speckle a few millimetres off the paint still goes."""
     if erode > 0:
         mask = ndimage.binary_erosion(mask, iterations=erode, border_value=0) & mask
     mask = mask & (capture.depth > 0)
     if not mask.any():
-        return np.zeros((0, 3))
+        return np.zeros((0, 3)), OutlierReport(0, 0)
     i = capture.intrinsics
     rows, cols = np.flatnonzero(mask.any(axis=1)), np.flatnonzero(mask.any(axis=0))
     z_all = capture.depth[mask].astype(np.float64) * capture.depth_scale
     b = max(1, int(round(spacing / max(float(np.median(z_all)) / i.fx, 1e-9)))) if spacing > 0 else 1
-    if b == 1:
-        return deproject(capture, mask, erode=0)
     # work on the mask's bounding box, aligned to the block grid
     v0, u0 = rows[0] // b * b, cols[0] // b * b
     v1, u1 = (rows[-1] // b + 1) * b, (cols[-1] // b + 1) * b
@@ -55,13 +66,45 @@ def deproject_blocks(capture: Capture, mask: np.ndarray, spacing: float, erode: 
     zz = np.where(m, zsub.reshape(H // b, b, W // b, b), 0.0)
     u = (u0 + np.arange(W, dtype=np.float64)).reshape(1, 1, W // b, b)
     v = (v0 + np.arange(H, dtype=np.float64)).reshape(H // b, b, 1, 1)
-    n = m.sum(axis=(1, 3))
-    keep = n > 0
-    cnt = n[keep]
-    sz = zz.sum(axis=(1, 3))[keep] / cnt
-    sx = (zz * (u - i.ppx) / i.fx).sum(axis=(1, 3))[keep] / cnt
-    sy = (zz * (v - i.ppy) / i.fy).sum(axis=(1, 3))[keep] / cnt
-    return np.stack([sx, sy, sz], axis=1)
+    n = m.sum(axis=(1, 3)).astype(np.float64)
+    M = n > 0
+    nn = np.maximum(n, 1)
+    Z = zz.sum(axis=(1, 3)) / nn
+    X = (zz * (u - i.ppx) / i.fx).sum(axis=(1, 3)) / nn
+    Y = (zz * (v - i.ppy) / i.fy).sum(axis=(1, 3)) / nn
+
+    # the plane z = a x + b y + c of each cell's neighbours (itself left out), from window sums
+    w = M.astype(np.float64)
+    sums = {k: _box3(a * w) - a * w for k, a in
+            {"1": np.ones_like(X), "x": X, "y": Y, "z": Z, "xx": X * X, "yy": Y * Y, "xy": X * Y,
+             "xz": X * Z, "yz": Y * Z}.items()}
+    cnt = np.maximum(sums["1"], 1)
+    mx, my, mz = sums["x"] / cnt, sums["y"] / cnt, sums["z"] / cnt
+    cxx = sums["xx"] / cnt - mx * mx
+    cyy = sums["yy"] / cnt - my * my
+    cxy = sums["xy"] / cnt - mx * my
+    cxz = sums["xz"] / cnt - mx * mz
+    cyz = sums["yz"] / cnt - my * mz
+    det = cxx * cyy - cxy * cxy
+    ok = M & (sums["1"] >= 4) & (det > 1e-18)
+    det = np.where(ok, det, 1.0)
+    ga = (cyy * cxz - cxy * cyz) / det
+    gb = (cxx * cyz - cxy * cxz) / det
+    dev = np.abs(Z - mz - ga * (X - mx) - gb * (Y - my)) / np.sqrt(1 + ga * ga + gb * gb)
+    pts = np.stack([X[M], Y[M], Z[M]], axis=1)
+    d = dev[M]
+    judged = ok[M]
+    keep = np.ones(len(pts), dtype=bool)
+    if judged.sum() > 10:
+        dj = d[judged]
+        limit = dj.mean() + std_ratio * dj.std()
+        inner = dj[dj <= limit]  # a second look with the outliers out of the statistics
+        # within half a millimetre of its neighbours' plane a point is paint, whatever the spread
+        limit = max(inner.mean() + 2.0 * std_ratio * inner.std(), 0.0005)
+        keep = ~judged | (d <= limit)
+    report = OutlierReport(len(pts), int((~keep).sum()))
+    _log.debug("outliers removed", before=report.before, removed=report.removed, block=b)
+    return pts[keep], report
 
 
 def to_base(capture: Capture, p_camera: np.ndarray) -> np.ndarray:
@@ -99,17 +142,6 @@ def voxel_downsample(points: np.ndarray, voxel: float) -> np.ndarray:
 class OutlierReport:
     before: int
     removed: int
-
-
-def remove_outliers(points: np.ndarray, neighbors: int = 20, std_ratio: float = 2.0) -> tuple[np.ndarray, OutlierReport]:
-    """Statistical outlier removal (Open3D): drops semi-gloss speckle far from its neighbours."""
-    if len(points) <= neighbors:
-        return points, OutlierReport(len(points), 0)
-    _, kept = _pcd(points).remove_statistical_outlier(nb_neighbors=neighbors, std_ratio=std_ratio)
-    kept = np.asarray(kept, dtype=np.int64)
-    report = OutlierReport(len(points), len(points) - len(kept))
-    _log.debug("outliers removed", before=report.before, removed=report.removed)
-    return points[kept], report
 
 
 def icp_point_to_plane(src: np.ndarray, dst: np.ndarray, dst_normals: np.ndarray, max_distance: float,

@@ -37,8 +37,8 @@ class Perception:
 
 
 def _view_cloud(capture: Capture, seg: Segmentation, p) -> tuple[np.ndarray, cloud.OutlierReport]:
-    pts = cloud.to_base(capture, cloud.deproject_blocks(capture, seg.mask, p.voxel_size, erode=1))
-    pts, report = cloud.remove_outliers(pts, p.outlier_neighbors, p.outlier_std_ratio)
+    pts, report = cloud.block_cloud(capture, seg.mask, p.voxel_size, p.outlier_std_ratio, erode=1)
+    pts = cloud.to_base(capture, pts)
     if len(pts) < 100:
         raise CaptureError(f"{capture.source}: only {len(pts)} points on the part after outlier removal")
     return pts, report

@@ -20,15 +20,29 @@ def test_deprojection_is_the_pinhole_model(capture_of):
     assert np.abs(local[:, 2] - scene.surface.height(local[:, 0], local[:, 1])).max() < 0.0005
 
 
-def test_outlier_removal_drops_speckle_and_counts_it():
-    rng = np.random.default_rng(0)
-    g = np.stack(np.meshgrid(np.linspace(0, 0.1, 60), np.linspace(0, 0.1, 60)), -1).reshape(-1, 2)
-    surface = np.column_stack([g, rng.normal(0, 0.0003, len(g))])
-    speckle = np.column_stack([rng.uniform(0, 0.1, (40, 2)), rng.uniform(0.01, 0.03, 40)])
-    kept, report = cloud.remove_outliers(np.vstack([surface, speckle]))
-    assert report.before == len(surface) + 40
-    assert report.removed >= 40
-    assert (kept[:, 2] > 0.005).sum() == 0
+def test_outlier_removal_drops_speckle_and_counts_it(capture_of):
+    from cellctl.perception.segment import segment
+
+    scene, cap = capture_of("ripple_coupon", 640, 480)
+    pts, report = cloud.block_cloud(cap, segment(cap).mask, 0.002)
+    assert report.before == len(pts) + report.removed and report.removed > 0
+    local = scene.to_part(cloud.to_base(cap, pts))
+    off = np.abs(local[:, 2] - scene.surface.height(local[:, 0], local[:, 1]))
+    assert off.max() < 0.003, "speckle 5-30 mm off the paint is gone"
+
+
+def test_outlier_removal_keeps_sparse_oblique_areas(capture_of):
+    """A flange at 50 degrees has fewer points per area; it must not be thinned as outliers."""
+    from cellctl.perception.segment import segment
+
+    scene, cap = capture_of("steep_bend", 640, 480)
+    mask = segment(cap).mask
+    pts, report = cloud.block_cloud(cap, mask, 0.002)
+    assert report.removed < 0.03 * report.before
+    x = scene.to_part(cloud.to_base(cap, pts))[:, 0]
+    pixels = scene.to_part(cloud.to_base(cap, cloud.deproject(cap, mask)))[:, 0]
+    # blocks are pixel blocks: the far flange keeps the share of the cloud its pixels have
+    assert (x > 0.08).mean() > 0.9 * (pixels > 0.08).mean()
 
 
 def test_voxel_downsample_averages():
