@@ -101,7 +101,6 @@ class PerceptionSection(Section):
     kdtree_radius: float = Field(0.003, gt=0)
     sam_checkpoint: str | None = None
     sam_model: str = "vit_h"
-    outlier_neighbors: int = Field(12, ge=2)
     outlier_std_ratio: float = Field(2.0, gt=0)
     voxel_size: float = Field(0.002, ge=0)
     surface_model: Literal["spline", "poly3"] = "spline"
