@@ -3,6 +3,12 @@
 A tile is written as ``firing`` and committed with a full sync *before* the laser is armed, and as
 ``done`` after the laser reports it complete. A tile found in ``firing`` when a job is reopened was
 therefore maybe fired, maybe not: it becomes ``in_doubt`` until an operator decides.
+
+Every commit in WAL mode survives the daemon being killed (the WAL is in the OS's page cache once
+COMMIT returns); only a power loss can take back a commit that was not synced. ``firing`` records,
+job status changes, faults and operator commands are synced (``synchronous=FULL``); ``done`` is not:
+a power loss can at worst turn the last done tile back into firing, that is in doubt, the safe side,
+and the next synced commit (the next tile's ``firing``) syncs it along with everything before it.
 """
 
 from __future__ import annotations
@@ -192,7 +198,8 @@ class Journal:
         self._write([("UPDATE jobs SET report=?, updated=? WHERE id=?", (json.dumps(report), time.time(), job_id))])
 
     def tile(self, job_id: str, seq: int, state: str, message: str | None = None, durable: bool = False) -> None:
-        """Record a tile's new state; ``firing`` and ``done`` are always written with a full sync."""
+        """Record a tile's new state; ``firing`` is always written with a full sync (see the module text
+        for why ``done`` need not be)."""
         if state not in TILE_STATES:
             raise JournalError(f"unknown tile state {state!r}")
         now = time.time()
@@ -200,11 +207,22 @@ class Journal:
         statements = [(f"UPDATE tiles SET state=?, updated=?{fired} WHERE job_id=? AND seq=?", (state, now, job_id, seq))]
         if message is not None or state in ("firing", "done", "in_doubt", "skipped"):
             statements.append(_event_sql(job_id, now, "tile", message or f"tile #{seq} {state}", {"seq": seq, "state": state}))
-        self._write(statements, durable=durable or state in ("firing", "done"))
+        self._write(statements, durable=durable or state == "firing")
+
+    def unfire(self, job_id: str, seq: int, why: str) -> None:
+        """Take back a ``firing`` record for a tile the laser was certainly never told to fire (the last
+        check before emission refused): back to planned, the fired count as it was."""
+        now = time.time()
+        self._write([
+            ("UPDATE tiles SET state='planned', updated=?, fired=MAX(fired-1, 0) WHERE job_id=? AND seq=? "
+             "AND state='firing'", (now, job_id, seq)),
+            _event_sql(job_id, now, "tile", f"tile #{seq} not fired: {why}", {"seq": seq, "state": "planned"}),
+        ], durable=True)
 
     def event(self, job_id: str | None, kind: str, message: str, data: dict[str, Any] | None = None,
-              durable: bool = False) -> None:
-        self._write([_event_sql(job_id, time.time(), kind, message, data)], durable=durable)
+              durable: bool = False, ts: float | None = None) -> None:
+        """One history line; ``ts`` (time.time()) when it happened earlier than it is written."""
+        self._write([_event_sql(job_id, time.time() if ts is None else ts, kind, message, data)], durable=durable)
 
     def recover(self, job_id: str) -> list[int]:
         """After a restart: firing -> in_doubt, moving/settled -> planned. Returns in-doubt seqs."""
@@ -283,5 +301,5 @@ class Journal:
 def _event_sql(job_id: str | None, ts: float, kind: str, message: str, data: dict[str, Any] | None) -> tuple[str, tuple]:
     return (
         "INSERT INTO events (job_id, ts, kind, message, data) VALUES (?,?,?,?,?)",
-        (job_id, ts, kind, message, json.dumps(data) if data is not None else None),
+        (job_id, ts, kind, message, json.dumps(data, default=str) if data is not None else None),
     )

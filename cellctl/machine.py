@@ -151,6 +151,12 @@ class PackMLMachine:
     def state(self) -> State:
         return State[self._label.upper()]  # type: ignore[attr-defined]
 
+    @property
+    def lock(self) -> threading.RLock:
+        """Held by every transition: hold it to act on the current state before anyone changes it
+        (the supervisor starts emission under it, so emission starts only in Execute)."""
+        return self._lock
+
     def add_listener(self, listener: Listener) -> None:
         self._listeners.append(listener)
 

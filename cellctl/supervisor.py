@@ -1,19 +1,31 @@
 """The supervisor: owns the devices, the PackML machine and the journal, and sequences a job.
 
 One sequencer thread does the acting states' work (Resetting, Starting, Holding, ...) and runs the
-job's phases inside Execute: interlock check, scan, plan, operator approval, tiles. The interlock
-monitor runs on its own thread and cuts the laser the moment anything trips. Operator commands
-arrive from any thread (CLI, HMI) and are answered at once; long work happens on the sequencer.
+job's phases inside Execute: interlock check, scan (or a plan file), plan, operator approval, tiles.
+The interlock monitor runs on its own thread and cuts the laser the moment anything trips; a third
+thread, the reporter, journals and publishes what the monitor found, so the monitor never waits on
+a disk sync. Operator commands arrive from any thread (CLI, HMI) and are answered at once; long
+work happens on the sequencer.
 
-Emission is commanded only inside ``_fire``, under the emission lock, after ``_gate`` has seen the
+Emission is commanded only inside ``_execute_tile``: ``_gate`` reads the devices and must find the
 machine in Execute, every interlock fresh and OK, the laser healthy and the robot settled at the
-tile's pose; the tile is journaled as ``firing`` (durably) before the laser is armed.
+tile's pose; the tile is then journaled as ``firing`` (durably); then, under the emission lock and
+the machine's lock, so that no transition can slip in between, ``_last_check`` looks again (state,
+pending trip, the monitor's fresh readings) and only then is the laser told to fire. A trip in
+between is seen by that last check; a firing record for a tile that was never fired is taken back.
+
+Safety actions come before bookkeeping everywhere: on any trip or fault the order is laser off
+(scan head, source, PLC permit), robot stop, state reaction, then journal and report. No exception
+leaves the supervisor's threads: the sequencer turns one into a fault (laser off first), the
+monitor into a device_link trip, and ``run_command`` into a refusal.
 """
 
 from __future__ import annotations
 
+import queue
 import threading
 import time
+import traceback
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Sequence
@@ -22,24 +34,33 @@ import numpy as np
 
 from cellctl import geometry, log
 from cellctl.config import LoadedConfig
-from cellctl.interlocks import InterlockMonitor, Trip
+from cellctl.interlocks import LINK_CAUSES, SEVERITY, InterlockMonitor, Trip
 from cellctl.journal import Journal
 from cellctl.machine import Command, Mode, PackMLMachine, State
-from cellctl.planning.plan import Plan, plan_from_json
+from cellctl.planning.plan import Plan, load_plan, plan_from_json
 from drivers.base import (
     CaptureError,
     CellError,
     CommandRefused,
     DeviceError,
+    DeviceFault,
     DeviceTimeout,
     PlanError,
-    Unreachable,
 )
 from drivers.registry import DriverContext, open_device
 
 _log = log.get(__name__)
 
 DEVICE_KINDS = ("enclosure", "laser_source", "laser", "robot", "camera")
+
+REACTION_COMMANDS = {"suspend": Command.SUSPEND, "hold": Command.HOLD, "abort": Command.ABORT, "stop": Command.STOP}
+
+# acting states that complete into Execute: a suspend or hold reaction that arrives here waits for it
+TO_EXECUTE = frozenset({State.STARTING, State.UNHOLDING, State.UNSUSPENDING})
+# states already on their way to a stand-still: a suspend or hold reaction refused here is satisfied
+# by the safe stop itself (the machine is holding, suspending or stopping anyway)
+STANDING_DOWN = frozenset({State.HOLDING, State.HELD, State.SUSPENDING, State.SUSPENDED, State.STOPPING,
+                           State.STOPPED, State.COMPLETING, State.COMPLETE, State.IDLE, State.RESETTING})
 
 
 class Devices:
@@ -86,18 +107,22 @@ class JobSpec:
     name: str = "job"
     captures: tuple[str, ...] = ()  # capture folders or recordings instead of scanning with the camera
     prompts: tuple[tuple[int, int], ...] | None = None
+    plan: str | None = None  # a plan.json to execute instead of scanning and planning
 
     def to_dict(self) -> dict:
-        return {"name": self.name, "captures": list(self.captures),
-                "prompts": [list(p) for p in self.prompts] if self.prompts else None}
+        d = {"name": self.name, "captures": list(self.captures),
+             "prompts": [list(p) for p in self.prompts] if self.prompts else None}
+        if self.plan is not None:
+            d["plan"] = self.plan
+        return d
 
     @classmethod
     def from_dict(cls, d: Any) -> "JobSpec":
         if d is None:
             return cls()
         if not isinstance(d, dict):
-            raise CommandRefused("job: must be an object with name, captures, prompts")
-        unknown = set(d) - {"name", "captures", "prompts"}
+            raise CommandRefused("job: must be an object with name, captures, prompts, plan")
+        unknown = set(d) - {"name", "captures", "prompts", "plan"}
         if unknown:
             raise CommandRefused(f"job: unknown key {sorted(unknown)[0]!r}")
         name = d.get("name", "job")
@@ -113,7 +138,12 @@ class JobSpec:
             ):
                 raise CommandRefused("job.prompts: must be a list of [u, v] pixel pairs")
             prompts = tuple(tuple(p) for p in prompts)
-        return cls(name=name, captures=tuple(caps), prompts=prompts)
+        plan = d.get("plan")
+        if plan is not None and (not isinstance(plan, str) or not plan):
+            raise CommandRefused("job.plan: must be the path of a plan.json")
+        if plan is not None and caps:
+            raise CommandRefused("job: give either captures or a plan, not both")
+        return cls(name=name, captures=tuple(caps), prompts=prompts, plan=plan)
 
 
 @dataclass
@@ -128,6 +158,8 @@ class JobRun:
     phase_times: dict[str, float] = field(default_factory=dict)
     started: float | None = None
     tile_seconds: list[float] = field(default_factory=list)
+    tile_states: list[str] = field(default_factory=list)  # mirror of the journal's tile states
+    counts: dict[str, int] = field(default_factory=dict)
 
 
 class _Interrupted(Exception):
@@ -143,10 +175,63 @@ class _Fault(CellError):
 Listener = Callable[[str, dict], None]
 
 
+class _Reporter:
+    """A FIFO of slow work (durable journal records, listeners) done off the monitor thread."""
+
+    def __init__(self, on_error: Callable[[str, BaseException], None]):
+        self._q: queue.Queue = queue.Queue()
+        self._thread: threading.Thread | None = None
+        self._on_error = on_error
+
+    def start(self) -> None:
+        if self._thread is None:
+            self._thread = threading.Thread(target=self._run, name="safety-reporter", daemon=True)
+            self._thread.start()
+
+    def submit(self, fn: Callable, *args) -> None:
+        if self._thread is None:  # not running (before start, after stop): do it here
+            self._call(fn, args)
+        else:
+            self._q.put((fn, args))
+
+    def flush(self, timeout: float = 5.0) -> bool:
+        if self._thread is None:
+            return True
+        done = threading.Event()
+        self._q.put((done.set, ()))
+        return done.wait(timeout)
+
+    def stop(self) -> None:
+        if self._thread is not None:
+            self._q.put(None)
+            self._thread.join(timeout=5.0)
+            self._thread = None
+        while True:  # whatever is left, in this thread
+            try:
+                item = self._q.get_nowait()
+            except queue.Empty:
+                break
+            if item is not None:
+                self._call(*item)
+
+    def _run(self) -> None:
+        while True:
+            item = self._q.get()
+            if item is None:
+                return
+            self._call(*item)
+
+    def _call(self, fn: Callable, args: tuple) -> None:
+        try:
+            fn(*args)
+        except Exception as exc:
+            self._on_error("reporter", exc)
+
+
 class Supervisor:
     def __init__(self, loaded: LoadedConfig, journal: Journal, *, out_dir: Path | None = None,
                  flat_out: bool = False, time_scale: float = 1.0, shared: dict | None = None,
-                 devices: Devices | None = None):
+                 devices: Any = None):
         self.loaded = loaded
         self.config = loaded.config
         self.journal = journal
@@ -158,30 +243,43 @@ class Supervisor:
         self.machine = PackMLMachine()
         self.machine.add_listener(self._on_state)
         self.monitor = InterlockMonitor(self.devices, self.config.interlocks, lambda: self.machine.state,
-                                        lambda: self._permit, self._on_trip)
+                                        lambda: self._permit, self._on_trip,
+                                        door_lock_expected=lambda: self._door_lock_expected,
+                                        on_error=self._internal_error)
         self.job: JobRun | None = None
         self._listeners: list[Listener] = []
         self._cv = threading.Condition()
         self._trip = threading.Event()
-        self._emission_lock = threading.Lock()
+        self._emission_lock = threading.RLock()
         self._permit = False
+        self._door_lock_expected = False
+        # a suspend/hold reaction (reaction, cause, detail) waiting for the acting state to reach Execute
+        self._deferred: tuple[str, str, str] | None = None
         self._firing_seq: int | None = None
+        self._tiles_lock = threading.Lock()
         self._shutdown = threading.Event()
         self._thread: threading.Thread | None = None
+        self._reporter = _Reporter(self._internal_error)
         self.faults: list[dict] = []
         self.last_fault: str | None = None
+        self.internal_errors: list[str] = []  # bugs caught (and made safe); a test wants this empty
         self.current_target: Sequence[float] | None = None
 
     # --- lifecycle -----------------------------------------------------------------------------
     def start(self) -> None:
         """Connect the devices, start the monitor and the sequencer, reopen an unfinished job."""
         self.devices.connect()
-        self.devices.robot.set_tool(self.config.T_flange_laser, self.config.limits.payload)
-        _quiet(self.devices.enclosure.set_laser_permit, False)
-        self.monitor.start()
-        self._thread = threading.Thread(target=self._sequencer, name="sequencer", daemon=True)
-        self._thread.start()
-        self._recover_jobs()
+        try:
+            self.devices.robot.set_tool(self.config.T_flange_laser, self.config.limits.payload)
+            _quiet(self.devices.enclosure.set_laser_permit, False)
+            self._reporter.start()
+            self.monitor.start()
+            self._thread = threading.Thread(target=self._sequencer, name="sequencer", daemon=True)
+            self._thread.start()
+            self._recover_jobs()
+        except BaseException:
+            self.shutdown("start failed")
+            raise
 
     def shutdown(self, reason: str = "shutdown") -> None:
         """Laser off, robot stop, threads joined, devices closed. Safe to call twice."""
@@ -191,14 +289,23 @@ class Supervisor:
             self._cv.notify_all()
         if self._thread is not None:
             self._thread.join(timeout=10.0)
+            if self._thread.is_alive():
+                _log.error("sequencer did not stop within 10 s")
             self._thread = None
         self.monitor.stop()
+        self.laser_off()
+        self._reporter.stop()
         if self.job is not None and self.machine.state not in (State.COMPLETE, State.STOPPED, State.ABORTED, State.IDLE):
-            self.journal.event(self.job.id, "note", f"cellctl stopped during {self.machine.state.label}", durable=True)
+            _quiet(self.journal.event, self.job.id, "note", f"cellctl stopped during {self.machine.state.label}",
+                   None, True)
         self.devices.close()
 
     def subscribe(self, listener: Listener) -> None:
         self._listeners.append(listener)
+
+    def flush(self, timeout: float = 5.0) -> bool:
+        """Wait until what the monitor reported is journaled and published (tests, reports)."""
+        return self._reporter.flush(timeout)
 
     def _emit(self, kind: str, data: dict) -> None:
         for listener in list(self._listeners):
@@ -207,15 +314,29 @@ class Supervisor:
             except Exception:
                 _log.exception("listener failed", kind=kind)
 
+    def _internal_error(self, where: str, exc: BaseException) -> None:
+        """A bug, caught: keep it where tests and the journal see it. Never raises."""
+        try:
+            text = f"{where}: {type(exc).__name__}: {exc}"
+            self.internal_errors.append(text)
+            _log.error("internal error", where=where, error=str(exc),
+                       trace="".join(traceback.format_exception(exc))[-2000:])
+            _quiet(self.journal.event, self.job.id if self.job else None, "error", text, None, True)
+        except Exception:
+            pass
+
+    def _on_monitor_thread(self) -> bool:
+        return threading.current_thread() is self.monitor.thread
+
     # --- safety ----------------------------------------------------------------------------------
     def laser_off(self) -> float:
         """Every path that can stop emission, scan head first; returns when it was first commanded."""
         t = time.monotonic()
         d = self.devices
+        self._permit = False
         _quiet(d.laser.emission_off)
         _quiet(d.laser_source.emission_off)
         _quiet(d.enclosure.set_laser_permit, False)
-        self._permit = False
         return t
 
     def safe_stop(self, reason: str) -> dict:
@@ -224,67 +345,108 @@ class Supervisor:
         t_laser = self.laser_off()
         t_robot = time.monotonic()
         _quiet(self.devices.robot.stop)
-        # a job thread inside the emission gate may have armed in between: once it leaves, off again
-        if self._emission_lock.acquire(timeout=0.05):
+        # a job thread inside the emission section may be between its last check and fire(): once it
+        # leaves, off again (it checks for the trip after fire() and cuts the laser itself as well)
+        if self._emission_lock.acquire(timeout=0.1):
             self._emission_lock.release()
+        else:
+            _log.error("emission section still busy 100 ms after a safe stop", reason=reason)
         self.laser_off()
         return {"emission_off": t_laser, "robot_stop": t_robot, "reason": reason}
 
-    def _on_trip(self, trip: Trip) -> None:
-        """Called on the monitor thread: act first, report after."""
-        times = self.safe_stop(trip.detail)
-        cmd = {"suspend": Command.SUSPEND, "hold": Command.HOLD, "abort": Command.ABORT}[trip.reaction]
-        before = self.machine.state
-        try:
-            self.machine.command(cmd)
-        except CommandRefused:
-            pass
-        record = {
-            "cause": trip.cause, "detail": trip.detail, "reaction": trip.reaction, "state_before": before.label,
-            "state_after": self.machine.state.label, "detected": trip.detected,
-            "to_emission_off_s": times["emission_off"] - trip.detected, "to_robot_stop_s": times["robot_stop"] - trip.detected,
-            "tile": self._firing_seq,
-        }
-        self._record_fault(record)
+    def _reaction(self, cause: str) -> str:
+        return self.config.interlocks.reactions.get(cause, "abort")
 
-    def _record_fault(self, record: dict) -> None:
+    def _defer(self, reaction: str, cause: str, detail: str) -> None:
+        with self.machine.lock:
+            if self._deferred is None or SEVERITY[reaction] > SEVERITY[self._deferred[0]]:
+                self._deferred = (reaction, cause, detail)
+
+    def _apply_reaction(self, reaction: str, cause: str = "", detail: str = "") -> State:
+        """Command the PackML reaction, after the safe stop. A Suspend or Hold the machine refuses in
+        Starting, Unholding or Unsuspending waits and is applied as the state reaches Execute; in a
+        state already standing down the safe stop is the reaction; anywhere else it becomes Abort."""
+        cmd = REACTION_COMMANDS[reaction]
+        with self.machine.lock:
+            state = self.machine.state
+            try:
+                self.machine.command(cmd)
+            except CommandRefused:
+                if reaction == "abort":
+                    pass  # Aborting or Aborted already
+                elif state in TO_EXECUTE:
+                    self._defer(reaction, cause, detail)
+                elif state not in STANDING_DOWN and state not in (State.ABORTING, State.ABORTED):
+                    _quiet(self.machine.command, Command.ABORT)
+            return self.machine.state
+
+    def _on_trip(self, trip: Trip) -> None:
+        """Called on the monitor thread: act first, report after (on the reporter thread)."""
+        try:
+            times = self.safe_stop(trip.detail)
+            before = self.machine.state
+            after = self._apply_reaction(trip.reaction, trip.cause, trip.detail)
+            record = self._fault_record(trip.cause, trip.detail, trip.reaction, before, after, trip.detected, times,
+                                        "monitor", trip.causes)
+        except Exception as exc:
+            self._internal_error("trip", exc)
+            self.laser_off()
+            _quiet(self.devices.robot.stop)
+            return
+        self._reporter.submit(self._report_fault, record)
+
+    def _fault_record(self, cause: str, detail: str, reaction: str, before: State, after: State, detected: float,
+                      times: dict, source: str, causes: tuple[str, ...] = ()) -> dict:
+        record = {
+            "cause": cause, "causes": list(causes or (cause,)), "detail": detail, "reaction": reaction,
+            "state_before": before.label, "state_after": after.label, "source": source,
+            "to_emission_off_s": times["emission_off"] - detected, "to_robot_stop_s": times["robot_stop"] - detected,
+            "tile": self._firing_seq, "t_detected": detected, "t_emission_off": times["emission_off"],
+            "t_robot_stop": times["robot_stop"], "ts": time.time(),
+        }
         self.faults.append(record)
-        self.last_fault = record["detail"]
+        self.last_fault = detail
+        return record
+
+    def _report_fault(self, record: dict) -> None:
         job_id = self.job.id if self.job else None
+        public = {k: v for k, v in record.items() if not k.startswith("t_")}
         _quiet(self.journal.event, job_id, "fault", f"{record['cause']}: {record['detail']} -> {record['reaction']}",
-               {k: v for k, v in record.items() if k != "detected"}, True)
-        _log.warning("trip", **{k: v for k, v in record.items() if k != "detected"})
-        self._emit("event", {"kind": "fault", **{k: v for k, v in record.items() if k != "detected"}})
+               public, True, record["ts"])
+        _log.warning("trip", **{k: v for k, v in public.items() if k != "ts"})
+        self._emit("event", {"kind": "fault", **public})
         with self._cv:
             self._cv.notify_all()
 
-    def _fault(self, cause: str, detail: str) -> None:
-        """A fault the job thread found: safe stop, then the configured reaction."""
-        t0 = time.monotonic()
-        times = self.safe_stop(detail)
-        reaction = self.config.interlocks.reactions.get(cause, "abort")
-        cmd = {"suspend": Command.SUSPEND, "hold": Command.HOLD, "abort": Command.ABORT, "stop": Command.STOP}[reaction]
-        before = self.machine.state
+    def _fault(self, cause: str, detail: str, source: str = "job") -> None:
+        """A fault the job thread found: safe stop, then the configured reaction. Never raises."""
         try:
-            self.machine.command(cmd)
-        except CommandRefused:
-            if reaction != "abort" and before not in (State.ABORTING, State.ABORTED):
-                _quiet(self.machine.command, Command.ABORT)
-        self._record_fault({
-            "cause": cause, "detail": detail, "reaction": reaction, "state_before": before.label,
-            "state_after": self.machine.state.label, "to_emission_off_s": times["emission_off"] - t0,
-            "to_robot_stop_s": times["robot_stop"] - t0, "tile": self._firing_seq,
-        })
+            t0 = time.monotonic()
+            times = self.safe_stop(detail)
+            reaction = self._reaction(cause)
+            before = self.machine.state
+            after = self._apply_reaction(reaction, cause, detail)
+            record = self._fault_record(cause, detail, reaction, before, after, t0, times, source)
+            self._report_fault(record)
+        except Exception as exc:
+            self._internal_error("fault handling", exc)
+            self.laser_off()
+            _quiet(self.devices.robot.stop)
+            _quiet(self.machine.command, Command.ABORT)
 
     # --- operator commands (any thread) --------------------------------------------------------
-    def _log_command(self, operator: str, name: str, args: dict, ok: bool, message: str) -> None:
+    def _log_command(self, operator: str, name: str, args: Any, ok: bool, message: str, received: float) -> None:
         job_id = self.job.id if self.job else None
+        answered = time.time()
         _quiet(self.journal.event, job_id, "command", f"{operator}: {name} -> {'ok' if ok else 'refused'}: {message}",
-               {"operator": operator, "command": name, "args": args, "ok": ok, "message": message}, True)
+               {"operator": operator, "command": name, "args": args, "ok": ok, "message": message,
+                "received": received, "answered": answered, "state": self.machine.state.label}, True, received)
         self._emit("event", {"kind": "command", "operator": operator, "command": name, "ok": ok, "message": message})
 
     def run_command(self, name: str, args: dict | None = None, operator: str = "local") -> dict:
-        """One entry point for every operator command; the answer is a dict with ``ok``."""
+        """One entry point for every operator command; the answer is a dict with ``ok``. Every command,
+        accepted or refused, is journaled with the time it arrived and the time it was answered."""
+        received = time.time()
         args = args or {}
         handlers: dict[str, Callable[[dict], str]] = {
             **{c.name.lower(): (lambda a, c=c: self._pack(c)) for c in Command},
@@ -295,20 +457,29 @@ class Supervisor:
             "decide": self._cmd_decide,
             "mode": self._cmd_mode,
         }
-        handler = handlers.get(name)
+        handler = handlers.get(name) if isinstance(name, str) else None
         if handler is None:
             msg = f"unknown command {name!r}; known: {', '.join(sorted(handlers))}"
-            self._log_command(operator, name, args, False, msg)
+            self._log_command(operator, str(name), args, False, msg, received)
             return {"ok": False, "error": msg}
+        if not isinstance(args, dict):
+            msg = f"{name}: arguments must be an object"
+            self._log_command(operator, name, args, False, msg, received)
+            return {"ok": False, "error": msg, "state": self.machine.state.label}
         try:
             message = handler(args)
-        except CommandRefused as exc:
-            self._log_command(operator, name, args, False, str(exc))
-            return {"ok": False, "error": str(exc), "state": self.machine.state.label}
         except CellError as exc:
-            self._log_command(operator, name, args, False, str(exc))
+            self._log_command(operator, name, args, False, str(exc), received)
             return {"ok": False, "error": str(exc), "state": self.machine.state.label}
-        self._log_command(operator, name, args, True, message)
+        except Exception as exc:  # a bug: refuse the command, and never leave a stop half done
+            self._internal_error(f"command {name}", exc)
+            if name in ("abort", "stop", "suspend", "hold"):
+                self.safe_stop(f"{name} command failed")
+                _quiet(self.machine.command, Command.ABORT)
+            msg = f"internal error: {type(exc).__name__}: {exc}"
+            self._log_command(operator, name, args, False, msg, received)
+            return {"ok": False, "error": msg, "state": self.machine.state.label}
+        self._log_command(operator, name, args, True, message, received)
         return {"ok": True, "message": message, "state": self.machine.state.label,
                 "job": self.job.id if self.job else None}
 
@@ -320,21 +491,49 @@ class Supervisor:
                 raise CommandRefused(f"{label} refused: no job loaded (load a job first)")
             if self.machine.mode == Mode.MANUAL:
                 raise CommandRefused(f"{label} refused: unit mode is Manual")
-        if cmd in (Command.START, Command.UNHOLD, Command.UNSUSPEND, Command.RESET) and state in (
-                State.IDLE, State.HELD, State.SUSPENDED, State.STOPPED, State.COMPLETE):
-            ok, why = self._interlocks_ok(ignore=("door_locked",))
-            if not ok and cmd != Command.RESET:
-                raise CommandRefused(f"{label} refused: {why}")
-        if cmd in (Command.ABORT, Command.SUSPEND) and self.machine.state in (
-                set(State) - {State.ABORTING, State.ABORTED}):
+        if cmd in (Command.START, Command.UNHOLD, Command.UNSUSPEND) and state in (
+                State.IDLE, State.HELD, State.SUSPENDED):
+            blocked = self._command_block()
+            if blocked:
+                raise CommandRefused(f"{label} refused: {blocked[1]}")
+        if cmd == Command.CLEAR and state == State.ABORTED:
+            blocked = self._clear_block()
+            if blocked:
+                raise CommandRefused(f"{label} refused: {blocked[1]} (clear the cause first)")
+        if cmd in (Command.ABORT, Command.SUSPEND) and state not in (State.ABORTING, State.ABORTED):
             if cmd == Command.ABORT or state == State.EXECUTE:
                 self.safe_stop(f"{label} command")
         new = self.machine.command(cmd)
-        if cmd in (Command.UNHOLD, Command.UNSUSPEND, Command.RESET, Command.CLEAR):
-            self.monitor.rearm()
         with self._cv:
             self._cv.notify_all()
         return f"{label} accepted: state is {new.label}"
+
+    def _command_block(self) -> tuple[str, str] | None:
+        """Why Start, Unhold or Unsuspend must be refused now: interlocks not OK (the door lock is
+        taken by the acting state itself), no fresh reading, a lost link or a laser fault."""
+        reading = self.monitor.latest
+        if reading is None or time.monotonic() - self.monitor.latest_at > self.config.interlocks.stale_after * 5:
+            return "stale_reading", "no fresh interlock reading"
+        failed = [n for n in reading.failed() if n != "door_locked"]
+        if failed:
+            return failed[0], f"interlock not OK: {', '.join(failed)}"
+        if self.monitor.laser_fault:
+            return "laser_fault", f"laser fault: {self.monitor.laser_fault}"
+        links = sorted(c for c in self.monitor.conditions if c in LINK_CAUSES)
+        if links:
+            return links[0], self.monitor.conditions[links[0]]
+        return None
+
+    def _clear_block(self) -> tuple[str, str] | None:
+        """Why Clear must be refused: an abort cause that clearing cannot remove is still present (an
+        e-stop pressed, the key off, a link down). Laser faults and robot stops are reset by Clearing."""
+        conditions = dict(self.monitor.conditions)
+        for cause, detail in sorted(conditions.items()):
+            if cause in ("laser_fault", "robot_protective_stop", "robot_emergency_stop", "laser_enable"):
+                continue
+            if self._reaction(cause) == "abort" or cause in LINK_CAUSES:
+                return cause, detail
+        return None
 
     def _interlocks_ok(self, ignore: tuple[str, ...] = ()) -> tuple[bool, str]:
         reading = self.monitor.latest
@@ -353,10 +552,13 @@ class Supervisor:
 
     def _cmd_load(self, args: dict) -> str:
         self._require_state("Load", {State.IDLE, State.STOPPED, State.COMPLETE, State.ABORTED})
-        spec = JobSpec.from_dict(args.get("job", {k: v for k, v in args.items() if k in ("name", "captures", "prompts")}))
+        spec = JobSpec.from_dict(args.get("job", {k: v for k, v in args.items()
+                                                  if k in ("name", "captures", "prompts", "plan")}))
         for c in spec.captures:
             if not self.ctx.resolve(c).exists():
                 raise CommandRefused(f"Load refused: capture {c!r} does not exist")
+        if spec.plan is not None and not self.ctx.resolve(spec.plan).is_file():
+            raise CommandRefused(f"Load refused: plan {spec.plan!r} does not exist")
         if self.job is not None and self.job.phase not in ("complete", "rejected"):
             self.journal.set_status(self.job.id, "stopped", f"job replaced by a new job {spec.name!r}")
         job_id = self.journal.create_job(self.config.cell.id, spec.name, spec.to_dict())
@@ -399,8 +601,7 @@ class Supervisor:
         if rec.state != "in_doubt":
             raise CommandRefused(f"decide refused: tile #{seq} is {rec.state}, not in doubt")
         new = "planned" if decision == "refire" else "skipped"
-        self.journal.tile(self.job.id, seq, new, f"tile #{seq} ({rec.tile_id}) in doubt: operator chose {decision}",
-                          durable=True)
+        self._tile(seq, new, f"tile #{seq} ({rec.tile_id}) in doubt: operator chose {decision}", durable=True)
         with self._cv:
             self._cv.notify_all()
         return f"tile #{seq} will be {'fired again' if decision == 'refire' else 'skipped'}"
@@ -428,21 +629,71 @@ class Supervisor:
                 t.state != "planned" for t in self.journal.tiles(job_id))
             run.phase = "tiles" if run.approved else "approval"
         self.job = run
+        self._load_tile_states()
         self.journal.event(job_id, "job", f"job reopened ({len(doubt)} tile(s) in doubt)", {"in_doubt": doubt},
                            durable=True)
         _log.info("job reopened", job=job_id, in_doubt=doubt, phase=run.phase)
         self._emit("event", {"kind": "job", "job": job_id, "message": "job reopened", "in_doubt": doubt})
 
+    # --- tile bookkeeping --------------------------------------------------------------------------
+    def _load_tile_states(self) -> None:
+        job = self.job
+        assert job is not None
+        states = [t.state for t in self.journal.tiles(job.id)]
+        counts: dict[str, int] = {}
+        for s in states:
+            counts[s] = counts.get(s, 0) + 1
+        with self._tiles_lock:
+            job.tile_states, job.counts = states, counts
+
+    def _tile(self, seq: int, state: str, message: str | None = None, durable: bool = False) -> None:
+        """Journal a tile's new state, then mirror it for progress reports."""
+        job = self.job
+        assert job is not None
+        self.journal.tile(job.id, seq, state, message, durable)
+        self._mirror(seq, state)
+
+    def _mirror(self, seq: int, state: str) -> None:
+        job = self.job
+        if job is None or seq >= len(job.tile_states):
+            return
+        with self._tiles_lock:
+            old = job.tile_states[seq]
+            job.tile_states[seq] = state
+            job.counts[old] = job.counts.get(old, 1) - 1
+            if job.counts[old] <= 0:
+                del job.counts[old]
+            job.counts[state] = job.counts.get(state, 0) + 1
+
+    def _unfire(self, seq: int, why: str) -> None:
+        assert self.job is not None
+        self.journal.unfire(self.job.id, seq, why)
+        self._mirror(seq, "planned")
+
+    def _in_doubt(self, seq: int, why: str) -> None:
+        assert self.job is not None
+        if _quiet(self._tile, seq, "in_doubt", f"tile #{seq} in doubt: {why}", True) is None:
+            self._emit("event", {"kind": "in_doubt", "job": self.job.id, "tiles": [seq], "message": why})
+
     # --- state machine reactions ------------------------------------------------------------------
     def _on_state(self, before: State, after: State, cause: str) -> None:
         job_id = self.job.id if self.job else None
+        ts = time.time()
         _quiet(self.journal.event, job_id, "state", f"{before.label} -> {after.label} ({cause})",
-               {"from": before.label, "to": after.label, "cause": cause})
+               {"from": before.label, "to": after.label, "cause": cause}, False, ts)
         light = {State.EXECUTE: (False, False, True), State.ABORTED: (True, False, False),
                  State.ABORTING: (True, False, False)}.get(after, (False, True, False))
-        _quiet(self.devices.enclosure.set_stack_light, *light)
-        self._emit("state", {"state": after.label, "state_id": int(after), "previous": before.label,
-                             "mode": self.machine.mode.label, "cause": cause})
+        event = {"state": after.label, "state_id": int(after), "previous": before.label,
+                 "mode": self.machine.mode.label, "cause": cause}
+
+        def tell() -> None:
+            _quiet(self.devices.enclosure.set_stack_light, *light)
+            self._emit("state", event)
+
+        if self._on_monitor_thread():
+            self._reporter.submit(tell)  # the monitor goes back to reading; the light can wait a moment
+        else:
+            tell()
         with self._cv:
             self._cv.notify_all()
 
@@ -450,44 +701,82 @@ class Supervisor:
         while not self._shutdown.is_set():
             state = self.machine.state
             try:
-                if state == State.RESETTING:
-                    self._do_reset()
-                elif state == State.STARTING:
-                    self._do_start()
-                elif state == State.EXECUTE:
-                    self._run_job()
-                elif state in (State.HOLDING, State.SUSPENDING, State.UNHOLDING, State.UNSUSPENDING):
-                    self._checkpoint_outside_job()
-                elif state == State.COMPLETING:
-                    self._do_complete()
-                elif state == State.STOPPING:
-                    self._do_stop()
-                elif state == State.ABORTING:
-                    self._do_abort()
-                elif state == State.CLEARING:
-                    self._do_clear()
-                else:
-                    self.machine.wait_for(lambda s, s0=state: s != s0, timeout=0.2)
+                self._step(state)
             except _Interrupted:
                 continue
             except _Fault as exc:
                 self._fault(exc.cause, str(exc))
             except Exception as exc:  # no exception may leave the laser on or kill the sequencer
-                _log.exception("sequencer error", state=state.label)
-                self._fault("device_link" if isinstance(exc, DeviceError) else "stale_reading",
+                if not isinstance(exc, DeviceError):
+                    self._internal_error(f"sequencer in {state.label}", exc)
+                _log.warning("sequencer error", state=state.label, error=str(exc))
+                self._fault("device_link" if isinstance(exc, DeviceError) else "internal_error",
                             f"{type(exc).__name__}: {exc}")
+                self._shutdown.wait(0.005)
+            except BaseException as exc:  # not even this: laser off, then let it go
+                self.laser_off()
+                _quiet(self.devices.robot.stop)
+                self._internal_error("sequencer", exc)
+                raise
+
+    def _step(self, state: State) -> None:
+        if state == State.RESETTING:
+            self._do_reset()
+        elif state == State.STARTING:
+            self._do_start()
+        elif state == State.EXECUTE:
+            self._run_job()
+        elif state in (State.HOLDING, State.SUSPENDING, State.UNHOLDING, State.UNSUSPENDING):
+            self._checkpoint_outside_job()
+        elif state == State.COMPLETING:
+            self._do_complete()
+        elif state == State.STOPPING:
+            self._do_stop()
+        elif state == State.ABORTING:
+            self._do_abort()
+        elif state == State.CLEARING:
+            self._do_clear()
+        else:
+            self.machine.wait_for(lambda s, s0=state: s != s0, timeout=0.2)
 
     def _sleep(self, seconds: float) -> None:
         """A dwell in the cell's time (scaled in simulation)."""
         if seconds * self.time_scale > 0:
             self._shutdown.wait(seconds * self.time_scale)
 
+    def _scaled(self, seconds: float) -> float:
+        """A deadline in the cell's time: as given on a real cell, scaled (but never to nothing) in
+        simulation, so a stalled move or a laser that never finishes is found as fast as the rest."""
+        return seconds * max(self.time_scale, 0.01)
+
     def _wait_state(self, timeout: float) -> None:
         with self._cv:
             self._cv.wait(timeout)
 
+    def _grace(self) -> float:
+        """How long the monitor may take to notice and react to what the job thread saw first."""
+        s = self.config.interlocks
+        return s.stale_after + 3.0 / s.rate + 0.02
+
+    def _await_reaction(self, cause: str, why: str) -> None:
+        """The job thread found a condition the monitor owns (an interlock, a robot stop, a lost
+        reading): let the monitor trip on it, so that one fault record with the right reaction comes
+        of it; if the state has not left Execute within the grace, fault here with ``cause``."""
+        deadline = time.monotonic() + self._grace()
+        while time.monotonic() < deadline:
+            if self.machine.state != State.EXECUTE or self._shutdown.is_set():
+                raise _Interrupted(why)
+            time.sleep(0.001)
+        raise _Fault(cause, why)
+
     # acting states ---------------------------------------------------------------------------------
-    def _do_reset(self) -> None:
+    def _clear_trip(self) -> None:
+        """A new start from a stand-still: forget the trip, and have the monitor report anything
+        still present afresh (so a condition that arrived during the acting state is not lost)."""
+        self._trip.clear()
+        self.monitor.rearm()
+
+    def _reset_faults(self, what: str) -> None:
         d = self.devices
         try:
             if self.monitor.laser_fault:
@@ -496,37 +785,73 @@ class Supervisor:
             if rs.protective_stop or rs.emergency_stop:
                 d.robot.recover()
         except CellError as exc:
-            raise _Fault("device_link", f"reset failed: {exc}") from None
-        self._trip.clear()
+            raise _Fault("device_link", f"{what} failed: {exc}") from None
+
+    def _do_reset(self) -> None:
+        self._reset_faults("reset")
+        self._deferred = None
+        self._clear_trip()
         self.machine.state_complete(State.RESETTING)
 
-    def _lock_door(self, what: str) -> None:
+    def _lock_door(self, what: str) -> tuple[str, str] | None:
+        """Ask the PLC to lock the door and wait until it reads locked; (cause, why) if it will not."""
         self.devices.enclosure.lock_door(True)
         deadline = time.monotonic() + max(2.0, 10 * self.config.interlocks.stale_after)
         while time.monotonic() < deadline:
-            r = self.monitor.latest
-            if r is not None and r.inputs.get("door_locked") and time.monotonic() - self.monitor.latest_at < 0.5:
-                return
+            r, at = self.monitor.latest, self.monitor.latest_at
+            if r is not None and time.monotonic() - at < 0.5:
+                if r.inputs.get("door_locked"):
+                    self._door_lock_expected = True
+                    return None
+                if not r.inputs.get("door_closed"):
+                    return "door_closed", f"{what}: the door is open, it cannot be locked"
             time.sleep(0.002)
-        raise _Fault("door_locked", f"{what}: the door did not lock")
+        return "door_locked", f"{what}: the door did not lock"
+
+    def _unlock_door(self) -> None:
+        self._door_lock_expected = False  # first, so the monitor does not take the release for a trip
+        _quiet(self.devices.enclosure.lock_door, False)
+
+    def _finish_acting(self, state: State, blocked: tuple[str, str] | None) -> None:
+        """Complete an acting state that leads to Execute. Anything that forbids emission gets its
+        configured reaction: abort from here, or suspend/hold once in Execute (PackML knows Suspend and
+        Hold only from Execute), so a door opened during Unsuspending ends Suspended again."""
+        self._clear_trip()
+        if blocked is None:
+            blocked = self.monitor.check()
+        if blocked is not None:
+            cause, why = blocked
+            reaction = self._reaction(cause)
+            if reaction == "abort":
+                raise _Fault(cause, why)
+            self._defer(reaction, cause, why)
+        record = None
+        with self.machine.lock:
+            deferred, self._deferred = self._deferred, None
+            if not self.machine.state_complete(state):
+                return
+            if deferred is not None and self.machine.state == State.EXECUTE:
+                reaction, cause, why = deferred
+                t0 = time.monotonic()
+                times = self.safe_stop(why)
+                after = self._apply_reaction(reaction)
+                record = self._fault_record(cause, f"{why} (during {state.label})", reaction, State.EXECUTE, after,
+                                            t0, times, "sequencer")
+        if record is not None:
+            self._report_fault(record)
 
     def _do_start(self) -> None:
-        self._lock_door("Starting")
-        ok, why = self._interlocks_ok()
-        if not ok:
-            raise _Fault("device_link", f"Starting: {why}")
-        self._trip.clear()
-        self.monitor.rearm()
+        blocked = self._lock_door("Starting")
         if self.job and self.job.started is None:
             self.job.started = time.monotonic()
-        self.machine.state_complete(State.STARTING)
+        self._finish_acting(State.STARTING, blocked)
 
     def _do_hold_like(self, state: State) -> None:
         self._permit = False
         _quiet(self.devices.enclosure.set_laser_permit, False)
         if state == State.SUSPENDING:
             _quiet(self.devices.robot.stop)
-        _quiet(self.devices.enclosure.lock_door, False)
+        self._unlock_door()
         if self.job:
             self.journal.set_status(self.job.id, "held" if state == State.HOLDING else "suspended")
         self.machine.state_complete(state)
@@ -538,15 +863,10 @@ class Supervisor:
                 self.devices.robot.recover()
         except CellError as exc:
             raise _Fault("device_link", f"{state.label}: robot did not recover: {exc}") from None
-        self._lock_door(state.label)
-        ok, why = self._interlocks_ok()
-        if not ok:
-            raise _Fault("device_link", f"{state.label}: {why}")
-        self._trip.clear()
-        self.monitor.rearm()
+        blocked = self._lock_door(state.label)
         if self.job:
             self.journal.set_status(self.job.id, "running")
-        self.machine.state_complete(state)
+        self._finish_acting(state, blocked)
 
     def _checkpoint_outside_job(self) -> None:
         state = self.machine.state
@@ -557,7 +877,7 @@ class Supervisor:
 
     def _do_complete(self) -> None:
         self.laser_off()
-        _quiet(self.devices.enclosure.lock_door, False)
+        self._unlock_door()
         if self.job:
             self.journal.set_status(self.job.id, "complete")
             self.job.phase = "complete"
@@ -566,19 +886,32 @@ class Supervisor:
 
     def _do_stop(self) -> None:
         self.safe_stop("Stop")
-        _quiet(self.devices.enclosure.lock_door, False)
+        self._unlock_door()
         if self.job and self.job.phase not in ("complete", "rejected"):
             self.journal.set_status(self.job.id, "stopped")
         self.machine.state_complete(State.STOPPING)
 
     def _do_abort(self) -> None:
         self.safe_stop("Abort")
-        _quiet(self.devices.enclosure.lock_door, False)
+        self._unlock_door()
+        self._deferred = None
         if self.job and self.job.phase not in ("complete", "rejected"):
             _quiet(self.journal.set_status, self.job.id, "aborted")
         self.machine.state_complete(State.ABORTING)
 
     def _do_clear(self) -> None:
+        """Clearing resets what a reset can (a latched laser fault, a robot stop) and completes only
+        if no abort cause is left; otherwise back to Aborting, with the cause in the fault record."""
+        self._reset_faults("Clearing")
+        loops = self.monitor.loops
+        deadline = time.monotonic() + max(0.5, 4 * self.config.interlocks.stale_after)
+        while self.monitor.loops < loops + 2 and time.monotonic() < deadline:  # readings after the resets
+            time.sleep(0.002)
+        blocked = self._clear_block()
+        if blocked is None and self.monitor.laser_fault:
+            blocked = ("laser_fault", f"laser fault: {self.monitor.laser_fault}")
+        if blocked is not None:
+            raise _Fault(blocked[0], f"Clearing: {blocked[1]}")
         self.machine.state_complete(State.CLEARING)
 
     # the job ------------------------------------------------------------------------------------------
@@ -593,7 +926,7 @@ class Supervisor:
                 self._do_hold_like(state)
             elif state in (State.UNHOLDING, State.UNSUSPENDING):
                 self._do_unhold_like(state)
-                if self.job and self.job.phase == "tiles":
+                if self.job and self.job.phase == "tiles" and self.machine.state == State.EXECUTE:
                     self._set_permit(True)
             elif state in (State.HELD, State.SUSPENDED):
                 self.machine.wait_for(lambda s, s0=state: s != s0, timeout=0.2)
@@ -620,13 +953,16 @@ class Supervisor:
     def _run_job(self) -> None:
         job = self.job
         if job is None:
-            raise _Fault("device_link", "Execute without a job")
+            raise _Fault("internal_error", "Execute without a job")
         self._checkpoint()
         self.journal.set_status(job.id, "running" if job.approved else "scanning")
         if job.plan is None:
             self._timed("interlocks", self._check_interlocks)
-            captures = self._timed("scan", self._scan)
-            self._timed("plan", lambda: self._plan(captures))
+            if job.spec.plan is not None:
+                self._timed("plan", self._load_plan_file)
+            else:
+                captures = self._timed("scan", self._scan)
+                self._timed("plan", lambda: self._plan(captures))
         if not job.approved:
             self._timed("approval", self._await_approval)
         self._timed("tiles", self._run_tiles)
@@ -635,10 +971,46 @@ class Supervisor:
 
     def _check_interlocks(self) -> None:
         self._checkpoint()
-        ok, why = self._interlocks_ok()
-        if not ok:
-            raise _Fault("device_link", f"interlock check: {why}")
+        blocked = self.monitor.check()
+        if blocked is not None:
+            self._await_reaction(blocked[0], f"interlock check: {blocked[1]}")
         self.journal.event(self.job.id if self.job else None, "note", "interlocks OK")
+
+    def _load_plan_file(self) -> None:
+        """A plan made earlier (``cellctl plan``) instead of scanning: validated like any plan.json."""
+        job = self.job
+        assert job is not None and job.spec.plan is not None
+        self._checkpoint()
+        path = self.ctx.resolve(job.spec.plan)
+        try:
+            plan = load_plan(path)
+            if not plan.tiles:
+                raise PlanError(f"{path}: the plan has no tiles")
+        except PlanError as exc:
+            self._refuse_plan(str(exc))
+        self._store_plan(plan, {"plan.json": str(path)})
+
+    def _refuse_plan(self, why: str) -> None:
+        job = self.job
+        assert job is not None
+        job.rejected = why
+        job.phase = "rejected"
+        self.journal.set_status(job.id, "rejected", f"plan refused: {why}")
+        self._emit("event", {"kind": "plan_refused", "job": job.id, "message": why})
+        _log.error("plan refused", job=job.id, reason=why)
+        self.laser_off()
+        _quiet(self.machine.command, Command.STOP)
+        raise _Interrupted("plan refused")
+
+    def _store_plan(self, plan: Plan, files: dict[str, str]) -> None:
+        job = self.job
+        assert job is not None
+        job.plan = plan
+        job.plan_files = files
+        self.journal.store_plan(job.id, plan.to_json(), [(t.id, t.pass_) for t in plan.tiles])
+        self._load_tile_states()
+        self.journal.set_status(job.id, "awaiting_approval")
+        self._emit("plan", {"job": job.id, "plan": plan.to_json(), "files": job.plan_files})
 
     def _camera_pose_for(self, eye, target) -> np.ndarray:
         up = self.config.up
@@ -697,20 +1069,9 @@ class Supervisor:
             plan = plan_surface(result.surface, PlanParams.from_config(self.config),
                                 reach=self.devices.robot.check_reachable)
         except (PlanError, CaptureError) as exc:
-            job.rejected = str(exc)
-            job.phase = "rejected"
-            self.journal.set_status(job.id, "rejected", f"plan refused: {exc}")
-            self._emit("event", {"kind": "plan_refused", "job": job.id, "message": str(exc)})
-            _log.error("plan refused", job=job.id, reason=str(exc))
-            self.laser_off()
-            _quiet(self.machine.command, Command.STOP)
-            raise _Interrupted("plan refused") from None
-        job.plan = plan
+            self._refuse_plan(str(exc))
         files = write_plan_files(plan, self.job_dir(), self.config, result.cloud, f"Plan for job {job.spec.name} ({job.id})")
-        job.plan_files = {k: str(v) for k, v in files.items()}
-        self.journal.store_plan(job.id, plan.to_json(), [(t.id, t.pass_) for t in plan.tiles])
-        self.journal.set_status(job.id, "awaiting_approval")
-        self._emit("plan", {"job": job.id, "plan": plan.to_json(), "files": job.plan_files})
+        self._store_plan(plan, {k: str(v) for k, v in files.items()})
 
     def job_dir(self) -> Path:
         assert self.job is not None
@@ -770,6 +1131,11 @@ class Supervisor:
                 state = self.journal.tile_state(job.id, rec.seq)
                 if state in ("done", "skipped"):
                     break
+                if state == "firing":  # a firing record with no outcome: never fire it again unasked
+                    self._in_doubt(rec.seq, "found firing with no outcome recorded")
+                    continue
+                if state in ("moving", "settled"):
+                    self._tile(rec.seq, "planned")
                 if state == "in_doubt":
                     self._await_decisions()
                     continue
@@ -781,124 +1147,177 @@ class Supervisor:
         self._set_permit(False)
 
     def _execute_tile(self, seq: int, tile) -> bool:
-        """Move, settle, fire one tile. False when it must be tried again after a hold."""
-        job = self.job
-        assert job is not None
+        """Move, settle, fire one tile. False when it must be tried again (after a hold, say)."""
         d = self.devices
-        self.journal.tile(job.id, seq, "moving")
+        self._tile(seq, "moving")
         try:
             self._move_and_settle(tile.pose)
-        except _Interrupted:
-            self.journal.tile(job.id, seq, "planned")
+            self._tile(seq, "settled")
+            d.laser.load_pattern(tile.pattern())
+            d.laser_source.set_power(self.config.laser.power)
+        except BaseException:
+            _quiet(self._tile, seq, "planned")
             raise
-        self.journal.tile(job.id, seq, "settled")
-        d.laser.load_pattern(tile.pattern())
-        d.laser_source.set_power(self.config.laser.power)
-        with self._emission_lock:
-            why = self._gate(tile.pose)
-            if why:
-                self.journal.tile(job.id, seq, "planned")
-                return self._gate_closed(why)
-            self.journal.tile(job.id, seq, "firing", f"tile #{seq} ({tile.id}) firing")
-            self._firing_seq = seq
-            try:
-                d.laser_source.emission_on()
-                d.laser.arm()
-                d.laser.fire()
-            except CellError as exc:
-                self.laser_off()
-                self._in_doubt(seq, f"laser did not start the tile: {exc}")
-                raise _Fault("laser_timeout" if isinstance(exc, DeviceTimeout) else "laser_fault", str(exc)) from None
+        blocked = self._gate(tile.pose)
+        if blocked is not None:
+            self._tile(seq, "planned")
+            return self._gate_closed(*blocked, tile.pose)
+        gate_t = time.monotonic()
+        self._tile(seq, "firing", f"tile #{seq} ({tile.id}) firing")  # durable, before arming
+        fired = False
         try:
+            with self._emission_lock:
+                blocked = self._last_check(tile.pose, gate_t)
+                if blocked is None:
+                    d.laser_source.emission_on()
+                    d.laser.arm()
+                    with self.machine.lock:  # no transition between this look and the beam coming on
+                        blocked = self._last_check(tile.pose, gate_t)
+                        if blocked is None:
+                            self._firing_seq = seq
+                            fired = True  # from here on, whatever happens, the tile may have been fired
+                            d.laser.fire()
+                if blocked is not None:
+                    self.laser_off()
+        except BaseException as exc:
+            self.laser_off()
+            self._firing_seq = None
+            if fired:
+                self._in_doubt(seq, f"the laser did not start the tile cleanly: {exc}")
+            else:
+                _quiet(self._unfire, seq, f"{type(exc).__name__}: {exc}")
+            if isinstance(exc, CellError):
+                self._await_reaction("laser_timeout" if isinstance(exc, DeviceTimeout) else "laser_fault", f"laser: {exc}")
+            raise
+        if blocked is not None:
+            self._unfire(seq, f"the last check before emission refused: {blocked[1]}")
+            return self._gate_closed(*blocked, tile.pose)
+        try:
+            if self._trip.is_set():
+                self.laser_off()
+                self._in_doubt(seq, "a trip arrived as the tile started")
+                raise _Interrupted("trip at the start of the tile")
             self._await_tile(seq, tile)
+        except BaseException as exc:  # whatever it was, the laser is off and the tile is not left firing
+            self.laser_off()
+            if self._tile_state(seq) == "firing":
+                self._in_doubt(seq, f"the tile did not finish: {type(exc).__name__}: {exc}")
+            raise
         finally:
             self._firing_seq = None
+        self._tile(seq, "done", f"tile #{seq} ({tile.id}) done")
         d.laser.emission_off()
         d.laser_source.emission_off()
-        self.journal.tile(job.id, seq, "done", f"tile #{seq} ({tile.id}) done")
         return True
 
-    def _in_doubt(self, seq: int, why: str) -> None:
-        assert self.job is not None
-        _quiet(self.journal.tile, self.job.id, seq, "in_doubt", f"tile #{seq} in doubt: {why}", True)
-        self._emit("event", {"kind": "in_doubt", "job": self.job.id, "tiles": [seq], "message": why})
+    def _tile_state(self, seq: int) -> str | None:
+        job = self.job
+        if job is None or seq >= len(job.tile_states):
+            return None
+        return job.tile_states[seq]
 
-    def _gate(self, pose: Sequence[float]) -> str:
-        """Why emission must not start now, or '' when everything says it may."""
-        if self.machine.state != State.EXECUTE:
-            return f"state is {self.machine.state.label}"
-        if self._trip.is_set():
-            return "a trip is pending"
-        if self.machine.mode == Mode.MANUAL:
-            return "unit mode is Manual"
-        ok, why = self.monitor.fresh_ok()
-        if not ok:
-            return why
+    def _gate(self, pose: Sequence[float]) -> tuple[str, str] | None:
+        """(cause, why) emission must not start now, from fresh device readings, or None."""
+        blocked = self._last_check(pose, None)
+        if blocked is not None:
+            return blocked
         ls = self.devices.laser.read_state()
-        if ls.fault or not ls.enabled:
-            return f"laser not ready (fault {ls.fault}, enabled {ls.enabled})"
+        if ls.fault:
+            return "laser_fault", f"laser not ready: fault {ls.fault}"
+        if not ls.enabled:
+            return "laser_enable", "laser not ready: laser enable is off"
         rs = self.devices.robot.read_state()
-        if rs.moving or rs.protective_stop or rs.emergency_stop:
-            return "robot is not settled"
+        if rs.protective_stop:
+            return "robot_protective_stop", "robot protective stop"
+        if rs.emergency_stop:
+            return "robot_emergency_stop", "robot emergency stop"
+        if rs.moving:
+            return "move_timeout", "robot is not settled"
+        return self._at_pose(rs, pose)
+
+    def _at_pose(self, rs, pose: Sequence[float]) -> tuple[str, str] | None:
         dp, da = geometry.pose_distance(rs.tcp_pose, pose)
         lim = self.config.limits
         if dp > lim.settle_tolerance or np.degrees(da) > lim.settle_angle:
-            return f"robot is {dp * 1000:.2f} mm / {np.degrees(da):.2f} deg from the operation point"
-        return ""
+            return "move_timeout", f"robot is {dp * 1000:.2f} mm / {np.degrees(da):.2f} deg from the operation point"
+        return None
 
-    def _gate_closed(self, why: str) -> bool:
-        """The gate refused: let a pending trip or command take the state out of Execute, or treat
-        the refusal itself as the fault."""
-        deadline = time.monotonic() + 5 * self.config.interlocks.stale_after + 0.05
+    def _last_check(self, pose: Sequence[float], since: float | None) -> tuple[str, str] | None:
+        """The checks that need no device I/O: state, pending trip, mode, the monitor's fresh
+        readings, and (with ``since``) any robot reading newer than the gate's own."""
+        state = self.machine.state
+        if state != State.EXECUTE:
+            return "state", f"state is {state.label}"
+        if self._trip.is_set():
+            return "trip", "a trip is pending"
+        if self.machine.mode == Mode.MANUAL:
+            return "state", "unit mode is Manual"
+        blocked = self.monitor.check()
+        if blocked is not None:
+            return blocked
+        rs = self.monitor.robot_state
+        if since is not None and rs is not None and rs.timestamp >= since:
+            if rs.moving:
+                return "move_timeout", "robot is moving"
+            return self._at_pose(rs, pose)
+        return None
+
+    def _gate_closed(self, cause: str, why: str, pose: Sequence[float]) -> bool:
+        """The gate refused: let a pending trip or command take the state out of Execute, or let the
+        gate open (a late reading, a PLC granting enable a cycle later): False, the tile is tried
+        again. When neither happens within the grace, the refusal is the fault of its cause."""
+        if cause == "state":
+            return False
+        deadline = time.monotonic() + self._grace() + 0.05
         while time.monotonic() < deadline:
-            if self.machine.state != State.EXECUTE:
+            if self.machine.state != State.EXECUTE or self._shutdown.is_set():
                 return False
             time.sleep(0.002)
-        if why.startswith("robot"):
-            raise _Fault("move_timeout", f"emission refused: {why}")
-        raise _Fault("stale_reading", f"emission refused: {why}")
+            if self._gate(pose) is None:
+                return False
+        if cause == "trip":
+            raise _Fault("internal_error", "emission refused: a trip is pending but the state is still Execute")
+        raise _Fault(cause, f"emission refused: {why}")
 
     def _await_tile(self, seq: int, tile) -> None:
         d = self.devices
         lim = self.config.limits
         fire_t0 = time.monotonic()
-        deadline = fire_t0 + self.config.laser.fire_timeout
+        deadline = fire_t0 + self._scaled(self.config.laser.fire_timeout)
+
+        def cut(why: str) -> None:
+            self.laser_off()
+            self._in_doubt(seq, why)
+
         while True:
             if self._trip.is_set() or self.machine.state not in (State.EXECUTE, State.HOLDING, State.STOPPING):
-                self.laser_off()
-                self._in_doubt(seq, "the tile was interrupted while firing")
+                cut("the tile was interrupted while firing")
                 raise _Interrupted("trip while firing")
             try:
                 ls = d.laser.read_state()
             except CellError as exc:
-                self.laser_off()
-                self._in_doubt(seq, f"lost the laser while firing: {exc}")
-                raise _Fault("laser_timeout" if isinstance(exc, DeviceTimeout) else "device_link", str(exc)) from None
+                cut(f"lost the laser while firing: {exc}")
+                self._await_reaction("laser_timeout" if isinstance(exc, DeviceTimeout) else "device_link", str(exc))
             if ls.fault:
-                self.laser_off()
-                self._in_doubt(seq, f"laser fault while firing: {ls.fault}")
-                raise _Fault("laser_fault", f"laser fault while firing: {ls.fault}")
+                cut(f"laser fault while firing: {ls.fault}")
+                self._await_reaction("laser_fault", f"laser fault while firing: {ls.fault}")
             if ls.tile_done and not ls.busy:
                 return
             if not ls.busy:
-                self.laser_off()
-                self._in_doubt(seq, "the laser stopped before the tile completed")
-                raise _Fault("laser_enable", "the laser stopped before the tile completed")
-            ok, why = self.monitor.fresh_ok()
+                cut("the laser stopped before the tile completed")
+                self._await_reaction("laser_enable", "the laser stopped before the tile completed")
+            blocked = self.monitor.check()
+            if blocked is not None:
+                cut(f"while firing: {blocked[1]}")
+                self._await_reaction(blocked[0], f"while firing: {blocked[1]}")
             rs = self.monitor.robot_state
-            if not ok:
-                self.laser_off()
-                self._in_doubt(seq, why)
-                raise _Fault("stale_reading", f"while firing: {why}")
             if rs is not None and rs.timestamp >= fire_t0:
                 dp, _ = geometry.pose_distance(rs.tcp_pose, tile.pose)
                 if dp > 4 * lim.settle_tolerance:
-                    self.laser_off()
-                    self._in_doubt(seq, f"robot moved {dp * 1000:.1f} mm while firing")
+                    cut(f"robot moved {dp * 1000:.1f} mm while firing")
                     raise _Fault("move_timeout", f"robot moved {dp * 1000:.1f} mm while firing")
             if time.monotonic() > deadline:
-                self.laser_off()
-                self._in_doubt(seq, "the laser did not report the tile complete in time")
+                cut("the laser did not report the tile complete in time")
                 raise _Fault("laser_timeout", f"tile not complete after {self.config.laser.fire_timeout:g} s")
             time.sleep(0.001)
 
@@ -908,40 +1327,60 @@ class Supervisor:
         why = d.robot.check_reachable(pose)
         if why:
             raise _Fault("move_timeout", f"pose unreachable: {why}")
+        rs = d.robot.read_state()
+        self._robot_ok(rs)
         self.current_target = pose
-        d.robot.move_linear(pose, lim.speed, lim.acceleration)
+        try:
+            d.robot.move_linear(pose, lim.speed, lim.acceleration)
+        except DeviceFault as exc:
+            self._robot_ok(d.robot.read_state())
+            raise _Fault("move_timeout", f"move refused: {exc}") from None
         rs = d.robot.read_state()
         dist, _ = geometry.pose_distance(rs.tcp_pose, pose)
-        deadline = time.monotonic() + (2 * dist / lim.speed + 2.0) * max(self.time_scale, 0.01) + lim.move_timeout
+        deadline = time.monotonic() + self._scaled(2 * dist / lim.speed + 2.0 + lim.move_timeout)
         settle_tol, angle_tol = lim.settle_tolerance, np.radians(lim.settle_angle)
+        stale = self.config.interlocks.stale_after
         while True:
             state = self.machine.state
             if self._trip.is_set() or state != State.EXECUTE:
                 _quiet(d.robot.stop)
                 raise _Interrupted(f"move interrupted ({state.label})")
-            if rs.protective_stop or rs.emergency_stop:
-                raise _Interrupted("robot stopped")
+            self._robot_ok(rs)
             if not rs.moving:
                 dp, da = geometry.pose_distance(rs.tcp_pose, pose)
                 if dp <= settle_tol and da <= angle_tol:
                     return
+            stalled = self.monitor.stalled_for()
+            if stalled > stale:  # nobody watches the interlocks: no motion either
+                _quiet(d.robot.stop)
+                raise _Fault("stale_reading", f"the interlock monitor last completed a reading {stalled * 1000:.0f} ms "
+                                              "ago: robot stopped")
             if time.monotonic() > deadline:
                 _quiet(d.robot.stop)
                 raise _Fault("move_timeout", f"robot did not reach the pose within {lim.move_timeout:g} s")
             time.sleep(0.001)
             rs = d.robot.read_state()
 
+    def _robot_ok(self, rs) -> None:
+        if rs.emergency_stop:
+            _quiet(self.devices.robot.stop)
+            self._await_reaction("robot_emergency_stop", "robot emergency stop")
+        if rs.protective_stop:
+            _quiet(self.devices.robot.stop)
+            self._await_reaction("robot_protective_stop", "robot protective stop")
+
     # --- status ----------------------------------------------------------------------------------
     def progress(self) -> dict:
         job = self.job
         if job is None:
             return {"job": None, "phase": "idle", "state": self.machine.state.label}
-        counts = self.journal.tile_counts(job.id)
+        with self._tiles_lock:
+            counts = dict(job.counts)
         total = sum(counts.values())
         done = counts.get("done", 0) + counts.get("skipped", 0)
         remaining = total - done
-        per_tile = (float(np.median(job.tile_seconds)) if job.tile_seconds
-                    else (self.config.laser.tile_time + 0.5) * self.time_scale)
+        recent = job.tile_seconds[-50:]
+        per_tile = (float(np.median(recent)) if recent else (self.config.laser.tile_time + 0.5) * self.time_scale)
         return {
             "job": job.id, "name": job.spec.name, "phase": job.phase, "state": self.machine.state.label,
             "tile": done, "tiles": total, "in_doubt": counts.get("in_doubt", 0), "counts": counts,
@@ -968,7 +1407,7 @@ class Supervisor:
             "job": job.id, "name": job.spec.name, "cell": self.config.cell.id, "state": self.machine.state.label,
             "tiles": counts, "tiles_planned": sum(counts.values()),
             "phase_seconds": {k: round(v, 3) for k, v in job.phase_times.items()},
-            "faults": [{k: v for k, v in f.items() if k != "detected"} for f in self.faults],
+            "faults": [{k: v for k, v in f.items() if not k.startswith("t_")} for f in self.faults],
             "plan_metrics": job.plan.metrics if job.plan else None,
             "plan_files": job.plan_files,
         }

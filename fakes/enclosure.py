@@ -29,6 +29,9 @@ ENCLOSURE_FAULTS: dict[str, tuple[str, ...]] = {
 class FakeEnclosureOptions(BaseModel):
     model_config = ConfigDict(extra="forbid")
     heartbeat_timeout: float = Field(0.5, gt=0)  # real seconds without a heartbeat: it watches cellctl, not the cell
+    # tests only: the simulated PLC grants laser enable on cellctl's permit and heartbeat alone, ignoring
+    # the interlock inputs, so a test sees what cellctl's own layer does without the hardwired chain
+    bypass_chain: bool = False
 
 
 class FakeEnclosure:
@@ -45,6 +48,7 @@ class FakeEnclosure:
         self.permit = False
         self.door_lock_requested = False
         self.stack_light = (False, False, False)
+        self.permit_commands: list[tuple[float, bool]] = []  # ground truth: (instant, on) of each permit write
         self.world.register("enclosure", self)
 
     def inject(self, kind: str, at: float = 0.0, duration: float | None = None) -> None:
@@ -73,7 +77,14 @@ class FakeEnclosure:
 
     def laser_enable(self) -> bool:
         """The hardwired chain as the PLC evaluates it; a cut link does not change the PLC's mind."""
-        return self.permit and self.heartbeat_ok() and all(self.inputs().values())
+        return self.permit and self.heartbeat_ok() and (self.options.bypass_chain or all(self.inputs().values()))
+
+    def inputs_bad_since(self) -> float | None:
+        """Ground truth: real instant since which some interlock input has been broken by a fault
+        (the door lock cellctl has not asked for does not count), or None while all are OK."""
+        starts = [self.faults.since(kind) for kind, broken in ENCLOSURE_FAULTS.items() if broken]
+        starts = [t for t in starts if t is not None]
+        return min(starts) if starts else None
 
     def read_interlocks(self) -> InterlockReading:
         self._link()
@@ -88,6 +99,7 @@ class FakeEnclosure:
         self.door_lock_requested = locked
 
     def set_laser_permit(self, on: bool) -> None:
+        self.permit_commands.append((self.clock.now(), bool(on)))  # sent, whether or not the link carries it
         self._link()
         self.permit = on
 

@@ -9,12 +9,29 @@ from __future__ import annotations
 
 import threading
 import time
+from dataclasses import dataclass, field
+from typing import Any
 
 from drivers.base import DeviceFault, DeviceTimeout, LaserState, SourceState, TilePattern
 from fakes.world import Faults, SimWorld
 
 LASER_FAULTS = ("laser_fault", "laser_no_reply")
 SOURCE_FAULTS = ("source_fault", "source_no_reply")
+
+
+@dataclass
+class Shot:
+    """Ground truth of one emission: when the beam came on and off, and the world as it was then."""
+
+    start: float  # real monotonic instant
+    pattern: TilePattern
+    truth: dict[str, Any] = field(default_factory=dict)  # SimWorld.truth() at the start
+    end: float | None = None
+    completed: bool = False  # the raster ran to its end (not cut short)
+
+    @property
+    def pose(self) -> tuple[float, ...] | None:
+        return self.truth.get("pose")
 
 
 class FakeLaser:
@@ -36,6 +53,8 @@ class FakeLaser:
         self._fault: str | None = None
         self.fired: list[TilePattern] = []
         self.emission_log: list[tuple[float, float | None]] = []  # (start, end) real instants
+        self.shots: list[Shot] = []  # the same emissions with the world's state at each start
+        self.off_commands: list[float] = []  # instants emission_off() was called (answered or not)
         self.world.register("laser", self)
 
     def inject(self, kind: str, at: float = 0.0, duration: float | None = None) -> None:
@@ -74,6 +93,9 @@ class FakeLaser:
                 raise DeviceFault("cannot fire: not armed", device="laser")
             if self._pattern is None:
                 raise DeviceFault("cannot fire: no pattern loaded", device="laser")
+            if not self.world.laser_enable():  # the hardwired enable gates the beam itself, not only arming
+                self._armed = False
+                raise DeviceFault("cannot fire: laser enable is off", device="laser")
             p = self._pattern
             self._fire_duration = self.tile_time * p.passes * p.area() / (self.tile_size**2)
             self._fire_t0 = self.clock.now()
@@ -81,8 +103,12 @@ class FakeLaser:
             self._interrupted = False
             self.fired.append(p)
             self.emission_log.append((self._fire_t0, None))
+            shot = Shot(self._fire_t0, p, self.world.truth())
+            self.shots.append(shot)
+        self.world.notify_emission(shot)
 
     def emission_off(self) -> None:
+        self.off_commands.append(self.clock.now())
         self._reply()
         with self._lock:
             self._update_locked()
@@ -146,6 +172,9 @@ class FakeLaser:
         self._interrupted = not completed
         if self.emission_log and self.emission_log[-1][1] is None:
             self.emission_log[-1] = (self.emission_log[-1][0], t)
+        if self.shots and self.shots[-1].end is None:
+            self.shots[-1].end = t
+            self.shots[-1].completed = completed
 
 
 class FakeLaserSource:
@@ -159,6 +188,7 @@ class FakeLaserSource:
         self._power = 0.0
         self._aiming = False
         self.nominal_power = 100.0  # watts
+        self.off_commands: list[float] = []
         self.world.register("laser_source", self)
 
     def inject(self, kind: str, at: float = 0.0, duration: float | None = None) -> None:
@@ -185,6 +215,7 @@ class FakeLaserSource:
             self._emission = True
 
     def emission_off(self) -> None:
+        self.off_commands.append(time.monotonic())
         self._reply()
         with self._lock:
             self._emission = False

@@ -55,6 +55,8 @@ class FakeRobot:
         self.T_flange_tool = np.eye(4)
         self.payload = 0.0
         self.moves = 0
+        self.stop_commands: list[float] = []  # ground truth: instants stop() was called
+        self.watchdog_stops: list[float] = []  # instants the watchdog stopped the arm
         self.world.register("robot", self)
 
     # --- Device --------------------------------------------------------------------------------
@@ -96,6 +98,8 @@ class FakeRobot:
             self.moves += 1
 
     def stop(self) -> None:
+        self.stop_commands.append(self.clock.now())
+        self._check_link()  # a command over a dead link does not arrive
         with self._lock:
             now = self.clock.now()
             T = self._pose_locked(now)
@@ -119,6 +123,15 @@ class FakeRobot:
             emergency_stop=latched == "emergency_stop",
             timestamp=now,
         )
+
+    def truth(self) -> tuple[tuple[float, ...], bool]:
+        """Ground truth for checkers, ignoring the link: (TCP pose, moving)."""
+        with self._lock:
+            self._update_locked()
+            seg = self._seg
+            T = self._pose_locked(self.clock.now())
+            moving = seg.stalled or (seg.duration > 0 and self.clock.elapsed(seg.t0) < seg.duration)
+        return tuple(geometry.matrix_to_pose(T)), bool(moving)
 
     def check_reachable(self, pose: Sequence[float]) -> str | None:
         p = np.asarray(pose[:3], dtype=float) - np.array([0.0, 0.0, self.options.shoulder_height])
@@ -173,6 +186,7 @@ class FakeRobot:
             if self.clock.now() > deadline:
                 self._freeze_locked(deadline)
                 self._last_kick = None
+                self.watchdog_stops.append(deadline)
 
     def _freeze_locked(self, t: float) -> None:
         T = self._pose_locked(min(t, self.clock.now()))

@@ -9,7 +9,7 @@ from __future__ import annotations
 import threading
 import time
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any, Protocol
+from typing import TYPE_CHECKING, Any, Callable, Protocol
 
 from drivers.base import CellError
 
@@ -59,13 +59,21 @@ class Faults:
         self._faults: dict[str, _Fault] = {}
         self._lock = threading.Lock()
 
-    def inject(self, kind: str, at: float = 0.0, duration: float | None = None) -> None:
+    def inject(self, kind: str, at: float = 0.0, duration: float | None = None) -> float:
+        """Schedule ``kind`` ``at`` simulated seconds from now; returns the real instant it starts."""
         if kind not in self.known:
             raise CellError(f"fake {self.device}: unknown fault {kind!r}; known: {', '.join(self.known)}")
         start = self.clock.now() + self.clock.real(max(at, 0.0))
         end = None if duration is None else start + self.clock.real(duration)
         with self._lock:
             self._faults[kind] = _Fault(start, end)
+        return start
+
+    def window(self, kind: str) -> tuple[float, float | None] | None:
+        """(start, end) real instants of the fault last injected of this kind (end None: until cleared)."""
+        with self._lock:
+            f = self._faults.get(kind)
+        return None if f is None else (f.start, f.end)
 
     def clear(self, kind: str | None = None) -> None:
         with self._lock:
@@ -104,6 +112,10 @@ class SimWorld:
     sim: "SimSection"
     devices: dict[str, Any] = field(default_factory=dict)
     _scene: "Scene | None" = None
+    # ground truth for tests and fault runs: called with each Shot as the beam comes on, on the
+    # thread that called fire(); an observer's exception is kept here, never raised into the caller
+    emission_observers: list[Callable[[Any], None]] = field(default_factory=list)
+    observer_errors: list[str] = field(default_factory=list)
 
     @classmethod
     def of(cls, ctx: "DriverContext") -> "SimWorld":
@@ -132,12 +144,37 @@ class SimWorld:
 
     def inject(self, kind: str, at: float = 0.0, duration: float | None = None) -> str:
         """Route a fault by kind to the fake that owns it; returns which device took it."""
+        name, device = self.owner(kind)
+        device.inject(kind, at=at, duration=duration)
+        return name
+
+    def owner(self, kind: str) -> tuple[str, Any]:
+        """(name, device) of the fake that owns fault ``kind``."""
         for name, device in self.devices.items():
             faults = getattr(device, "faults", None)
             if faults is not None and kind in faults.known:
-                device.inject(kind, at=at, duration=duration)
-                return name
+                return name, device
         raise CellError(f"no simulated device takes fault {kind!r}")
+
+    def truth(self) -> dict[str, Any]:
+        """What is physically so right now, bypassing every link: for checkers, never for cellctl."""
+        out: dict[str, Any] = {"t": self.clock.now()}
+        enclosure, robot = self.devices.get("enclosure"), self.devices.get("robot")
+        if enclosure is not None:
+            out.update(inputs=enclosure.inputs(), laser_enable=bool(enclosure.laser_enable()),
+                       permit=bool(enclosure.permit), door_lock_requested=bool(enclosure.door_lock_requested),
+                       inputs_bad_since=enclosure.inputs_bad_since())
+        if robot is not None:
+            pose, moving = robot.truth()
+            out.update(pose=pose, robot_moving=moving)
+        return out
+
+    def notify_emission(self, shot: Any) -> None:
+        for observer in list(self.emission_observers):
+            try:
+                observer(shot)
+            except Exception as exc:  # a checker's bug must not look like a laser fault to cellctl
+                self.observer_errors.append(f"{type(exc).__name__}: {exc}")
 
     def clear(self) -> None:
         for device in self.devices.values():
