@@ -60,6 +60,8 @@ def cmd_sim(args: argparse.Namespace) -> int:
     from cellctl.machine import State
     from cellctl.sim import SimCell, run_job, write_report
 
+    if args.faults:
+        return _sim_faults(args)
     loaded = _load(args)  # a bad config stops here, before anything is written
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -75,7 +77,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
                 bar.update(task, description=f"{p.get('phase', '')} ({p.get('state', '')})",
                            completed=p.get("tile", 0), total=p.get("tiles") or None)
 
-            final = run_job(cell, args.capture, args.name, args.timeout, show)
+            final = run_job(cell, args.capture, args.name, args.timeout, show, plan=args.plan)
             show(cell.supervisor.progress())
         report_path = write_report(cell, final, time.perf_counter() - t0)
         report = json.loads(report_path.read_text())
@@ -99,6 +101,61 @@ def cmd_sim(args: argparse.Namespace) -> int:
     for name in ("plan.json", "plan.png", "report.json"):
         console.print(f"wrote {out / name}" if (out / name).exists() else f"[red]missing {out / name}")
     return 0 if final == State.COMPLETE else 1
+
+
+def _sim_faults(args: argparse.Namespace) -> int:
+    """`cellctl sim --faults FILE`: the job with a fault schedule, the daemon in a child process."""
+    from rich.console import Console
+    from rich.table import Table
+
+    from cellctl import log
+    from cellctl.config import load_config
+    from cellctl.faults import FaultRun, load_schedule
+
+    schedule = load_schedule(args.faults)
+    overrides = [*args.overrides, *schedule.run.set]
+    loaded = load_config(args.config, overrides)
+    if args.capture:
+        raise CellError("--faults runs scan with the simulated camera or a --plan file; --capture is not supported")
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    log.configure(args.log_level or "warning", loaded.config.log.format, file=out / "cellctl.log")
+    console = Console()
+    say = console.print if args.verbose else None
+    run = FaultRun(loaded, overrides, schedule, out, journal_path=Path(args.journal) if args.journal else None,
+                   plan=str(Path(args.plan).resolve()) if args.plan else None, name=args.name, say=say)
+    result = run.run()
+    report = dict(result.get("job") or {})
+    report.update({"final_state": result["final_state"], "wall_seconds": result["wall_seconds"],
+                   "config": str(loaded.path), "scene": loaded.config.sim.scene,
+                   "time_scale": loaded.config.sim.time_scale, "fault_run": result})
+    (out / "report.json").write_text(json.dumps(report, indent=2, default=str))
+    wide = Console(width=max(console.width, 132))
+    table = Table(title=f"cellctl sim --faults {args.faults}: job {report.get('job')} {result['final_state']}",
+                  box=None, title_justify="left")
+    for col in ("#", "fault", "trigger", "tripped", "emission off", "robot stop", "state", "ok"):
+        table.add_column(col, justify="right" if col in ("#", "emission off", "robot stop") else "left", no_wrap=True)
+    table.add_column("recovery", overflow="fold")
+    for f in result["faults"]:
+        def ms(key: str) -> str:
+            v = f.get(key)
+            return "-" if v is None else f"{v:.1f} ms"
+        tripped = f"{f['cause']} -> {f.get('reaction')}" if f.get("cause") else (
+            "killed" if f["kind"] == "daemon_kill" else "no trip")
+        table.add_row(str(f["fault"]), f["kind"], f["trigger"], tripped, ms("to_emission_off_ms"),
+                      ms("to_robot_stop_ms"), str(f.get("state_reached", "-")),
+                      "[green]yes" if f.get("ok") else "[red]NO", ", ".join(f.get("recovery", [])))
+    wide.print(table)
+    console.print("emission off / robot stop: from the fault's start to cellctl's command (daemon_kill: to the "
+                  "beam really off and the watchdog stop, with no cellctl)")
+    for c in result["checks"]:
+        mark = "[green]ok  " if c["ok"] else "[red]FAIL"
+        console.print(f"{mark}[/] {c['check']}" + (f": {c['detail']}" if c["detail"] and not c["ok"] else ""))
+    console.print(f"{'[green]passed' if result['passed'] else '[red]FAILED'}[/]: job ended {result['final_state']} "
+                  f"(expected {result['expected_final_state']}), {result['emissions']} emissions, "
+                  f"{result['daemon_starts']} daemon start(s), {result['wall_seconds']:.1f} s")
+    console.print(f"wrote {out / 'report.json'}")
+    return 0 if result["passed"] else 1
 
 
 def cmd_plan(args: argparse.Namespace) -> int:
@@ -210,6 +267,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--name", default="sim job", help="job name")
     p.add_argument("--journal", default=None, help="journal file (default: OUT/journal.sqlite)")
     p.add_argument("--timeout", type=float, default=900.0, help="give up after this many seconds")
+    p.add_argument("--plan", default=None, help="execute this plan.json instead of scanning and planning")
+    p.add_argument("--faults", default=None, metavar="FILE",
+                   help="a fault schedule (TOML, see config/faults/): run the job with it, the daemon in a child "
+                        "process, and report per fault (see docs/safety.md)")
+    p.add_argument("--verbose", "-v", action="store_true", help="with --faults: narrate the run")
     p.set_defaults(handler=cmd_sim)
 
     p = sub.add_parser("plan", help="plan offline from capture folders or RealSense recordings")

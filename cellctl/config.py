@@ -90,7 +90,14 @@ class LaserSection(Section):
     tile_size: float = Field(gt=0)
     power: float = Field(1.0, gt=0, le=1.0)
     tile_time: float = Field(2.0, gt=0)  # seconds one full tile takes, for estimates and the fakes
-    fire_timeout: float = Field(30.0, gt=0)
+    fire_timeout: float = Field(30.0, gt=0)  # a tile not reported complete by then is a laser timeout
+
+    @model_validator(mode="after")
+    def _timeout_covers_tile(self) -> "LaserSection":
+        if self.fire_timeout <= self.tile_time:
+            raise ValueError(f"fire_timeout ({self.fire_timeout:g} s) must exceed tile_time ({self.tile_time:g} s), "
+                             "or every tile ends as a laser timeout")
+        return self
 
 
 class PerceptionSection(Section):

@@ -61,7 +61,8 @@ def _reading_time(received: float, device_ts: float) -> float:
 class InterlockMonitor:
     def __init__(self, devices, settings, state: Callable[[], State], permit_on: Callable[[], bool],
                  on_trip: Callable[[Trip], None], door_lock_expected: Callable[[], bool] = lambda: True,
-                 on_error: Callable[[str, BaseException], None] | None = None):
+                 on_error: Callable[[str, BaseException], None] | None = None,
+                 hazard: Callable[[], bool] = lambda: True):
         self.devices = devices
         self.settings = settings
         self._state = state
@@ -69,6 +70,7 @@ class InterlockMonitor:
         self._on_trip = on_trip
         self._door_lock_expected = door_lock_expected
         self._on_error = on_error
+        self._hazard = hazard
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._reported: set[str] = set()
@@ -250,13 +252,17 @@ class InterlockMonitor:
             conditions.setdefault("device_link", f"robot watchdog: {exc}")
 
     def _evaluate(self, conditions: dict[str, str], detected: float) -> None:
-        """Trip once for every cause that is new since the last evaluation and applies in this state."""
+        """Trip once for every cause that is new since the last evaluation and applies in this state.
+        A stale reading trips only while there is something to stop (the permit on, the robot moving):
+        otherwise it only keeps the gate shut, which asks for fresh readings before anything moves."""
         state = self._state()
         reactions = self.settings.reactions
         fresh: list[tuple[str, str]] = []
         with self._lock:
             for cause in conditions:
                 if cause in self._reported:
+                    continue
+                if cause == "stale_reading" and not self._hazard():
                     continue
                 reaction = reactions.get(cause, "abort")
                 applies = (reaction == "abort" and state not in (State.ABORTING, State.ABORTED)) or (

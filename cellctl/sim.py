@@ -73,14 +73,18 @@ class SimCell:
 
 
 def run_job(cell: SimCell, captures: list[str] | None = None, name: str = "sim job", timeout: float = 600.0,
-            on_progress=None) -> State:
-    """Reset, load, start, approve when asked; return the final state."""
+            on_progress=None, plan: str | None = None) -> State:
+    """Reset, load, start, approve when asked; return the final state. ``plan``: a plan.json to
+    execute instead of scanning."""
     sup = cell.supervisor
     if sup.machine.state in (State.STOPPED, State.COMPLETE):
         cell.command("reset")
     if not cell.wait(lambda s: s == State.IDLE, 10.0):
         raise CellError(f"cell did not reach Idle (state {sup.machine.state.label})")
-    cell.command("load", job={"name": name, "captures": captures or []})
+    job: dict = {"name": name, "captures": captures or []}
+    if plan:
+        job["plan"] = str(plan)
+    cell.command("load", job=job)
     cell.command("start")
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:

@@ -245,17 +245,20 @@ class Supervisor:
         self.monitor = InterlockMonitor(self.devices, self.config.interlocks, lambda: self.machine.state,
                                         lambda: self._permit, self._on_trip,
                                         door_lock_expected=lambda: self._door_lock_expected,
-                                        on_error=self._internal_error)
+                                        on_error=self._internal_error,
+                                        hazard=lambda: self._permit or self._motion)
         self.job: JobRun | None = None
         self._listeners: list[Listener] = []
         self._cv = threading.Condition()
         self._trip = threading.Event()
         self._emission_lock = threading.RLock()
         self._permit = False
+        self._motion = False  # the job thread has commanded a move that has not settled or been stopped
         self._door_lock_expected = False
         # a suspend/hold reaction (reaction, cause, detail) waiting for the acting state to reach Execute
         self._deferred: tuple[str, str, str] | None = None
-        self._firing_seq: int | None = None
+        self._firing_seq: int | None = None  # the tile the laser was told to fire, while it fires
+        self._current_seq: int | None = None  # the tile being moved to, fired or finished
         self._tiles_lock = threading.Lock()
         self._shutdown = threading.Event()
         self._thread: threading.Thread | None = None
@@ -383,11 +386,12 @@ class Supervisor:
     def _on_trip(self, trip: Trip) -> None:
         """Called on the monitor thread: act first, report after (on the reporter thread)."""
         try:
+            tile = self._current_seq
             times = self.safe_stop(trip.detail)
             before = self.machine.state
             after = self._apply_reaction(trip.reaction, trip.cause, trip.detail)
             record = self._fault_record(trip.cause, trip.detail, trip.reaction, before, after, trip.detected, times,
-                                        "monitor", trip.causes)
+                                        "monitor", trip.causes, tile)
         except Exception as exc:
             self._internal_error("trip", exc)
             self.laser_off()
@@ -396,12 +400,12 @@ class Supervisor:
         self._reporter.submit(self._report_fault, record)
 
     def _fault_record(self, cause: str, detail: str, reaction: str, before: State, after: State, detected: float,
-                      times: dict, source: str, causes: tuple[str, ...] = ()) -> dict:
+                      times: dict, source: str, causes: tuple[str, ...] = (), tile: int | None = None) -> dict:
         record = {
             "cause": cause, "causes": list(causes or (cause,)), "detail": detail, "reaction": reaction,
             "state_before": before.label, "state_after": after.label, "source": source,
             "to_emission_off_s": times["emission_off"] - detected, "to_robot_stop_s": times["robot_stop"] - detected,
-            "tile": self._firing_seq, "t_detected": detected, "t_emission_off": times["emission_off"],
+            "tile": tile, "t_detected": detected, "t_emission_off": times["emission_off"],
             "t_robot_stop": times["robot_stop"], "ts": time.time(),
         }
         self.faults.append(record)
@@ -422,11 +426,12 @@ class Supervisor:
         """A fault the job thread found: safe stop, then the configured reaction. Never raises."""
         try:
             t0 = time.monotonic()
+            tile = self._current_seq
             times = self.safe_stop(detail)
             reaction = self._reaction(cause)
             before = self.machine.state
             after = self._apply_reaction(reaction, cause, detail)
-            record = self._fault_record(cause, detail, reaction, before, after, t0, times, source)
+            record = self._fault_record(cause, detail, reaction, before, after, t0, times, source, (), tile)
             self._report_fault(record)
         except Exception as exc:
             self._internal_error("fault handling", exc)
@@ -493,11 +498,11 @@ class Supervisor:
                 raise CommandRefused(f"{label} refused: unit mode is Manual")
         if cmd in (Command.START, Command.UNHOLD, Command.UNSUSPEND) and state in (
                 State.IDLE, State.HELD, State.SUSPENDED):
-            blocked = self._command_block()
+            blocked = self._after_fresh_reading(self._command_block)
             if blocked:
                 raise CommandRefused(f"{label} refused: {blocked[1]}")
         if cmd == Command.CLEAR and state == State.ABORTED:
-            blocked = self._clear_block()
+            blocked = self._after_fresh_reading(self._clear_block)
             if blocked:
                 raise CommandRefused(f"{label} refused: {blocked[1]} (clear the cause first)")
         if cmd in (Command.ABORT, Command.SUSPEND) and state not in (State.ABORTING, State.ABORTED):
@@ -507,6 +512,18 @@ class Supervisor:
         with self._cv:
             self._cv.notify_all()
         return f"{label} accepted: state is {new.label}"
+
+    def _after_fresh_reading(self, check: Callable[[], tuple[str, str] | None]) -> tuple[str, str] | None:
+        """``check()``; when it refuses, once more on a reading taken after the command arrived (the
+        operator saw the cause go away a moment before the monitor did)."""
+        blocked = check()
+        if blocked is None:
+            return None
+        loops = self.monitor.loops
+        deadline = time.monotonic() + 3.0 / self.config.interlocks.rate + 0.05
+        while self.monitor.loops < loops + 2 and time.monotonic() < deadline:
+            time.sleep(0.001)
+        return check()
 
     def _command_block(self) -> tuple[str, str] | None:
         """Why Start, Unhold or Unsuspend must be refused now: interlocks not OK (the door lock is
@@ -1144,11 +1161,13 @@ class Supervisor:
                     job.tile_seconds.append(time.perf_counter() - t0)
                     self._emit("progress", self.progress())
                     break
+        self._current_seq = None
         self._set_permit(False)
 
     def _execute_tile(self, seq: int, tile) -> bool:
         """Move, settle, fire one tile. False when it must be tried again (after a hold, say)."""
         d = self.devices
+        self._current_seq = seq
         self._tile(seq, "moving")
         try:
             self._move_and_settle(tile.pose)
@@ -1327,39 +1346,61 @@ class Supervisor:
         why = d.robot.check_reachable(pose)
         if why:
             raise _Fault("move_timeout", f"pose unreachable: {why}")
+        self._await_fresh("before a move")
         rs = d.robot.read_state()
         self._robot_ok(rs)
         self.current_target = pose
+        self._motion = True
         try:
-            d.robot.move_linear(pose, lim.speed, lim.acceleration)
-        except DeviceFault as exc:
-            self._robot_ok(d.robot.read_state())
-            raise _Fault("move_timeout", f"move refused: {exc}") from None
-        rs = d.robot.read_state()
-        dist, _ = geometry.pose_distance(rs.tcp_pose, pose)
-        deadline = time.monotonic() + self._scaled(2 * dist / lim.speed + 2.0 + lim.move_timeout)
-        settle_tol, angle_tol = lim.settle_tolerance, np.radians(lim.settle_angle)
-        stale = self.config.interlocks.stale_after
-        while True:
-            state = self.machine.state
-            if self._trip.is_set() or state != State.EXECUTE:
-                _quiet(d.robot.stop)
-                raise _Interrupted(f"move interrupted ({state.label})")
-            self._robot_ok(rs)
-            if not rs.moving:
-                dp, da = geometry.pose_distance(rs.tcp_pose, pose)
-                if dp <= settle_tol and da <= angle_tol:
-                    return
-            stalled = self.monitor.stalled_for()
-            if stalled > stale:  # nobody watches the interlocks: no motion either
-                _quiet(d.robot.stop)
-                raise _Fault("stale_reading", f"the interlock monitor last completed a reading {stalled * 1000:.0f} ms "
-                                              "ago: robot stopped")
-            if time.monotonic() > deadline:
-                _quiet(d.robot.stop)
-                raise _Fault("move_timeout", f"robot did not reach the pose within {lim.move_timeout:g} s")
-            time.sleep(0.001)
+            try:
+                d.robot.move_linear(pose, lim.speed, lim.acceleration)
+            except DeviceFault as exc:
+                self._robot_ok(d.robot.read_state())
+                raise _Fault("move_timeout", f"move refused: {exc}") from None
             rs = d.robot.read_state()
+            dist, _ = geometry.pose_distance(rs.tcp_pose, pose)
+            deadline = time.monotonic() + self._scaled(2 * dist / lim.speed + 2.0 + lim.move_timeout)
+            settle_tol, angle_tol = lim.settle_tolerance, np.radians(lim.settle_angle)
+            stale = self.config.interlocks.stale_after
+            while True:
+                state = self.machine.state
+                if self._trip.is_set() or state != State.EXECUTE:
+                    _quiet(d.robot.stop)
+                    raise _Interrupted(f"move interrupted ({state.label})")
+                self._robot_ok(rs)
+                if not rs.moving:
+                    dp, da = geometry.pose_distance(rs.tcp_pose, pose)
+                    if dp <= settle_tol and da <= angle_tol:
+                        return
+                stalled = self.monitor.stalled_for()
+                if stalled > stale:  # nobody watches the interlocks: no motion either
+                    _quiet(d.robot.stop)
+                    raise _Fault("stale_reading", f"the interlock monitor last completed a reading "
+                                                  f"{stalled * 1000:.0f} ms ago: robot stopped")
+                if time.monotonic() > deadline:
+                    _quiet(d.robot.stop)
+                    raise _Fault("move_timeout", f"robot did not reach the pose within {lim.move_timeout:g} s")
+                time.sleep(0.001)
+                rs = d.robot.read_state()
+        except BaseException:
+            _quiet(d.robot.stop)
+            raise
+        finally:
+            self._motion = False
+
+    def _await_fresh(self, what: str) -> None:
+        """Before anything moves: every reading fresh and OK. A late reading (the monitor was starved
+        by planning, say) is waited for; anything else is the monitor's to trip on."""
+        deadline = time.monotonic() + self._grace()
+        while True:
+            blocked = self.monitor.check()
+            if blocked is None:
+                return
+            if self.machine.state != State.EXECUTE or self._shutdown.is_set():
+                raise _Interrupted(f"{what}: {blocked[1]}")
+            if time.monotonic() > deadline:
+                raise _Fault(blocked[0], f"{what}: {blocked[1]}")
+            time.sleep(0.001)
 
     def _robot_ok(self, rs) -> None:
         if rs.emergency_stop:
