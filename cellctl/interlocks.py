@@ -59,7 +59,7 @@ def _reading_time(received: float, device_ts: float) -> float:
 
 
 class InterlockMonitor:
-    def __init__(self, devices, settings, state: Callable[[], State], permit_on: Callable[[], bool],
+    def __init__(self, devices, settings, state: Callable[[], State], permit_on: Callable[[], float | bool | None],
                  on_trip: Callable[[Trip], None], door_lock_expected: Callable[[], bool] = lambda: True,
                  on_error: Callable[[str, BaseException], None] | None = None,
                  hazard: Callable[[], bool] = lambda: True):
@@ -88,6 +88,7 @@ class InterlockMonitor:
         self.trips = 0
         self.heartbeat_errors = 0
         self.errors = 0
+        self._last_error: tuple[str, float] | None = None
 
     @property
     def thread(self) -> threading.Thread | None:
@@ -164,10 +165,7 @@ class InterlockMonitor:
             try:
                 self._loop(conditions, beat)
             except Exception as exc:  # the monitor must outlive any bug: report it as a trip
-                self.errors += 1
-                _log.exception("interlock monitor error")
-                if self._on_error is not None:
-                    self._quiet_call(self._on_error, "interlock monitor", exc)
+                self._error("interlock monitor", exc)
                 conditions["device_link"] = f"interlock monitor error: {type(exc).__name__}: {exc}"
                 self._evaluate(conditions, time.monotonic())
             with self._lock:
@@ -194,8 +192,12 @@ class InterlockMonitor:
                 if name == "door_locked" and not lock_expected:
                     continue  # cellctl has not asked for the lock (or is releasing it)
                 conditions[name] = f"{name} not OK"
-            if self._permit_on() and reading.all_ok() and not reading.laser_enable:
-                conditions["laser_enable"] = "the PLC dropped laser enable with every input OK"
+            # permit_on: the instant cellctl's permit was granted (True: long ago), None/False: not asked
+            since = self._permit_on()
+            if since is not None and since is not False and reading.all_ok() and not reading.laser_enable:
+                since = 0.0 if since is True else float(since)
+                if self.latest_at - since > limit:  # a reading from before the PLC could act on the permit is not it
+                    conditions["laser_enable"] = "the PLC dropped laser enable with every input OK"
         except CellError as exc:
             received = time.monotonic()
             conditions["device_link"] = f"enclosure: {exc}"
@@ -280,10 +282,21 @@ class InterlockMonitor:
         try:
             self._on_trip(trip)
         except Exception as exc:  # the handler failed: the monitor lives on, and says so
-            self.errors += 1
-            _log.exception("trip handler failed", cause=cause)
-            if self._on_error is not None:
-                self._quiet_call(self._on_error, "trip handler", exc)
+            self._error("trip handler", exc)
+
+    def _error(self, where: str, exc: Exception) -> None:
+        """Count every error; log and report one the first time, and again only every 5 s while it
+        repeats, so that a persistent one cannot slow the loop down (tracebacks are not cheap)."""
+        self.errors += 1
+        text = f"{where}: {type(exc).__name__}: {exc}"
+        now = time.monotonic()
+        last = self._last_error
+        if last is not None and last[0] == text and now - last[1] < 5.0:
+            return
+        self._last_error = (text, now)
+        _log.error("interlock monitor error", where=where, error=text, repeats=self.errors)
+        if self._on_error is not None:
+            self._quiet_call(self._on_error, where, exc)
 
     @staticmethod
     def _quiet_call(fn, *args) -> None:

@@ -167,9 +167,10 @@ class _Interrupted(Exception):
 
 
 class _Fault(CellError):
-    def __init__(self, cause: str, detail: str):
+    def __init__(self, cause: str, detail: str, detected: float | None = None):
         super().__init__(detail)
         self.cause = cause
+        self.detected = detected  # time.monotonic() the job thread first saw it, when not just now
 
 
 Listener = Callable[[str, dict], None]
@@ -243,7 +244,7 @@ class Supervisor:
         self.machine = PackMLMachine()
         self.machine.add_listener(self._on_state)
         self.monitor = InterlockMonitor(self.devices, self.config.interlocks, lambda: self.machine.state,
-                                        lambda: self._permit, self._on_trip,
+                                        lambda: self._permit_since, self._on_trip,
                                         door_lock_expected=lambda: self._door_lock_expected,
                                         on_error=self._internal_error,
                                         hazard=lambda: self._permit or self._motion)
@@ -253,10 +254,12 @@ class Supervisor:
         self._trip = threading.Event()
         self._emission_lock = threading.RLock()
         self._permit = False
+        self._permit_since: float | None = None  # when the PLC was last given cellctl's permit
         self._motion = False  # the job thread has commanded a move that has not settled or been stopped
         self._door_lock_expected = False
         # a suspend/hold reaction (reaction, cause, detail) waiting for the acting state to reach Execute
         self._deferred: tuple[str, str, str] | None = None
+        self._cut_at: float | None = None  # when the job thread last cut the laser on something it saw
         self._firing_seq: int | None = None  # the tile the laser was told to fire, while it fires
         self._current_seq: int | None = None  # the tile being moved to, fired or finished
         self._tiles_lock = threading.Lock()
@@ -314,8 +317,8 @@ class Supervisor:
         for listener in list(self._listeners):
             try:
                 listener(kind, data)
-            except Exception:
-                _log.exception("listener failed", kind=kind)
+            except Exception as exc:  # (no traceback: a listener that always fails must stay cheap)
+                _log.error("listener failed", kind=kind, error=f"{type(exc).__name__}: {exc}")
 
     def _internal_error(self, where: str, exc: BaseException) -> None:
         """A bug, caught: keep it where tests and the journal see it. Never raises."""
@@ -337,6 +340,7 @@ class Supervisor:
         t = time.monotonic()
         d = self.devices
         self._permit = False
+        self._permit_since = None
         _quiet(d.laser.emission_off)
         _quiet(d.laser_source.emission_off)
         _quiet(d.enclosure.set_laser_permit, False)
@@ -422,12 +426,15 @@ class Supervisor:
         with self._cv:
             self._cv.notify_all()
 
-    def _fault(self, cause: str, detail: str, source: str = "job") -> None:
+    def _fault(self, cause: str, detail: str, source: str = "job", detected: float | None = None) -> None:
         """A fault the job thread found: safe stop, then the configured reaction. Never raises."""
         try:
-            t0 = time.monotonic()
+            t0 = time.monotonic() if detected is None else detected
             tile = self._current_seq
+            cut, self._cut_at = self._cut_at, None
             times = self.safe_stop(detail)
+            if cut is not None and cut >= t0:  # the job thread already cut the laser when it saw it
+                times["emission_off"] = min(times["emission_off"], cut)
             reaction = self._reaction(cause)
             before = self.machine.state
             after = self._apply_reaction(reaction, cause, detail)
@@ -519,11 +526,15 @@ class Supervisor:
         blocked = check()
         if blocked is None:
             return None
+        self._await_readings()
+        return check()
+
+    def _await_readings(self) -> None:
+        """Until the monitor has completed a whole loop that began after now (bounded)."""
         loops = self.monitor.loops
         deadline = time.monotonic() + 3.0 / self.config.interlocks.rate + 0.05
         while self.monitor.loops < loops + 2 and time.monotonic() < deadline:
             time.sleep(0.001)
-        return check()
 
     def _command_block(self) -> tuple[str, str] | None:
         """Why Start, Unhold or Unsuspend must be refused now: interlocks not OK (the door lock is
@@ -722,7 +733,7 @@ class Supervisor:
             except _Interrupted:
                 continue
             except _Fault as exc:
-                self._fault(exc.cause, str(exc))
+                self._fault(exc.cause, str(exc), detected=exc.detected)
             except Exception as exc:  # no exception may leave the laser on or kill the sequencer
                 if not isinstance(exc, DeviceError):
                     self._internal_error(f"sequencer in {state.label}", exc)
@@ -775,16 +786,23 @@ class Supervisor:
         s = self.config.interlocks
         return s.stale_after + 3.0 / s.rate + 0.02
 
-    def _await_reaction(self, cause: str, why: str) -> None:
+    def _monitor_stalled(self) -> bool:
+        return self.monitor.stalled_for() > self.config.interlocks.stale_after
+
+    def _await_reaction(self, cause: str, why: str, seen: float | None = None) -> None:
         """The job thread found a condition the monitor owns (an interlock, a robot stop, a lost
         reading): let the monitor trip on it, so that one fault record with the right reaction comes
-        of it; if the state has not left Execute within the grace, fault here with ``cause``."""
+        of it; if the state has not left Execute within the grace, fault here with ``cause``. A
+        stalled monitor will not trip on anything: that is a fault at once."""
+        seen = time.monotonic() if seen is None else seen
+        if self._monitor_stalled():
+            raise _Fault("stale_reading", why, seen)
         deadline = time.monotonic() + self._grace()
         while time.monotonic() < deadline:
             if self.machine.state != State.EXECUTE or self._shutdown.is_set():
                 raise _Interrupted(why)
             time.sleep(0.001)
-        raise _Fault(cause, why)
+        raise _Fault(cause, why, seen)
 
     # acting states ---------------------------------------------------------------------------------
     def _clear_trip(self) -> None:
@@ -835,6 +853,7 @@ class Supervisor:
         Hold only from Execute), so a door opened during Unsuspending ends Suspended again."""
         self._clear_trip()
         if blocked is None:
+            self._await_readings()  # readings taken after what this state did (a robot recovered, say)
             blocked = self.monitor.check()
         if blocked is not None:
             cause, why = blocked
@@ -864,7 +883,7 @@ class Supervisor:
         self._finish_acting(State.STARTING, blocked)
 
     def _do_hold_like(self, state: State) -> None:
-        self._permit = False
+        self._permit, self._permit_since = False, None
         _quiet(self.devices.enclosure.set_laser_permit, False)
         if state == State.SUSPENDING:
             _quiet(self.devices.robot.stop)
@@ -920,10 +939,7 @@ class Supervisor:
         """Clearing resets what a reset can (a latched laser fault, a robot stop) and completes only
         if no abort cause is left; otherwise back to Aborting, with the cause in the fault record."""
         self._reset_faults("Clearing")
-        loops = self.monitor.loops
-        deadline = time.monotonic() + max(0.5, 4 * self.config.interlocks.stale_after)
-        while self.monitor.loops < loops + 2 and time.monotonic() < deadline:  # readings after the resets
-            time.sleep(0.002)
+        self._await_readings()  # readings after the resets
         blocked = self._clear_block()
         if blocked is None and self.monitor.laser_fault:
             blocked = ("laser_fault", f"laser fault: {self.monitor.laser_fault}")
@@ -1127,8 +1143,13 @@ class Supervisor:
             self._wait_state(0.2)
 
     def _set_permit(self, on: bool) -> None:
-        self.devices.enclosure.set_laser_permit(on)
-        self._permit = on
+        if not on:
+            self._permit, self._permit_since = False, None
+            self.devices.enclosure.set_laser_permit(False)
+            return
+        self.devices.enclosure.set_laser_permit(True)
+        self._permit_since = time.monotonic()  # readings from before now may not show the enable yet
+        self._permit = True
 
     def _run_tiles(self) -> None:
         job = self.job
@@ -1287,6 +1308,8 @@ class Supervisor:
         again. When neither happens within the grace, the refusal is the fault of its cause."""
         if cause == "state":
             return False
+        if self._monitor_stalled():
+            raise _Fault("stale_reading", f"emission refused: {why}")
         deadline = time.monotonic() + self._grace() + 0.05
         while time.monotonic() < deadline:
             if self.machine.state != State.EXECUTE or self._shutdown.is_set():
@@ -1305,7 +1328,7 @@ class Supervisor:
         deadline = fire_t0 + self._scaled(self.config.laser.fire_timeout)
 
         def cut(why: str) -> None:
-            self.laser_off()
+            self._cut_at = self.laser_off()
             self._in_doubt(seq, why)
 
         while True:
@@ -1327,8 +1350,9 @@ class Supervisor:
                 self._await_reaction("laser_enable", "the laser stopped before the tile completed")
             blocked = self.monitor.check()
             if blocked is not None:
+                seen = time.monotonic()
                 cut(f"while firing: {blocked[1]}")
-                self._await_reaction(blocked[0], f"while firing: {blocked[1]}")
+                self._await_reaction(blocked[0], f"while firing: {blocked[1]}", seen)
             rs = self.monitor.robot_state
             if rs is not None and rs.timestamp >= fire_t0:
                 dp, _ = geometry.pose_distance(rs.tcp_pose, tile.pose)
