@@ -227,7 +227,8 @@ class FaultRun:
         deadline = time.monotonic() + timeout
         while True:
             reply = self.daemon.call("command", name=name, args=args)
-            if reply["ok"] or time.monotonic() > deadline:
+            # a refusal for the state will not change by waiting; one for a reading may
+            if reply["ok"] or "state is" in reply.get("error", "") or time.monotonic() > deadline:
                 self.say(f"  {name} {json.dumps(args) if args else ''}-> {'ok' if reply['ok'] else reply['error']}")
                 return reply
             time.sleep(0.02)
