@@ -186,6 +186,11 @@ class PackMLMachine:
                 raise CommandRefused(f"mode change refused: state is {self.state.label}")
             self.mode = mode
 
+    def wake(self) -> None:
+        """Have every ``wait_for`` look at its predicate again (a shutdown, say)."""
+        with self._lock:
+            self._changed.notify_all()
+
     def wait_for(self, predicate: Callable[[State], bool], timeout: float | None = None) -> bool:
         with self._lock:
             return self._changed.wait_for(lambda: predicate(self.state), timeout)

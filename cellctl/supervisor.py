@@ -184,6 +184,10 @@ class _Reporter:
         self._thread: threading.Thread | None = None
         self._on_error = on_error
 
+    @property
+    def thread(self) -> threading.Thread | None:
+        return self._thread
+
     def start(self) -> None:
         if self._thread is None:
             self._thread = threading.Thread(target=self._run, name="safety-reporter", daemon=True)
@@ -293,6 +297,7 @@ class Supervisor:
         self._shutdown.set()
         with self._cv:
             self._cv.notify_all()
+        self.machine.wake()
         if self._thread is not None:
             self._thread.join(timeout=10.0)
             if self._thread.is_alive():
@@ -305,6 +310,14 @@ class Supervisor:
             _quiet(self.journal.event, self.job.id, "note", f"cellctl stopped during {self.machine.state.label}",
                    None, True)
         self.devices.close()
+
+    def threads_alive(self) -> dict[str, bool]:
+        """Whether the sequencer, the interlock monitor and the reporter threads run (the daemon's
+        watchdog)."""
+        monitor, reporter = self.monitor.thread, self._reporter.thread
+        return {"sequencer": self._thread is not None and self._thread.is_alive(),
+                "interlock-monitor": monitor is not None and monitor.is_alive(),
+                "safety-reporter": reporter is not None and reporter.is_alive()}
 
     def subscribe(self, listener: Listener) -> None:
         self._listeners.append(listener)
@@ -765,7 +778,7 @@ class Supervisor:
         elif state == State.CLEARING:
             self._do_clear()
         else:
-            self.machine.wait_for(lambda s, s0=state: s != s0, timeout=0.2)
+            self.machine.wait_for(lambda s, s0=state: s != s0 or self._shutdown.is_set(), timeout=0.2)
 
     def _sleep(self, seconds: float) -> None:
         """A dwell in the cell's time (scaled in simulation)."""
@@ -962,7 +975,7 @@ class Supervisor:
                 if self.job and self.job.phase == "tiles" and self.machine.state == State.EXECUTE:
                     self._set_permit(True)
             elif state in (State.HELD, State.SUSPENDED):
-                self.machine.wait_for(lambda s, s0=state: s != s0, timeout=0.2)
+                self.machine.wait_for(lambda s, s0=state: s != s0 or self._shutdown.is_set(), timeout=0.2)
             else:
                 raise _Interrupted(state.label)
         raise _Interrupted("shutdown")
