@@ -182,7 +182,6 @@ def bench_overhead(n_tiles: int, rate: float, out: Path) -> dict:
         tile_s = list(sup.job.tile_seconds)
         phase = dict(sup.job.phase_times)
         counts = cell.journal.tile_counts(sup.job.id)
-        journal_path = cell.journal.path
     wall = time.perf_counter() - t0
     assert counts == {"done": n_tiles}, counts
 

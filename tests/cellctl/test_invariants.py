@@ -184,6 +184,27 @@ class CellMachine(RuleBasedStateMachine):
         if self._cmd("decide", {"tile": doubt[0], "decision": decision})["ok"] and decision == "refire":
             self.refires[(job.id, doubt[0])] += 1
 
+    @rule(fix=st.booleans(), decision=st.sampled_from(["skip", "refire"]))
+    def operator_recovers(self, fix, decision):
+        """What an operator does to get going again from wherever the cell stands (after fixing the
+        cause, or not): decide the tiles in doubt, then unsuspend / unhold / clear, reset, start."""
+        if fix:
+            self.cell.world().clear()
+            time.sleep(0.01)
+        job = self.sup.job
+        if job is not None:
+            for t in self.cell.journal.tiles(job.id):
+                if t.state == "in_doubt" and self._cmd("decide", {"tile": t.seq, "decision": decision})["ok"] \
+                        and decision == "refire":
+                    self.refires[(job.id, t.seq)] += 1
+        plan = {State.SUSPENDED: ["unsuspend"], State.HELD: ["unhold"], State.ABORTED: ["clear", "reset", "start"],
+                State.STOPPED: ["reset", "start"], State.COMPLETE: ["reset", "start"], State.IDLE: ["start"]}
+        for c in plan.get(self.sup.machine.state, []):
+            if not self._cmd(c)["ok"]:
+                break
+            self.sup.wait_until(lambda s: s not in (State.CLEARING, State.RESETTING, State.STOPPING,
+                                                    State.ABORTING), 2)
+
     @rule()
     def restart_daemon(self):
         """cellctl stopped and started again on the same journal and the same (living) devices."""

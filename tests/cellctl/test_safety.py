@@ -96,7 +96,7 @@ def test_resume_only_by_operator_command_with_interlocks_ok(sim_cell, grid):
 def test_reactions_come_from_the_config(sim_cell, grid):
     with sim_cell(SLOW, "interlocks.reactions.fume_extraction_ok=abort",
                   "interlocks.reactions.estop_ok=suspend") as cell:
-        sup, world = cell.supervisor, cell.world()
+        world = cell.world()
         start_job(cell, grid)
         firing(cell, 1)
         world.inject("fume_fail", duration=5)
@@ -147,7 +147,6 @@ def test_estop_aborts_clear_is_refused_while_pressed_then_clear_reset_start_resu
 
 def test_laser_fault_is_reset_by_clearing(sim_cell, grid):
     with sim_cell(SLOW) as cell:
-        sup, world = cell.supervisor, cell.world()
         start_job(cell, grid)
         laser = firing(cell, 1)
         laser.inject("laser_fault", duration=20)  # 0.2 s real
@@ -161,7 +160,7 @@ def test_laser_fault_is_reset_by_clearing(sim_cell, grid):
 
 def test_a_hung_monitor_is_noticed_by_the_job_thread(sim_cell, grid):
     with sim_cell(SLOW) as cell:
-        sup, world = cell.supervisor, cell.world()
+        sup = cell.supervisor
         start_job(cell, grid)
         laser = firing(cell, 2)
         gate = threading.Event()
@@ -179,10 +178,13 @@ def test_a_hung_monitor_is_noticed_by_the_job_thread(sim_cell, grid):
             sup.flush()
             f = sup.faults[-1]
             assert f["cause"] == "stale_reading"  # the monitor's loop, or its last reading, too old
-            # tiles go on while the last reading is younger than stale_after, then the job thread stops
-            assert f["t_emission_off"] - t_hang < sup.config.interlocks.stale_after + 0.1
-            # caught while firing: the tile is in doubt; while moving to it: not yet run
-            assert cell.journal.tile_state(sup.job.id, f["tile"]) in ("in_doubt", "planned")
+            # tiles go on while the last reading is younger than stale_after, then the job thread
+            # stops: at once while firing; before a move it first waits a moment for the monitor
+            if "while firing" in f["detail"]:
+                assert f["t_emission_off"] - t_hang < sup.config.interlocks.stale_after + 0.1
+                assert cell.journal.tile_state(sup.job.id, f["tile"]) == "in_doubt"
+            else:
+                assert cell.journal.tile_state(sup.job.id, f["tile"]) == "planned"
             assert all(s.start < t_hang + sup.config.interlocks.stale_after + 0.01 for s in laser.shots)
         finally:
             gate.set()
