@@ -92,6 +92,7 @@ class Daemon:
         self.supervisor.subscribe(self._on_supervisor)
         self.servers = start_servers(self.supervisor)
         self.supervisor.start()
+        self.supervisor.planner.start()  # warm the planner worker while the cell waits for a job
         self._devices_up = True
         if self.config.hmi.enabled:
             from cellctl.hmi.server import HmiServer

@@ -151,6 +151,12 @@ class PackMLMachine:
     def state(self) -> State:
         return State[self._label.upper()]  # type: ignore[attr-defined]
 
+    @property
+    def lock(self) -> threading.RLock:
+        """Held by every transition: hold it to act on the current state before anyone changes it
+        (the supervisor starts emission under it, so emission starts only in Execute)."""
+        return self._lock
+
     def add_listener(self, listener: Listener) -> None:
         self._listeners.append(listener)
 
@@ -179,6 +185,11 @@ class PackMLMachine:
             if self.state not in MODE_CHANGE_STATES:
                 raise CommandRefused(f"mode change refused: state is {self.state.label}")
             self.mode = mode
+
+    def wake(self) -> None:
+        """Have every ``wait_for`` look at its predicate again (a shutdown, say)."""
+        with self._lock:
+            self._changed.notify_all()
 
     def wait_for(self, predicate: Callable[[State], bool], timeout: float | None = None) -> bool:
         with self._lock:

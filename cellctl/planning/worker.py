@@ -61,7 +61,10 @@ def _serve(conn, log_args: dict) -> None:
     log.configure(log_args["level"], "json" if log_args["fmt"] == "auto" else log_args["fmt"],
                   file=_Path(log_args["file"]) if log_args["file"] else None)
 
-    conn.send(("ready", None))
+    try:
+        conn.send(("ready", None))
+    except (BrokenPipeError, OSError):  # the daemon closed before the worker was up: nothing to do
+        return
     while True:
         try:
             req = conn.recv()
@@ -88,7 +91,8 @@ class PlanWorker:
         self._lock = threading.Lock()
 
     def start(self) -> None:
-        """Spawn the worker now, so its imports are done by the time a plan is wanted."""
+        """Spawn the worker (if it is not running); call it early, so that its imports are done
+        by the time a plan is wanted. ``run`` starts it too."""
         with self._lock:
             if self._proc is None or not self._proc.is_alive():
                 ctx = mp.get_context("spawn")
