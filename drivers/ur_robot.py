@@ -1,0 +1,835 @@
+"""Universal Robots arm over RTDE, through the ur-rtde client (``rtde_control``, ``rtde_receive``,
+``rtde_io``), plus a small dashboard-server client of its own for remote-control checks, unlocking
+protective stops and stopping the program when the RTDE path is busy or gone.
+
+Behaviour of ur-rtde 1.6.5 this driver works around, each checked against the emulator in
+``fakes/ur_controller`` (docs/ur-emulator.md):
+- its constructors hold the GIL while they wait for the controller, and have no timeout: connect()
+  first probes the dashboard and RTDE ports from Python with ``connect_timeout``;
+- every command is a register handshake with the control script (~2 control ticks), so moves are
+  always asynchronous and progress comes from the async-progress register;
+- ``isProgramRunning()`` and the other cached readings go stale when the link drops; freshness is
+  judged by the controller timestamp;
+- ``rtde_io`` has no receive thread, so a dropped link leaves it "connected"; its ``disconnect()``
+  then throws and its destructor calls ``std::terminate``. It is created only when an output is
+  used, reconnected before reuse or disposal, and never destroyed while its link is dead;
+- a digital output write can vanish into a dead socket while reporting success: outputs are
+  confirmed from ``actual_digital_output_bits``.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import math
+import re
+import socket
+import threading
+import time
+from dataclasses import dataclass
+from typing import Any, Literal, Sequence
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+from cellctl import geometry
+from cellctl.log import get as get_logger
+from drivers.base import (
+    ConfigError,
+    DeviceFault,
+    DeviceTimeout,
+    DeviceUnavailable,
+    Pose,
+    RobotState,
+    Unreachable,
+)
+from drivers.registry import DriverContext, DriverURL, require
+
+log = get_logger(__name__)
+
+DEVICE = "robot"
+DASHBOARD_PORT = 29999
+RTDE_PORT = 30004
+
+ROBOT_MODES = {
+    -1: "no_controller", 0: "disconnected", 1: "confirm_safety", 2: "booting", 3: "power_off",
+    4: "power_on", 5: "idle", 6: "backdrive", 7: "running", 8: "updating_firmware",
+}
+# both UR emergency-stop modes report as "emergency_stop", the name the rest of cellctl uses
+SAFETY_MODES = {
+    1: "normal", 2: "reduced", 3: "protective_stop", 4: "recovery", 5: "safeguard_stop",
+    6: "emergency_stop", 7: "emergency_stop", 8: "violation", 9: "fault", 10: "validate_joint_id",
+    11: "undefined_safety_mode", 12: "automatic_mode_safeguard_stop", 13: "system_three_position_enabling_stop",
+}
+MODE_RUNNING, MODE_POWER_OFF, MODE_IDLE = 7, 3, 5
+RUNTIME_PLAYING = 2
+BIT_PROTECTIVE_STOPPED, BIT_EMERGENCY_STOPPED = 2, 7  # safety_status_bits
+
+RECEIVE_VARIABLES = [
+    "timestamp", "actual_q", "actual_TCP_pose", "actual_TCP_speed", "robot_mode", "safety_mode",
+    "runtime_state", "robot_status_bits", "safety_status_bits", "actual_digital_output_bits", "speed_scaling",
+]
+
+FlagName = Literal[
+    "upload_script", "use_ext_ur_cap", "verbose", "upper_range_registers", "no_wait", "custom_script",
+    "no_ext_ft", "disable_remote_control_check",
+]
+_FLAG_ATTR = {name: f"FLAG_{name.upper()}" for name in FlagName.__args__}  # type: ignore[attr-defined]
+
+
+class URRobotOptions(BaseModel):
+    """``[driver.robot]`` for ``ur-rtde://HOST``; TCP, payload and speeds come from ``[frames]``
+    and ``[limits]`` (config/cell.example.d/robot.toml documents every key)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+    connect_timeout: float = Field(5.0, gt=0)
+    dashboard_timeout: float = Field(2.5, gt=0)
+    frequency: float = Field(-1.0)
+    receive_frequency: float = Field(125.0)
+    flags: tuple[FlagName, ...] = ("upload_script",)
+    watchdog_min_frequency: float = Field(2.0, ge=0)
+    watchdog_rearm_every: int = Field(20, ge=1)
+    stop_deceleration: float = Field(4.0, gt=0, le=40.0)
+    stale_after: float = Field(0.2, gt=0)
+    moving_speed: float = Field(1e-4, gt=0)
+    start_timeout: float = Field(0.5, gt=0)
+    script_start_timeout: float = Field(6.0, gt=0)
+    recover_timeout: float = Field(10.0, gt=0)
+    reconnect_timeout: float = Field(10.0, gt=0)
+    require_remote_control: bool = True
+    check_remote_each_move: bool = True
+    power_on_after_estop: bool = False
+    max_joint_change: float = Field(math.pi, gt=0)
+    payload_cog: tuple[float, float, float] | None = None
+    laser_output: int | None = Field(None, ge=0, le=7)
+    output_confirm_timeout: float = Field(0.1, gt=0)
+
+    @field_validator("frequency", "receive_frequency")
+    @classmethod
+    def _rate(cls, v: float) -> float:
+        if v != -1.0 and not 0 < v <= 500:
+            raise ValueError("must be -1 (ur-rtde picks 500 Hz on e-Series, 125 Hz on CB3) or a rate in (0, 500] Hz")
+        return v
+
+
+@dataclass(frozen=True)
+class MoveProgress:
+    """The control script's async-progress register (``write_async_progress_register``)."""
+
+    running: bool
+    operation_id: int
+    progress: int
+
+    @classmethod
+    def decode(cls, value: int) -> "MoveProgress":
+        v = int(value) & 0xFFFFFFFF
+        return cls(running=bool(v & 0x8000), operation_id=(v >> 24) & 0x7F, progress=v & 0x7FFF)
+
+
+@dataclass(frozen=True)
+class _Raw:
+    pose: Pose
+    speed: tuple[float, ...]
+    q: tuple[float, ...]
+    robot_mode: int
+    safety_mode: int
+    safety_bits: int
+    runtime: int
+    digital_out: int
+    timestamp: float
+
+    @property
+    def protective_stop(self) -> bool:
+        return bool(self.safety_bits >> BIT_PROTECTIVE_STOPPED & 1) or self.safety_mode == 3
+
+    @property
+    def emergency_stop(self) -> bool:
+        return bool(self.safety_bits >> BIT_EMERGENCY_STOPPED & 1) or self.safety_mode in (6, 7)
+
+    @property
+    def program_running(self) -> bool:
+        return self.runtime == RUNTIME_PLAYING
+
+
+_QUARANTINE: list[Any] = []
+
+
+def _quarantine(obj: Any) -> None:
+    """Keep an ur-rtde object whose link is dead alive for good: destroying it would throw inside
+    its C++ destructor and abort the process (``std::terminate``). The extra reference also keeps
+    interpreter shutdown from freeing it."""
+    _QUARANTINE.append(obj)
+    ctypes.pythonapi.Py_IncRef(ctypes.py_object(obj))
+    log.error("ur_robot.io_quarantined", note="rtde_io object with a dead link kept alive; restart to release it")
+
+
+class _Dashboard:
+    """Line protocol on port 29999 with timeouts under our control (ur-rtde's own client cannot
+    be reached from Python)."""
+
+    def __init__(self, host: str, port: int, timeout: float):
+        self.host, self.port, self.timeout = host, port, timeout
+        self._sock: socket.socket | None = None
+        self._buf = b""
+        self._lock = threading.Lock()
+        self.version: tuple[int, ...] = ()
+
+    def _connect_locked(self) -> None:
+        self._close_locked()
+        sock = socket.create_connection((self.host, self.port), timeout=self.timeout)
+        sock.settimeout(self.timeout)
+        self._sock, self._buf = sock, b""
+        greeting = self._readline_locked()
+        if "dashboard" not in greeting.lower():
+            raise OSError(f"unexpected dashboard greeting {greeting!r}")
+
+    def _readline_locked(self) -> str:
+        assert self._sock is not None
+        while b"\n" not in self._buf:
+            chunk = self._sock.recv(4096)
+            if not chunk:
+                raise OSError("dashboard server closed the connection")
+            self._buf += chunk
+        line, _, self._buf = self._buf.partition(b"\n")
+        return line.decode("utf-8", errors="replace").strip()
+
+    def _close_locked(self) -> None:
+        if self._sock is not None:
+            try:
+                self._sock.close()
+            except OSError:
+                pass
+        self._sock = None
+
+    def connect(self) -> None:
+        with self._lock:
+            self._connect_locked()
+        reply = self.ask("PolyscopeVersion")
+        m = re.search(r"(\d+)\.(\d+)\.(\d+)", reply)
+        self.version = tuple(int(g) for g in m.groups()) if m else ()
+
+    def ask(self, command: str) -> str:
+        """One command, one reply line; reconnects once if the connection went away."""
+        with self._lock:
+            for attempt in (0, 1):
+                try:
+                    if self._sock is None:
+                        self._connect_locked()
+                    assert self._sock is not None
+                    self._sock.sendall(command.encode() + b"\n")
+                    return self._readline_locked()
+                except OSError as exc:
+                    self._close_locked()
+                    if attempt:
+                        raise DeviceUnavailable(f"dashboard server {self.host}:{self.port}: {exc}", device=DEVICE) from None
+        raise AssertionError("unreachable")
+
+    def remote_control(self) -> bool | None:
+        """None where the dashboard cannot tell (PolyScope before 5.6)."""
+        if self.version and self.version < (5, 6):
+            return None
+        return self.ask("is in remote control").strip().lower() == "true"
+
+    def close(self) -> None:
+        with self._lock:
+            self._close_locked()
+
+
+class URRobot:
+    """The cell's robot on a UR controller. Construct with the ``ur-rtde://HOST`` URL; nothing is
+    opened until ``connect()``."""
+
+    Options = URRobotOptions
+
+    def __init__(self, url: DriverURL, options: URRobotOptions | None, ctx: DriverContext):
+        if not url.host:
+            raise ConfigError(f"{url.raw!r}: ur-rtde:// needs the controller's address, e.g. ur-rtde://10.0.0.2")
+        self.host = url.host
+        self.options = options or URRobotOptions()
+        self.ctx = ctx
+        self.limits = ctx.config.limits
+        self.T_flange_tool = np.asarray(ctx.config.T_flange_laser, dtype=float)
+        self.payload = float(self.limits.payload)
+        self._lock = threading.RLock()  # rtde_control, rtde_io and every reconnect
+        self._rlock = threading.Lock()  # rtde_receive
+        self._c: Any = None
+        self._r: Any = None
+        self._io: Any = None
+        self._io_suspect = False
+        self._dash: _Dashboard | None = None
+        self._stop_dash: _Dashboard | None = None  # separate link so stop() never queues behind a command
+        self._mods: dict[str, Any] = {}
+        self._target: Pose | None = None
+        self._pending_op: tuple[int, float] | None = None  # (operation id before the move, give-up time)
+        self._progress = MoveProgress(False, 0, 0)
+        self._watchdog_armed = False
+        self._kicks = 0
+        self._last_ts = -1.0
+        self._last_ts_at = 0.0
+
+    # --- Device --------------------------------------------------------------------------------
+    def connect(self) -> None:
+        """Probe the dashboard and RTDE ports within ``connect_timeout``, then start ur-rtde's
+        receive and control interfaces (which upload and start the control script)."""
+        with self._lock:
+            if self._c is not None:
+                return
+            for name in ("rtde_control", "rtde_receive", "rtde_io"):
+                self._mods[name] = require(name)
+            o = self.options
+            self._dash = _Dashboard(self.host, DASHBOARD_PORT, min(o.dashboard_timeout, o.connect_timeout))
+            try:
+                self._dash.connect()
+            except (OSError, DeviceUnavailable) as exc:
+                self._close_dashboards()
+                raise DeviceUnavailable(f"no dashboard server at {self.host}:{DASHBOARD_PORT}: {exc}", device=DEVICE) from None
+            if o.require_remote_control and self._dash.remote_control() is False:
+                self._close_dashboards()
+                raise DeviceFault("robot is not in remote control: switch it to Remote Control on the teach pendant", device=DEVICE)
+            self._probe_rtde(o.connect_timeout)
+            try:
+                self._start_interfaces()
+            except BaseException:
+                self._teardown()
+                raise
+            log.info("ur_robot.connected", host=self.host, polyscope=".".join(map(str, self._dash.version)))
+
+    def _probe_rtde(self, timeout: float) -> None:
+        """Ask for the RTDE protocol version ourselves: ur-rtde would block (GIL held) forever on a
+        controller that accepts but never answers."""
+        try:
+            with socket.create_connection((self.host, RTDE_PORT), timeout=timeout) as s:
+                s.settimeout(timeout)
+                s.sendall(b"\x00\x05V\x00\x02")
+                reply = b""
+                while len(reply) < 4:
+                    chunk = s.recv(4 - len(reply))
+                    if not chunk:
+                        raise OSError("connection closed")
+                    reply += chunk
+        except OSError as exc:
+            self._close_dashboards()
+            raise DeviceUnavailable(f"no RTDE server at {self.host}:{RTDE_PORT}: {exc}", device=DEVICE) from None
+        if reply[2:3] != b"V" or reply[3] != 1:
+            self._close_dashboards()
+            raise DeviceUnavailable(f"RTDE server at {self.host} refused protocol version 2 (reply {reply!r})", device=DEVICE)
+
+    def _start_interfaces(self) -> None:
+        o = self.options
+        rc, rr = self._mods["rtde_control"], self._mods["rtde_receive"]
+        flags = 0
+        for name in o.flags:
+            flags |= int(getattr(rc.RTDEControlInterface, _FLAG_ATTR[name]))
+        try:
+            self._r = rr.RTDEReceiveInterface(self.host, o.receive_frequency, list(RECEIVE_VARIABLES))
+            self._c = rc.RTDEControlInterface(self.host, o.frequency, flags)
+        except RuntimeError as exc:
+            raise self._connect_error(exc) from None
+        self._last_ts, self._last_ts_at = -1.0, time.monotonic()
+        deadline = time.monotonic() + o.connect_timeout
+        while self._r.getTimestamp() <= 0.0:
+            if time.monotonic() > deadline:
+                raise DeviceUnavailable("RTDE connected but no data arrived", device=DEVICE)
+            time.sleep(0.005)
+        self._watchdog_armed = False
+        self._apply_tool_locked()
+
+    def _connect_error(self, exc: Exception) -> Exception:
+        text = str(exc)
+        if "remote control" in text:
+            return DeviceFault("robot is not in remote control: switch it to Remote Control on the teach pendant", device=DEVICE)
+        if "control script" in text or "program is not running" in text:
+            return DeviceFault(f"the RTDE control script did not start ({text}); check for a protective stop or "
+                               "brakes not released", device=DEVICE)
+        return DeviceUnavailable(f"ur-rtde could not connect to {self.host}: {text}", device=DEVICE)
+
+    def close(self) -> None:
+        """Stop the control script (the arm stops), then release every link. Safe to call twice.
+        Takes about a second: ur-rtde's disconnect() and destructors each sleep 0.5 s."""
+        with self._lock:
+            c = self._c
+            if c is not None:
+                try:
+                    if c.isConnected() and c.isProgramRunning():
+                        c.stopScript()
+                except RuntimeError as exc:
+                    log.warning("ur_robot.stop_script_failed", error=str(exc))
+            self._teardown()
+
+    def _teardown(self) -> None:
+        c, r, io = self._c, self._r, self._io
+        self._c = self._r = self._io = None
+        jobs = []
+        for name, obj in (("control", c), ("receive", r)):
+            if obj is not None:
+                jobs.append(threading.Thread(target=self._disconnect_quietly, args=(name, obj), name=f"ur-{name}-disconnect"))
+        for t in jobs:
+            t.start()
+        for t in jobs:
+            t.join()
+        if io is not None:
+            self._dispose_io(io)
+        del c, r, io  # destructors run here (each sleeps 0.5 s with the GIL held)
+        self._close_dashboards()
+        self._target = None
+        self._pending_op = None
+        self._watchdog_armed = False
+
+    @staticmethod
+    def _disconnect_quietly(name: str, obj: Any) -> None:
+        try:
+            obj.disconnect()
+        except RuntimeError as exc:
+            log.warning("ur_robot.disconnect_failed", interface=name, error=str(exc))
+
+    def _dispose_io(self, io: Any) -> None:
+        try:
+            if self._io_suspect:
+                io.reconnect()
+            io.disconnect()
+        except RuntimeError:
+            try:
+                io.reconnect()
+                io.disconnect()
+            except RuntimeError:
+                _quarantine(io)
+        self._io_suspect = False
+
+    def _close_dashboards(self) -> None:
+        for d in (self._dash, self._stop_dash):
+            if d is not None:
+                d.close()
+        self._dash = self._stop_dash = None
+
+    # --- Robot -----------------------------------------------------------------------------------
+    def set_tool(self, T_flange_tool: np.ndarray, payload: float) -> None:
+        T = np.asarray(T_flange_tool, dtype=float)
+        if T.shape != (4, 4) or not geometry.is_rigid(T):
+            raise ValueError("T_flange_tool must be a rigid 4x4 transform")
+        if payload < 0:
+            raise ValueError("payload must be >= 0 kg")
+        with self._lock:
+            self.T_flange_tool, self.payload = T, float(payload)
+            self._require()
+            self._apply_tool_locked()
+
+    def _apply_tool_locked(self) -> None:
+        c = self._c
+        tcp = list(geometry.matrix_to_pose(self.T_flange_tool))
+        cog = list(self.options.payload_cog) if self.options.payload_cog is not None else []
+        if not c.setTcp(tcp) or not c.setPayload(self.payload, cog):
+            raise self._command_failed("set the TCP and payload")
+        log.info("ur_robot.tool_set", tcp=[round(v, 5) for v in tcp], payload=self.payload)
+
+    def move_linear(self, pose: Sequence[float], speed: float, acceleration: float) -> None:
+        target = _pose(pose)
+        if not 0 < speed <= self.limits.max_speed:
+            raise DeviceFault(f"move refused: speed {speed} m/s is outside (0, limits.max_speed={self.limits.max_speed}]", device=DEVICE)
+        if not 0 < acceleration <= self.limits.max_acceleration:
+            raise DeviceFault(f"move refused: acceleration {acceleration} m/s^2 is outside "
+                              f"(0, limits.max_acceleration={self.limits.max_acceleration}]", device=DEVICE)
+        with self._lock:
+            raw = self._ready_for_motion()
+            reason = self._reach_reason_locked(target, raw)
+            if reason:
+                raise Unreachable(f"robot: move to {_fmt(target)} refused: {reason}")
+            before = self._read_progress_locked()
+            if not self._c.moveL(list(target), float(speed), float(acceleration), True):
+                raise self._command_failed("start the linear move")
+            self._target = target
+            self._pending_op = (before.operation_id, time.monotonic() + self.options.start_timeout)
+            self._read_progress_locked()
+
+    def stop(self) -> None:
+        """stopL through the control script; if another call holds the RTDE link or the script does
+        not answer, stop the program through the dashboard instead (the arm stops either way)."""
+        self._pending_op = None
+        c = self._c
+        if c is None:
+            return
+        if self._lock.acquire(timeout=0.02):
+            try:
+                c = self._c
+                if c is None:
+                    return
+                if c.isConnected():
+                    raw = self._raw()
+                    if not raw.program_running:
+                        return  # no program, no motion of ours: the controller already stopped it
+                    c.stopL(self.options.stop_deceleration, True)
+                    log.info("ur_robot.stop", via="stopL")
+                    return
+            except (RuntimeError, DeviceUnavailable) as exc:
+                log.warning("ur_robot.stopl_failed", error=str(exc))
+            finally:
+                self._lock.release()
+        self._dashboard_stop()
+
+    def _dashboard_stop(self) -> None:
+        try:
+            if self._stop_dash is None:
+                self._stop_dash = _Dashboard(self.host, DASHBOARD_PORT, 0.5)
+            reply = self._stop_dash.ask("stop")
+            log.warning("ur_robot.stop", via="dashboard", reply=reply)
+        except DeviceUnavailable:
+            raise DeviceUnavailable("cannot reach the robot controller to stop it; its RTDE watchdog stops the arm "
+                                    "once kicks stop", device=DEVICE) from None
+
+    def read_state(self) -> RobotState:
+        raw = self._raw()
+        progress = self._progress
+        if self._lock.acquire(timeout=0.002):
+            try:
+                progress = self._read_progress_locked()
+            finally:
+                self._lock.release()
+        moving = bool(np.linalg.norm(raw.speed[:3]) > self.options.moving_speed or np.linalg.norm(raw.speed[3:]) > 1e-3)
+        if raw.program_running:
+            moving = moving or progress.running
+            pending = self._pending_op
+            if pending is not None:
+                if progress.operation_id != pending[0] or time.monotonic() > pending[1]:
+                    self._pending_op = None
+                else:
+                    moving = True
+        return RobotState(
+            tcp_pose=raw.pose,
+            moving=moving,
+            mode=ROBOT_MODES.get(raw.robot_mode, f"mode_{raw.robot_mode}"),
+            safety=SAFETY_MODES.get(raw.safety_mode, f"safety_{raw.safety_mode}"),
+            protective_stop=raw.protective_stop,
+            emergency_stop=raw.emergency_stop,
+            timestamp=time.monotonic(),
+        )
+
+    def check_reachable(self, pose: Sequence[float]) -> str | None:
+        target = _pose(pose)
+        with self._lock:
+            raw = self._raw()
+            if not raw.program_running:
+                raise DeviceFault("cannot check reachability: the RTDE control script is not running; recover() restarts it", device=DEVICE)
+            return self._reach_reason_locked(target, raw)
+
+    def _reach_reason_locked(self, target: Pose, raw: _Raw) -> str | None:
+        """isPoseWithinSafetyLimits, then whether IK has a solution (get_inverse_kin raises inside
+        the control script and stops it when there is none), then how far the joints must turn."""
+        c = self._c
+        if not c.isPoseWithinSafetyLimits(list(target)):
+            self._check_script("check the pose against the safety limits")
+            return "outside the robot's safety limits or out of reach"
+        qnear = list(raw.q)
+        if not c.getInverseKinematicsHasSolution(list(target), qnear):
+            self._check_script("check for an inverse kinematics solution")
+            return "no inverse kinematics solution"
+        q = c.getInverseKinematics(list(target), qnear)
+        if len(q) != 6:
+            raise self._command_failed("solve inverse kinematics")
+        dq = np.abs(np.asarray(q) - np.asarray(qnear))
+        joint = int(np.argmax(dq))
+        if dq[joint] > self.options.max_joint_change:
+            return (f"joint {joint + 1} would turn {math.degrees(dq[joint]):.0f} degrees "
+                    f"(> max_joint_change {math.degrees(self.options.max_joint_change):.0f}): "
+                    "a linear move there passes a singularity or flips the arm")
+        return None
+
+    def recover(self) -> None:
+        """After a stop: reconnect if the link dropped, power on after a released e-stop (only with
+        ``power_on_after_estop``), unlock a protective stop (waiting out UR's 5 s rule), then
+        restart the control script and re-apply the TCP and payload."""
+        o = self.options
+        deadline = time.monotonic() + o.recover_timeout
+        with self._lock:
+            if self._c is None:
+                raise DeviceUnavailable("not connected", device=DEVICE)
+            if not (self._c.isConnected() and self._r.isConnected()) or self._stale():
+                self.reconnect()
+            raw = self._raw()
+            if raw.emergency_stop:
+                raise DeviceFault("emergency stop is still engaged: release it first", device=DEVICE)
+            dash = self._dashboard()
+            if raw.robot_mode != MODE_RUNNING:
+                if not o.power_on_after_estop:
+                    raise DeviceFault(f"robot is in mode {ROBOT_MODES.get(raw.robot_mode)}: power it on and release the "
+                                      "brakes at the teach pendant (or set power_on_after_estop)", device=DEVICE)
+                dash.ask("close safety popup")
+                self._dash_until(dash, "power on", lambda r: r.robot_mode in (MODE_IDLE, MODE_RUNNING), deadline, "power on")
+                self._dash_until(dash, "brake release", lambda r: r.robot_mode == MODE_RUNNING, deadline, "release the brakes")
+            if self._raw().protective_stop:
+                while True:
+                    reply = dash.ask("unlock protective stop")
+                    if reply.startswith("Protective stop releasing"):
+                        break
+                    if time.monotonic() > deadline:
+                        raise DeviceFault(f"protective stop not unlocked within {o.recover_timeout:g} s: {reply}", device=DEVICE)
+                    time.sleep(0.2)
+                self._wait(lambda r: not r.protective_stop, deadline, "the protective stop to clear")
+            if not self._raw().program_running:
+                if not self._c.reuploadScript():
+                    raise self._command_failed("re-upload the control script")
+                self._wait(lambda r: r.program_running, time.monotonic() + o.script_start_timeout, "the control script to start")
+                self._watchdog_armed = False
+                self._apply_tool_locked()
+            self._target = None
+            log.info("ur_robot.recovered")
+
+    def kick_watchdog(self) -> None:
+        """Arms the control script's RTDE watchdog on the first kick (and re-arms it every
+        ``watchdog_rearm_every`` kicks, so a restarted script is covered again); without kicks
+        for 1/``watchdog_min_frequency`` s the controller stops the program and the arm."""
+        if self.options.watchdog_min_frequency <= 0:
+            return
+        with self._lock:
+            c = self._require()
+            if not c.isConnected():
+                raise DeviceUnavailable("RTDE link to the robot is down", device=DEVICE)
+            if not self._raw().program_running:
+                self._watchdog_armed = False
+                return
+            self._kicks += 1
+            if not self._watchdog_armed or self._kicks % self.options.watchdog_rearm_every == 0:
+                if not c.setWatchdog(self.options.watchdog_min_frequency):
+                    raise self._command_failed("arm the RTDE watchdog")
+                self._watchdog_armed = True
+            c.kickWatchdog()
+
+    # --- extras ----------------------------------------------------------------------------------
+    def move_to(self, pose: Sequence[float], speed: float | None = None, acceleration: float | None = None,
+                timeout: float | None = None, settle: bool = True) -> RobotState:
+        """Blocking linear move: start it, wait until the arm stands still within ``timeout``
+        (default ``limits.move_timeout``), then (``settle``) require the settle tolerance."""
+        self.move_linear(pose, self.limits.speed if speed is None else speed,
+                         self.limits.acceleration if acceleration is None else acceleration)
+        deadline = time.monotonic() + (self.limits.move_timeout if timeout is None else timeout)
+        while True:
+            state = self.read_state()
+            if state.protective_stop or state.emergency_stop:
+                raise DeviceFault(f"move interrupted: {state.safety.replace('_', ' ')}", device=DEVICE)
+            if not state.moving:
+                break
+            if time.monotonic() > deadline:
+                self.stop()
+                raise DeviceTimeout(f"move to {_fmt(_pose(pose))} did not finish within its deadline; stopped", device=DEVICE)
+            time.sleep(0.005)
+        if settle:
+            error = self.settle_error(pose, state)
+            if error is not None:
+                raise DeviceFault(f"arm stopped {error} from the target", device=DEVICE)
+        return state
+
+    def move_progress(self) -> MoveProgress:
+        """Async operation status of the control script (``getAsyncOperationProgressEx``)."""
+        with self._lock:
+            self._require()
+            return self._read_progress_locked()
+
+    def settle_error(self, target: Sequence[float] | None = None, state: RobotState | None = None) -> str | None:
+        """None when the arm stands still within ``limits.settle_tolerance`` and ``settle_angle``
+        of ``target`` (default: the last commanded pose), else what is off. The laser may fire
+        only on None."""
+        target = self._target if target is None else _pose(target)
+        if target is None:
+            return "no target commanded"
+        state = self.read_state() if state is None else state
+        if state.moving:
+            return "still moving"
+        dp, angle = geometry.pose_distance(state.tcp_pose, target)
+        if dp > self.limits.settle_tolerance or math.degrees(angle) > self.limits.settle_angle:
+            return f"{dp * 1000:.2f} mm / {math.degrees(angle):.3f} deg"
+        return None
+
+    def set_digital_output(self, n: int, on: bool) -> None:
+        """Standard digital output ``n`` (0-7) through rtde_io, confirmed from the controller's
+        reported output bits (a write into a dead socket reports success)."""
+        if not 0 <= n <= 7:
+            raise ValueError("standard digital outputs are 0-7")
+        with self._lock:
+            io = self._io_interface()
+            try:
+                ok = io.setStandardDigitalOut(n, bool(on))
+            except RuntimeError as exc:
+                self._io_suspect = True
+                raise DeviceUnavailable(f"digital output {n}: {exc}", device=DEVICE) from None
+            if not ok:
+                raise DeviceFault(f"digital output {n} was not set", device=DEVICE)
+        deadline = time.monotonic() + self.options.output_confirm_timeout
+        while self.digital_output(n) != bool(on):
+            if time.monotonic() > deadline:
+                self._io_suspect = True
+                raise DeviceTimeout(f"digital output {n} did not read back {'on' if on else 'off'}", device=DEVICE)
+            time.sleep(0.002)
+
+    def digital_output(self, n: int) -> bool:
+        return bool(self._raw().digital_out >> n & 1)
+
+    def set_laser_output(self, on: bool) -> None:
+        """The output configured as ``laser_output`` (for cells that fire the laser from the robot)."""
+        if self.options.laser_output is None:
+            raise DeviceFault("no laser_output is configured for this robot", device=DEVICE)
+        self.set_digital_output(self.options.laser_output, on)
+
+    def program_running(self) -> bool:
+        return self._raw().program_running
+
+    def reconnect(self) -> None:
+        """After a dropped link: ur-rtde's own ``reconnect()`` for each interface that lost it (the
+        control interface re-uploads its script), else a fresh connect; then the TCP and payload."""
+        o = self.options
+        deadline = time.monotonic() + o.reconnect_timeout
+        with self._lock:
+            self._require()
+            last: Exception | None = None
+            while True:
+                try:
+                    self._probe_rtde(min(1.0, o.connect_timeout))
+                    if self._dash is None:
+                        self._dash = _Dashboard(self.host, DASHBOARD_PORT, o.dashboard_timeout)
+                        self._dash.connect()
+                    with self._rlock:
+                        if not self._r.isConnected():
+                            self._r.reconnect()
+                    if not self._c.isConnected():
+                        self._c.reconnect()
+                    if self._io is not None:
+                        self._io.reconnect()
+                        self._io_suspect = False
+                    break
+                except (RuntimeError, DeviceUnavailable) as exc:
+                    last = exc
+                    if time.monotonic() > deadline:
+                        raise DeviceUnavailable(f"could not reconnect to {self.host} within {o.reconnect_timeout:g} s: {last}",
+                                                device=DEVICE) from None
+                    time.sleep(0.2)
+            self._last_ts, self._last_ts_at = -1.0, time.monotonic()
+            self._wait(lambda r: r.program_running, time.monotonic() + o.script_start_timeout, "the control script to start")
+            self._watchdog_armed = False
+            self._pending_op = None
+            self._apply_tool_locked()
+            log.info("ur_robot.reconnected", host=self.host)
+
+    # --- internals ---------------------------------------------------------------------------------
+    def _require(self) -> Any:
+        if self._c is None:
+            raise DeviceUnavailable("not connected", device=DEVICE)
+        return self._c
+
+    def _dashboard(self) -> _Dashboard:
+        if self._dash is None:
+            self._dash = _Dashboard(self.host, DASHBOARD_PORT, self.options.dashboard_timeout)
+            self._dash.connect()
+        return self._dash
+
+    def _io_interface(self) -> Any:
+        self._require()
+        if self._io is None:
+            try:
+                self._io = self._mods["rtde_io"].RTDEIOInterface(self.host)
+            except RuntimeError as exc:
+                raise DeviceUnavailable(f"rtde_io could not connect: {exc}", device=DEVICE) from None
+        elif self._io_suspect:
+            try:
+                self._io.reconnect()
+            except RuntimeError as exc:
+                raise DeviceUnavailable(f"rtde_io could not reconnect: {exc}", device=DEVICE) from None
+            self._io_suspect = False
+        return self._io
+
+    def _stale(self) -> bool:
+        return self._r is not None and self._r.getTimestamp() == self._last_ts and \
+            time.monotonic() - self._last_ts_at > self.options.stale_after
+
+    def _raw(self) -> _Raw:
+        with self._rlock:
+            r = self._r
+            if r is None:
+                raise DeviceUnavailable("not connected", device=DEVICE)
+            if not r.isConnected():
+                self._io_suspect = self._io is not None
+                raise DeviceUnavailable("RTDE link to the robot is down", device=DEVICE)
+            ts = r.getTimestamp()
+            now = time.monotonic()
+            if ts != self._last_ts:
+                self._last_ts, self._last_ts_at = ts, now
+            elif now - self._last_ts_at > self.options.stale_after:
+                raise DeviceUnavailable(f"no RTDE data from the robot for {now - self._last_ts_at:.2f} s", device=DEVICE)
+            return _Raw(
+                pose=_pose(r.getActualTCPPose()),
+                speed=tuple(r.getActualTCPSpeed()),
+                q=tuple(r.getActualQ()),
+                robot_mode=int(r.getRobotMode()),
+                safety_mode=int(r.getSafetyMode()),
+                safety_bits=int(r.getSafetyStatusBits()),
+                runtime=int(r.getRuntimeState()),
+                digital_out=int(r.getActualDigitalOutputBits()),
+                timestamp=ts,
+            )
+
+    def _read_progress_locked(self) -> MoveProgress:
+        c = self._c
+        if c is not None:
+            self._progress = MoveProgress.decode(c.getAsyncOperationProgressEx().value())
+        return self._progress
+
+    def _ready_for_motion(self) -> _Raw:
+        c = self._require()
+        if not c.isConnected():
+            raise DeviceUnavailable("RTDE link to the robot is down", device=DEVICE)
+        raw = self._raw()
+        if raw.emergency_stop:
+            raise DeviceFault("move refused: emergency stop", device=DEVICE)
+        if raw.protective_stop:
+            raise DeviceFault("move refused: protective stop", device=DEVICE)
+        if raw.robot_mode != MODE_RUNNING:
+            raise DeviceFault(f"move refused: robot mode is {ROBOT_MODES.get(raw.robot_mode)}", device=DEVICE)
+        if self.options.check_remote_each_move and self._dashboard().remote_control() is False:
+            raise DeviceFault("robot is not in remote control", device=DEVICE)
+        if not raw.program_running:
+            raise DeviceFault("move refused: the RTDE control script is not running (stopped by the watchdog, the pendant "
+                              "or a fault); recover() restarts it", device=DEVICE)
+        return raw
+
+    def _check_script(self, what: str) -> None:
+        """A command answered False: tell a refusal from a script that is not there to answer."""
+        raw = self._raw()
+        if raw.protective_stop or raw.emergency_stop or not raw.program_running:
+            raise self._command_failed(what, raw)
+
+    def _command_failed(self, what: str, raw: _Raw | None = None) -> Exception:
+        try:
+            raw = raw or self._raw()
+        except DeviceUnavailable as exc:
+            return DeviceUnavailable(f"could not {what}: {exc}", device=DEVICE)
+        if raw.emergency_stop:
+            why = "emergency stop"
+        elif raw.protective_stop:
+            why = "protective stop"
+        elif not raw.program_running:
+            why = "the RTDE control script is not running"
+        else:
+            why = "the control script did not complete the command"
+        return DeviceFault(f"could not {what}: {why}", device=DEVICE)
+
+    def _wait(self, ok: Any, deadline: float, what: str) -> _Raw:
+        while True:
+            raw = self._raw()
+            if ok(raw):
+                return raw
+            if time.monotonic() > deadline:
+                raise DeviceTimeout(f"timed out waiting for {what}", device=DEVICE)
+            time.sleep(0.01)
+
+    def _dash_until(self, dash: _Dashboard, command: str, ok: Any, deadline: float, what: str) -> None:
+        reply = dash.ask(command)
+        try:
+            self._wait(ok, min(deadline, time.monotonic() + 5.0), what)
+        except DeviceTimeout:
+            raise DeviceFault(f"could not {what}: dashboard replied {reply!r}", device=DEVICE) from None
+
+
+def _pose(values: Sequence[float]) -> Pose:
+    p = tuple(float(v) for v in values)
+    if len(p) != 6 or not all(math.isfinite(v) for v in p):
+        raise ValueError(f"a UR pose is six finite numbers [x, y, z, rx, ry, rz], got {values!r}")
+    return p  # type: ignore[return-value]
+
+
+def _fmt(p: Sequence[float]) -> str:
+    return "[" + ", ".join(f"{v:.4f}" for v in p) + "]"
