@@ -19,6 +19,7 @@ Behaviour of ur-rtde 1.6.5 this driver works around, each checked against the em
 
 from __future__ import annotations
 
+import atexit
 import ctypes
 import math
 import re
@@ -151,15 +152,35 @@ class _Raw:
 
 
 _QUARANTINE: list[Any] = []
+_QUARANTINE_LOCK = threading.Lock()
 
 
 def _quarantine(obj: Any) -> None:
-    """Keep an ur-rtde object whose link is dead alive for good: destroying it would throw inside
-    its C++ destructor and abort the process (``std::terminate``). The extra reference also keeps
-    interpreter shutdown from freeing it."""
-    _QUARANTINE.append(obj)
+    """Keep an rtde_io object whose link is dead alive: destroying it would throw inside its C++
+    destructor and abort the process (``std::terminate``). The extra reference keeps interpreter
+    shutdown from freeing it too; ``release_quarantined`` frees it once its link works again."""
+    with _QUARANTINE_LOCK:
+        _QUARANTINE.append(obj)
     ctypes.pythonapi.Py_IncRef(ctypes.py_object(obj))
-    log.error("ur_robot.io_quarantined", note="rtde_io object with a dead link kept alive; restart to release it")
+    log.error("ur_robot.io_quarantined", note="rtde_io object with a dead link kept alive until it can reconnect")
+
+
+def release_quarantined() -> int:
+    """Reconnect and then free quarantined rtde_io objects whose controller answers again; returns
+    how many are left. Called on every connect and at interpreter exit."""
+    with _QUARANTINE_LOCK:
+        for obj in list(_QUARANTINE):
+            try:
+                obj.reconnect()
+                obj.disconnect()
+            except RuntimeError:
+                continue
+            _QUARANTINE.remove(obj)
+            ctypes.pythonapi.Py_DecRef(ctypes.py_object(obj))
+        return len(_QUARANTINE)
+
+
+atexit.register(release_quarantined)
 
 
 class _Dashboard:
@@ -275,6 +296,8 @@ class URRobot:
                 return
             for name in ("rtde_control", "rtde_receive", "rtde_io"):
                 self._mods[name] = require(name)
+            if _QUARANTINE:
+                release_quarantined()
             o = self.options
             self._dash = _Dashboard(self.host, DASHBOARD_PORT, min(o.dashboard_timeout, o.connect_timeout))
             try:

@@ -71,11 +71,13 @@ def _wrap(x: float) -> float:
     return float((x + np.pi) % TWO_PI - np.pi)
 
 
-def inverse(arm: URArm, T_base_flange: np.ndarray, eps: float = 1e-9, verify: bool = True) -> list[np.ndarray]:
+def inverse(arm: URArm, T_base_flange: np.ndarray, eps: float = 1e-9, verify: bool = True, q6_des: float = 0.0) -> list[np.ndarray]:
     """Every joint solution (each joint in [-pi, pi)) that puts the flange at ``T_base_flange``.
 
     ``verify`` re-checks each candidate by forward kinematics (drops spurious branches near
-    singularities); the emulator's per-tick tracking turns it off for speed."""
+    singularities); the emulator's per-tick tracking turns it off for speed. At the wrist
+    singularity (sin q5 = 0) q4 and q6 turn about one axis and q6 is free: ``q6_des`` is tried
+    first, then a scan, and the first q6 the elbow can close with is kept."""
     d1, _, _, d4, d5, d6 = arm.d
     a2, a3 = arm.a[1], arm.a[2]
     T = np.asarray(T_base_flange, dtype=float)
@@ -94,31 +96,33 @@ def inverse(arm: URArm, T_base_flange: np.ndarray, eps: float = 1e-9, verify: bo
         if abs(c5) > 1.0 + 1e-9:
             continue
         c5 = float(np.clip(c5, -1.0, 1.0))
-        for t5 in (np.arccos(c5), -np.arccos(c5)):
+        t5s = (np.arccos(c5), -np.arccos(c5))
+        for t5 in t5s[:1] if t5s[0] == t5s[1] else t5s:
             s5 = np.sin(t5)
-            if abs(s5) < 1e-9:
-                t6 = 0.0  # wrist singularity: joints 4 and 6 align, any split works; take q6 = 0
-            else:
+            t6s: list[float] = []
+            if abs(s5) > 1e-12:
                 X60, Y60 = T60[:3, 0], T60[:3, 1]
-                t6 = float(np.arctan2((-X60[1] * s1 + Y60[1] * c1) / s5, (X60[0] * s1 - Y60[0] * c1) / s5))
-            # T14 = inv(T01) T06 inv(T45 T56)
-            T01 = _dh(t1, d1, 0.0, arm.alpha[0])
+                t6s.append(float(np.arctan2((-X60[1] * s1 + Y60[1] * c1) / s5, (X60[0] * s1 - Y60[0] * c1) / s5)))
+            if abs(s5) < 1e-4:  # at or near the singularity the division above is noise: scan as well
+                t6s += [q6_des] + list(np.linspace(-np.pi, np.pi, 72, endpoint=False))
+            T01_inv = geometry.invert(_dh(t1, d1, 0.0, arm.alpha[0]))
             T45 = _dh(t5, d5, 0.0, arm.alpha[4])
-            T56 = _dh(t6, d6, 0.0, arm.alpha[5])
-            T14 = geometry.invert(T01) @ T @ geometry.invert(T45 @ T56)
-            p13 = T14[:3, 3] - d4 * T14[:3, 1]
-            n13 = float(np.linalg.norm(p13))
-            c3 = (n13 * n13 - a2 * a2 - a3 * a3) / (2.0 * a2 * a3)
-            if abs(c3) > 1.0 + 1e-9:
-                continue
-            c3 = float(np.clip(c3, -1.0, 1.0))
-            for t3 in (np.arccos(c3), -np.arccos(c3)):
-                t2 = float(-np.arctan2(p13[1], -p13[0]) + np.arcsin(np.clip(a3 * np.sin(t3) / max(n13, eps), -1.0, 1.0)))
-                T12 = _dh(t2, 0.0, a2, arm.alpha[1])
-                T23 = _dh(t3, 0.0, a3, arm.alpha[2])
-                T34 = geometry.invert(T12 @ T23) @ T14
-                t4 = float(np.arctan2(T34[1, 0], T34[0, 0]))
-                solutions.append(np.array([_wrap(v) for v in (t1, t2, t3, t4, t5, t6)]))
+            for t6 in t6s:
+                # T14 = inv(T01) T06 inv(T45 T56)
+                T14 = T01_inv @ T @ geometry.invert(T45 @ _dh(t6, d6, 0.0, arm.alpha[5]))
+                p13 = T14[:3, 3] - d4 * T14[:3, 1]
+                n13 = float(np.linalg.norm(p13))
+                c3 = (n13 * n13 - a2 * a2 - a3 * a3) / (2.0 * a2 * a3)
+                if abs(c3) > 1.0 + 1e-9:
+                    continue
+                c3 = float(np.clip(c3, -1.0, 1.0))
+                t3s = (np.arccos(c3), -np.arccos(c3))
+                for t3 in t3s[:1] if t3s[0] == t3s[1] else t3s:
+                    t2 = float(-np.arctan2(p13[1], -p13[0]) + np.arcsin(np.clip(a3 * np.sin(t3) / max(n13, eps), -1.0, 1.0)))
+                    T34 = geometry.invert(_dh(t2, 0.0, a2, arm.alpha[1]) @ _dh(t3, 0.0, a3, arm.alpha[2])) @ T14
+                    t4 = float(np.arctan2(T34[1, 0], T34[0, 0]))
+                    solutions.append(np.array([_wrap(v) for v in (t1, t2, t3, t4, t5, t6)]))
+                break  # this q6 closes the elbow: done with this wrist branch
     if verify:
         solutions = [q for q in solutions if np.allclose(forward(arm, q), T, atol=1e-6)]
     return solutions

@@ -214,7 +214,6 @@ class Controller:
         self.safety_mode = SAFETY_NORMAL
         self.protective_since: float | None = None
         self.estop = False
-        self.remote = True
         self.runtime = STOPPED
         self.program: ControlScript | None = None
         self.program_name = "<unnamed>"
@@ -310,7 +309,11 @@ class Controller:
             self.estop = False
             self.safety_mode = SAFETY_NORMAL
             log.info("ur_emulator.estop_released")
-        self.remote = self.fault_active("not_remote", now) is None
+
+    @property
+    def remote(self) -> bool:
+        """Remote control, as the pendant's mode switch sets it (here: unless not_remote is active)."""
+        return self.fault_active("not_remote") is None
 
     # --- safety events --------------------------------------------------------------------------
     def protective_stop(self, reason: str) -> None:
@@ -425,6 +428,8 @@ class Controller:
             except ScriptError as exc:
                 self.stop_program(f"script error: {exc}")
         self._advance_motion(dt)
+        if self.program is not None:
+            self.program._reap_threads()  # a move thread whose movel just ended signals it this tick
 
     def speed_fraction(self) -> float:
         if self.fault_active("move_stall") is not None:
