@@ -359,7 +359,8 @@ class URRobot:
     def _connect_error(self, exc: Exception) -> Exception:
         text = str(exc)
         if "remote control" in text:
-            return DeviceFault("robot is not in remote control: switch it to Remote Control on the teach pendant", device=DEVICE)
+            return DeviceFault(f"robot is not in remote control: switch it to Remote Control on the teach pendant "
+                               f"(ur-rtde: {text})", device=DEVICE)
         if "control script" in text or "program is not running" in text:
             return DeviceFault(f"the RTDE control script did not start ({text}); check for a protective stop or "
                                "brakes not released", device=DEVICE)
@@ -441,7 +442,17 @@ class URRobot:
         cog = list(self.options.payload_cog) if self.options.payload_cog is not None else []
         if not c.setTcp(tcp) or not c.setPayload(self.payload, cog):
             raise self._command_failed("set the TCP and payload")
+        self._sync_receive()
         log.info("ur_robot.tool_set", tcp=[round(v, 5) for v in tcp], payload=self.payload)
+
+    def _sync_receive(self) -> None:
+        """Wait for an rtde_receive package sent after the last command completed, so the next
+        read_state() reflects it (the two interfaces are separate RTDE streams)."""
+        rate = self.options.receive_frequency if self.options.receive_frequency > 0 else 500.0
+        ts0 = self._r.getTimestamp()
+        deadline = time.monotonic() + self.options.stale_after
+        while self._r.getTimestamp() < ts0 + 2.0 / rate and time.monotonic() < deadline:
+            time.sleep(0.001)
 
     def move_linear(self, pose: Sequence[float], speed: float, acceleration: float) -> None:
         target = _pose(pose)
@@ -528,8 +539,8 @@ class URRobot:
         target = _pose(pose)
         with self._lock:
             raw = self._raw()
-            if not raw.program_running:
-                raise DeviceFault("cannot check reachability: the RTDE control script is not running; recover() restarts it", device=DEVICE)
+            if raw.protective_stop or raw.emergency_stop or not raw.program_running:
+                raise self._command_failed("check reachability", raw)
             return self._reach_reason_locked(target, raw)
 
     def _reach_reason_locked(self, target: Pose, raw: _Raw) -> str | None:
@@ -825,7 +836,7 @@ class URRobot:
         elif raw.protective_stop:
             why = "protective stop"
         elif not raw.program_running:
-            why = "the RTDE control script is not running"
+            why = "the RTDE control script is not running; recover() restarts it"
         else:
             why = "the control script did not complete the command"
         return DeviceFault(f"could not {what}: {why}", device=DEVICE)

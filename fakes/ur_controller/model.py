@@ -78,7 +78,8 @@ class Settings:
     arm: str = "UR10e"
     controller_version: tuple[int, int, int, int] = (5, 15, 0, 123456)
     serial_number: str = "20235500001"
-    home_q: tuple[float, ...] = (0.0, -1.5708, 1.5708, -1.5708, -1.5708, 0.0)
+    # shoulder towards +x (where the cell's part is), elbow up, tool pointing straight down
+    home_q: tuple[float, ...] = (math.pi, -math.pi / 2, math.pi / 2, -math.pi / 2, -math.pi / 2, 0.0)
     time_scale: float = 1.0  # real seconds per simulated second for motion and unlock delay
     unlock_delay: float = 5.0  # simulated s after a protective stop before unlock is accepted (UR docs)
     program_start_delay: float = 0.02  # real s from receiving a script to runtime PLAYING (assumption)
