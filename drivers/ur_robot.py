@@ -90,8 +90,10 @@ class URRobotOptions(BaseModel):
     watchdog_min_frequency: float = Field(2.0, ge=0)
     watchdog_rearm_every: int = Field(20, ge=1)
     stop_deceleration: float = Field(4.0, gt=0, le=40.0)
+    stop_timeout: float = Field(0.2, gt=0)
     stale_after: float = Field(0.2, gt=0)
     moving_speed: float = Field(1e-4, gt=0)
+    settle_grace: float = Field(0.1, gt=0)
     start_timeout: float = Field(0.5, gt=0)
     script_start_timeout: float = Field(6.0, gt=0)
     recover_timeout: float = Field(10.0, gt=0)
@@ -99,7 +101,7 @@ class URRobotOptions(BaseModel):
     require_remote_control: bool = True
     check_remote_each_move: bool = True
     power_on_after_estop: bool = False
-    max_joint_change: float = Field(math.pi, gt=0)
+    max_joint_change: float = Field(3.1416, gt=0)  # about half a turn
     payload_cog: tuple[float, float, float] | None = None
     laser_output: int | None = Field(None, ge=0, le=7)
     output_confirm_timeout: float = Field(0.1, gt=0)
@@ -282,6 +284,7 @@ class URRobot:
         self._target: Pose | None = None
         self._pending_op: tuple[int, float] | None = None  # (operation id before the move, give-up time)
         self._progress = MoveProgress(False, 0, 0)
+        self._reach_ok: tuple[Pose, tuple[float, ...]] | None = None  # last pose found reachable, and q then
         self._watchdog_armed = False
         self._kicks = 0
         self._last_ts = -1.0
@@ -373,8 +376,13 @@ class URRobot:
             c = self._c
             if c is not None:
                 try:
-                    if c.isConnected() and c.isProgramRunning():
+                    # only over a live link: stopScript waits (up to ur-rtde's 300 s execution
+                    # timeout) for a runtime state that a dead link never updates
+                    if self._raw().program_running and c.isConnected() and c.isProgramRunning():
                         c.stopScript()
+                except DeviceUnavailable as exc:
+                    log.warning("ur_robot.close_without_link", error=str(exc),
+                                note="the control script stays with the controller; its watchdog stops the arm")
                 except RuntimeError as exc:
                     log.warning("ur_robot.stop_script_failed", error=str(exc))
             self._teardown()
@@ -396,6 +404,7 @@ class URRobot:
         self._close_dashboards()
         self._target = None
         self._pending_op = None
+        self._reach_ok = None
         self._watchdog_armed = False
 
     @staticmethod
@@ -434,15 +443,17 @@ class URRobot:
         with self._lock:
             self.T_flange_tool, self.payload = T, float(payload)
             self._require()
+            self._raw()  # a live link first: commands over a dead one block inside ur-rtde
             self._apply_tool_locked()
 
     def _apply_tool_locked(self) -> None:
         c = self._c
         tcp = list(geometry.matrix_to_pose(self.T_flange_tool))
         cog = list(self.options.payload_cog) if self.options.payload_cog is not None else []
-        if not c.setTcp(tcp) or not c.setPayload(self.payload, cog):
+        if not self._call("set the TCP", c.setTcp, tcp) or not self._call("set the payload", c.setPayload, self.payload, cog):
             raise self._command_failed("set the TCP and payload")
         self._sync_receive()
+        self._reach_ok = None
         log.info("ur_robot.tool_set", tcp=[round(v, 5) for v in tcp], payload=self.payload)
 
     def _sync_receive(self) -> None:
@@ -463,40 +474,58 @@ class URRobot:
                               f"(0, limits.max_acceleration={self.limits.max_acceleration}]", device=DEVICE)
         with self._lock:
             raw = self._ready_for_motion()
-            reason = self._reach_reason_locked(target, raw)
+            reason = None if self._reach_cached(target, raw) else self._reach_reason_locked(target, raw)
             if reason:
                 raise Unreachable(f"robot: move to {_fmt(target)} refused: {reason}")
             before = self._read_progress_locked()
-            if not self._c.moveL(list(target), float(speed), float(acceleration), True):
+            if not self._call("start the linear move", self._c.moveL, list(target), float(speed), float(acceleration), True):
                 raise self._command_failed("start the linear move")
             self._target = target
             self._pending_op = (before.operation_id, time.monotonic() + self.options.start_timeout)
             self._read_progress_locked()
 
     def stop(self) -> None:
-        """stopL through the control script; if another call holds the RTDE link or the script does
-        not answer, stop the program through the dashboard instead (the arm stops either way)."""
+        """stopL through the control script, on a helper thread given ``stop_timeout``: a command
+        in flight when the link dies blocks inside ur-rtde for minutes, and stop() must not wait
+        on that. If the RTDE path is busy, gone or late, the program is stopped through the
+        dashboard instead; the arm stops either way."""
         self._pending_op = None
-        c = self._c
-        if c is None:
+        if self._c is None:
             return
-        if self._lock.acquire(timeout=0.02):
+        done = threading.Event()
+        result: dict[str, bool] = {}
+
+        def via_rtde() -> None:
             try:
-                c = self._c
-                if c is None:
-                    return
-                if c.isConnected():
-                    raw = self._raw()
-                    if not raw.program_running:
-                        return  # no program, no motion of ours: the controller already stopped it
-                    c.stopL(self.options.stop_deceleration, True)
-                    log.info("ur_robot.stop", via="stopL")
-                    return
-            except (RuntimeError, DeviceUnavailable) as exc:
-                log.warning("ur_robot.stopl_failed", error=str(exc))
+                result["ok"] = self._stop_via_rtde()
             finally:
-                self._lock.release()
+                done.set()
+
+        threading.Thread(target=via_rtde, name="ur-stop", daemon=True).start()
+        if done.wait(self.options.stop_timeout) and result.get("ok"):
+            return
         self._dashboard_stop()
+
+    def _stop_via_rtde(self) -> bool:
+        if not self._lock.acquire(timeout=0.02):
+            return False  # another call holds the link: do not queue behind it
+        try:
+            c = self._c
+            if c is None:
+                return True
+            raw = self._raw()
+            if not raw.program_running:
+                return True  # no program, no motion of ours: the controller already stopped it
+            if not c.isConnected():
+                return False
+            c.stopL(self.options.stop_deceleration, True)
+            log.info("ur_robot.stop", via="stopL")
+            return True
+        except (RuntimeError, DeviceUnavailable) as exc:
+            log.warning("ur_robot.stopl_failed", error=str(exc))
+            return False
+        finally:
+            self._lock.release()
 
     def _dashboard_stop(self) -> None:
         try:
@@ -541,20 +570,29 @@ class URRobot:
             raw = self._raw()
             if raw.protective_stop or raw.emergency_stop or not raw.program_running:
                 raise self._command_failed("check reachability", raw)
-            return self._reach_reason_locked(target, raw)
+            reason = self._reach_reason_locked(target, raw)
+            self._reach_ok = (target, raw.q) if reason is None else None
+            return reason
+
+    def _reach_cached(self, target: Pose, raw: _Raw) -> bool:
+        """The supervisor checks a pose and then moves to it: the answer stands while the arm and
+        the TCP have not changed, which saves three handshakes per tile."""
+        ok = self._reach_ok
+        self._reach_ok = None
+        return ok is not None and ok[0] == target and max(abs(a - b) for a, b in zip(ok[1], raw.q)) < 1e-6
 
     def _reach_reason_locked(self, target: Pose, raw: _Raw) -> str | None:
         """isPoseWithinSafetyLimits, then whether IK has a solution (get_inverse_kin raises inside
         the control script and stops it when there is none), then how far the joints must turn."""
         c = self._c
-        if not c.isPoseWithinSafetyLimits(list(target)):
+        if not self._call("check the pose against the safety limits", c.isPoseWithinSafetyLimits, list(target)):
             self._check_script("check the pose against the safety limits")
             return "outside the robot's safety limits or out of reach"
         qnear = list(raw.q)
-        if not c.getInverseKinematicsHasSolution(list(target), qnear):
+        if not self._call("check for an inverse kinematics solution", c.getInverseKinematicsHasSolution, list(target), qnear):
             self._check_script("check for an inverse kinematics solution")
             return "no inverse kinematics solution"
-        q = c.getInverseKinematics(list(target), qnear)
+        q = self._call("solve inverse kinematics", c.getInverseKinematics, list(target), qnear)
         if len(q) != 6:
             raise self._command_failed("solve inverse kinematics")
         dq = np.abs(np.asarray(q) - np.asarray(qnear))
@@ -597,9 +635,9 @@ class URRobot:
                     time.sleep(0.2)
                 self._wait(lambda r: not r.protective_stop, deadline, "the protective stop to clear")
             if not self._raw().program_running:
-                if not self._c.reuploadScript():
+                if not self._call("re-upload the control script", self._c.reuploadScript):
                     raise self._command_failed("re-upload the control script")
-                self._wait(lambda r: r.program_running, time.monotonic() + o.script_start_timeout, "the control script to start")
+                self._wait_script(time.monotonic() + o.script_start_timeout)
                 self._watchdog_armed = False
                 self._apply_tool_locked()
             self._target = None
@@ -620,10 +658,10 @@ class URRobot:
                 return
             self._kicks += 1
             if not self._watchdog_armed or self._kicks % self.options.watchdog_rearm_every == 0:
-                if not c.setWatchdog(self.options.watchdog_min_frequency):
+                if not self._call("arm the RTDE watchdog", c.setWatchdog, self.options.watchdog_min_frequency):
                     raise self._command_failed("arm the RTDE watchdog")
                 self._watchdog_armed = True
-            c.kickWatchdog()
+            self._call("kick the RTDE watchdog", c.kickWatchdog)
 
     # --- extras ----------------------------------------------------------------------------------
     def move_to(self, pose: Sequence[float], speed: float | None = None, acceleration: float | None = None,
@@ -633,21 +671,27 @@ class URRobot:
         self.move_linear(pose, self.limits.speed if speed is None else speed,
                          self.limits.acceleration if acceleration is None else acceleration)
         deadline = time.monotonic() + (self.limits.move_timeout if timeout is None else timeout)
+        still_since: float | None = None
         while True:
             state = self.read_state()
+            now = time.monotonic()
             if state.protective_stop or state.emergency_stop:
                 raise DeviceFault(f"move interrupted: {state.safety.replace('_', ' ')}", device=DEVICE)
             if not state.moving:
-                break
-            if time.monotonic() > deadline:
+                error = self.settle_error(pose, state) if settle else None
+                if error is None:
+                    return state
+                # rtde_receive and rtde_control are separate streams: the pose may lag the "done"
+                # of the move by a package or two, so "stopped short" needs to persist a moment
+                still_since = now if still_since is None else still_since
+                if now - still_since > self.options.settle_grace:
+                    raise DeviceFault(f"arm stopped {error} from the target", device=DEVICE)
+            else:
+                still_since = None
+            if now > deadline:
                 self.stop()
                 raise DeviceTimeout(f"move to {_fmt(_pose(pose))} did not finish within its deadline; stopped", device=DEVICE)
-            time.sleep(0.005)
-        if settle:
-            error = self.settle_error(pose, state)
-            if error is not None:
-                raise DeviceFault(f"arm stopped {error} from the target", device=DEVICE)
-        return state
+            time.sleep(0.002)
 
     def move_progress(self) -> MoveProgress:
         """Async operation status of the control script (``getAsyncOperationProgressEx``)."""
@@ -733,7 +777,7 @@ class URRobot:
                                                 device=DEVICE) from None
                     time.sleep(0.2)
             self._last_ts, self._last_ts_at = -1.0, time.monotonic()
-            self._wait(lambda r: r.program_running, time.monotonic() + o.script_start_timeout, "the control script to start")
+            self._wait_script(time.monotonic() + o.script_start_timeout)
             self._watchdog_armed = False
             self._pending_op = None
             self._apply_tool_locked()
@@ -799,7 +843,10 @@ class URRobot:
     def _read_progress_locked(self) -> MoveProgress:
         c = self._c
         if c is not None:
-            self._progress = MoveProgress.decode(c.getAsyncOperationProgressEx().value())
+            try:
+                self._progress = MoveProgress.decode(c.getAsyncOperationProgressEx().value())
+            except RuntimeError:
+                pass  # no state yet (reconnecting): keep the last reading
         return self._progress
 
     def _ready_for_motion(self) -> _Raw:
@@ -819,6 +866,15 @@ class URRobot:
             raise DeviceFault("move refused: the RTDE control script is not running (stopped by the watchdog, the pendant "
                               "or a fault); recover() restarts it", device=DEVICE)
         return raw
+
+    def _call(self, what: str, fn: Any, *args: Any) -> Any:
+        """One ur-rtde command. Some throw where others return False when sendCommand fails (a
+        protective stop arriving mid-call, a dropped link): both become a diagnosed CellError."""
+        try:
+            return fn(*args)
+        except RuntimeError as exc:
+            log.warning("ur_robot.command_error", what=what, error=str(exc))
+            raise self._command_failed(what) from None
 
     def _check_script(self, what: str) -> None:
         """A command answered False: tell a refusal from a script that is not there to answer."""
@@ -849,6 +905,11 @@ class URRobot:
             if time.monotonic() > deadline:
                 raise DeviceTimeout(f"timed out waiting for {what}", device=DEVICE)
             time.sleep(0.01)
+
+    def _wait_script(self, deadline: float) -> None:
+        """Until both streams show the control script running: ur-rtde's sendCommand refuses at
+        once while its own (control-stream) copy of runtime_state still says STOPPED."""
+        self._wait(lambda r: r.program_running and self._c.isProgramRunning(), deadline, "the control script to start")
 
     def _dash_until(self, dash: _Dashboard, command: str, ok: Any, deadline: float, what: str) -> None:
         reply = dash.ask(command)

@@ -29,12 +29,16 @@ if TYPE_CHECKING:
     from fakes.world import SimWorld
 
 
+EMULATOR_FAULTS = ROBOT_FAULTS + ("robot_link_silent",)
+"""The fake robot's faults, plus a link that goes silent instead of closing (a pulled cable)."""
+
+
 class _ForwardingFaults(Faults):
     """The parent's record of injected faults; each change is also sent to the child, as absolute
     CLOCK_MONOTONIC instants (the clock is shared by every process on the machine)."""
 
     def __init__(self, clock: SimClock, owner: "URControllerEmulator"):
-        super().__init__(clock, "robot", ROBOT_FAULTS)
+        super().__init__(clock, "robot", EMULATOR_FAULTS)
         self._owner = owner
 
     def inject(self, kind: str, at: float = 0.0, duration: float | None = None) -> None:

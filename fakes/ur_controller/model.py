@@ -390,6 +390,8 @@ class Controller:
     # --- RTDE inputs --------------------------------------------------------------------------------
     def apply_inputs(self, values: dict[str, Any]) -> None:
         now = self.clock()
+        if self.settings.log_commands and "input_int_register_0" in values:
+            log.debug("ur_emulator.input", reg0=values["input_int_register_0"], tick=self._ticks, t=round(now, 4))
         for name, value in values.items():
             self.input_updated[name] = now
             if name.startswith("input_int_register_"):
@@ -712,6 +714,9 @@ class ControlScript:
                 self.out_int(0, DONE_WITH_CMD)  # signal_done_with_cmd() after the blocking call
             return
         cmd = self.in_int(0)
+        if self.ctl.settings.log_commands and cmd != getattr(self, "_last_seen", None):
+            log.debug("ur_emulator.cmd_seen", cmd=cmd, tick=self.ctl._ticks, t=round(now, 4))
+            self._last_seen = cmd
         if cmd in REALTIME_CMDS:
             self.process_cmd(cmd)
             self.out_int(0, RDY_FOR_CMD)

@@ -38,7 +38,7 @@ class _Conn:
             return
         if droppable and len(self.outbuf) > MAX_OUTBUF:
             return
-        if not self.outbuf:
+        if not self.outbuf and not self.loop._silent:
             try:
                 n = self.sock.send(data)
             except BlockingIOError:
@@ -234,7 +234,9 @@ class Loop:
         self._control_buf = ""
         self.stop_requested = False
         self._link_was_down = False
+        self._silent = False
         self.ticks = 0
+        self.late_ticks = 0  # ticks that started more than a period late (the host is too slow)
 
     def next_id(self) -> int:
         self._ids += 1
@@ -275,7 +277,7 @@ class Loop:
         self.sel.close()
 
     def want_write(self, conn: _Conn, on: bool) -> None:
-        if conn.closed:
+        if conn.closed or self._silent:
             return
         events = selectors.EVENT_READ | (selectors.EVENT_WRITE if on else 0)
         self.sel.modify(conn.sock, events, ("conn", conn))
@@ -300,7 +302,8 @@ class Loop:
         cls = {"rtde": _RTDEConn, "dashboard": _DashboardConn, "script": _ScriptConn}[kind]
         conn = cls(self, sock, kind, port)
         self.conns[conn.id] = conn
-        self.sel.register(sock, selectors.EVENT_READ, ("conn", conn))
+        if not self._silent:
+            self.sel.register(sock, selectors.EVENT_READ, ("conn", conn))
         if kind == "dashboard":
             conn.send(DASHBOARD_GREETING.encode())
 
@@ -331,7 +334,8 @@ class Loop:
         cmd = msg.get("cmd")
         ctl = self.controller
         if cmd == "state":
-            reply["result"] = ctl.state() | {"connections": self.connection_counts()}
+            reply["result"] = ctl.state() | {"connections": self.connection_counts(), "ticks": self.ticks,
+                                             "late_ticks": self.late_ticks}
         elif cmd == "fault":
             ctl.set_fault(msg["kind"], float(msg["start"]), None if msg.get("end") is None else float(msg["end"]))
         elif cmd == "clear":
@@ -385,10 +389,27 @@ class Loop:
                             conn.on_data(data)
             now = time.monotonic()
             if now >= next_tick:
+                if now - next_tick > period:
+                    self.late_ticks += 1
                 self._tick()
                 next_tick += period
                 if now - next_tick > 10 * period:
                     next_tick = now + period  # fell far behind (debugger, suspended VM): do not burst
+
+    def _set_silent(self, silent: bool) -> None:
+        """A black-holed link (a pulled cable): sessions stay open, nothing is read or sent; what
+        the clients wrote meanwhile waits in the socket buffers and arrives when the link returns."""
+        log.info("ur_emulator.link_silent" if silent else "ur_emulator.link_audible", connections=self.connection_counts())
+        self._silent = silent
+        for conn in self.conns.values():
+            if silent:
+                try:
+                    self.sel.unregister(conn.sock)
+                except (KeyError, ValueError):
+                    pass
+            else:
+                events = selectors.EVENT_READ | (selectors.EVENT_WRITE if conn.outbuf else 0)
+                self.sel.register(conn.sock, events, ("conn", conn))
 
     def _tick(self) -> None:
         ctl = self.controller
@@ -402,6 +423,11 @@ class Loop:
         elif self._link_was_down and not down:
             log.info("ur_emulator.link_up")
         self._link_was_down = down
+        silent = ctl.fault_active("robot_link_silent") is not None
+        if silent != self._silent:
+            self._set_silent(silent)
+        if silent:
+            return
         snapshot = None
         for conn in list(self.conns.values()):
             if conn.kind != "rtde" or not conn.started:  # type: ignore[attr-defined]

@@ -26,6 +26,17 @@ def wait_until(pred: Callable[[], Any], timeout: float = 5.0, poll: float = 0.01
         time.sleep(poll)
 
 
+@pytest.fixture(name="wait_until")
+def wait_until_fixture() -> Callable[..., Any]:
+    """``wait_until(pred, timeout, what=...)``: poll until ``pred()`` is truthy, return its value."""
+    return wait_until
+
+
+@pytest.fixture
+def time_scale() -> float:
+    return TIME_SCALE
+
+
 @pytest.fixture
 def ur_cell():
     """``ur_cell(*config_overrides, host=, connect=, **emulator_settings) -> (robot, emulator)``;

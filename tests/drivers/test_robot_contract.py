@@ -13,7 +13,6 @@ import pytest
 from cellctl import geometry
 from drivers.base import CellError, DeviceFault, DeviceUnavailable, Robot, RobotState, Unreachable
 
-from conftest import TIME_SCALE, wait_until
 
 
 @dataclass
@@ -22,12 +21,15 @@ class Cell:
     robot: Any
     inject: Callable[..., None]
     limits: Any
+    wait_until: Callable[..., Any]
+    time_scale: float
 
     def state(self) -> RobotState:
         return self.robot.read_state()
 
     def wait_still(self, timeout: float = 10.0) -> RobotState:
-        return wait_until(lambda: (lambda s: s if not s.moving else None)(self.state()), timeout, what="the arm to stand still")
+        return self.wait_until(lambda: (lambda s: s if not s.moving else None)(self.state()), timeout,
+                               what="the arm to stand still")
 
     def settled_at(self, target) -> bool:
         s = self.state()
@@ -36,12 +38,12 @@ class Cell:
 
 
 @pytest.fixture(params=["fake", "ur-rtde"])
-def cell(request, fake_cell, ur_cell) -> Cell:
+def cell(request, fake_cell, ur_cell, wait_until, time_scale) -> Cell:
     if request.param == "fake":
         robot, config = fake_cell()
-        return Cell("fake", robot, robot.inject, config.limits)
+        return Cell("fake", robot, robot.inject, config.limits, wait_until, time_scale)
     robot, emu = ur_cell("driver.robot.power_on_after_estop=true")
-    return Cell("ur-rtde", robot, emu.inject, robot.limits)
+    return Cell("ur-rtde", robot, emu.inject, robot.limits, wait_until, time_scale)
 
 
 def offset(pose, dx=0.0, dy=0.0, dz=0.0):
@@ -65,7 +67,7 @@ def test_linear_moves_reach_and_settle_at_their_targets(cell):
     for target in (offset(start, dy=0.03), offset(start, dy=0.03, dz=-0.02), start):
         cell.robot.move_linear(target, cell.limits.speed, cell.limits.acceleration)
         assert cell.state().moving, "a started move reports moving at once"
-        wait_until(lambda: cell.settled_at(target), 10, what="settled at the target")
+        cell.wait_until(lambda: cell.settled_at(target), 10, what="settled at the target")
 
 
 def test_stop_mid_move_halts_short_of_the_target_and_is_idempotent(cell):
@@ -100,7 +102,7 @@ def test_protective_stop_mid_move_is_reported_refuses_moves_and_recovers(cell):
     target = offset(start, dy=0.3)
     cell.robot.move_linear(target, 0.1, cell.limits.acceleration)
     cell.inject("robot_protective_stop", at=0.4)
-    s = wait_until(lambda: (lambda s: s if s.protective_stop else None)(cell.state()), 5, what="the protective stop")
+    s = cell.wait_until(lambda: (lambda s: s if s.protective_stop else None)(cell.state()), 5, what="the protective stop")
     assert s.safety == "protective_stop" and not s.emergency_stop
     s = cell.wait_still()
     assert geometry.pose_distance(s.tcp_pose, target)[0] > 0.1, "the arm froze short of the target"
@@ -110,29 +112,29 @@ def test_protective_stop_mid_move_is_reported_refuses_moves_and_recovers(cell):
     s = cell.state()
     assert (s.safety, s.protective_stop) == ("normal", False)
     cell.robot.move_linear(start, cell.limits.speed, cell.limits.acceleration)
-    wait_until(lambda: cell.settled_at(start), 10, what="moving again after recovery")
+    cell.wait_until(lambda: cell.settled_at(start), 10, what="moving again after recovery")
 
 
 def test_emergency_stop_blocks_recovery_until_released(cell):
-    cell.inject("robot_estop", duration=1.0)  # simulated seconds: released after 1.0 * TIME_SCALE s
-    s = wait_until(lambda: (lambda s: s if s.emergency_stop else None)(cell.state()), 5, what="the e-stop")
+    cell.inject("robot_estop", duration=1.0)  # simulated seconds: released after 1.0 * cell.time_scale s
+    s = cell.wait_until(lambda: (lambda s: s if s.emergency_stop else None)(cell.state()), 5, what="the e-stop")
     assert s.safety == "emergency_stop"
     with pytest.raises(DeviceFault):
         cell.robot.move_linear(offset(s.tcp_pose, dz=-0.02), cell.limits.speed, cell.limits.acceleration)
     with pytest.raises(DeviceFault):
         cell.robot.recover()
-    time.sleep(1.0 * TIME_SCALE + 0.2)  # released; the fake latches the stop until recover()
+    time.sleep(1.0 * cell.time_scale + 0.2)  # released; the fake latches the stop until recover()
     cell.robot.recover()
     s = cell.state()
     assert (s.mode, s.safety, s.emergency_stop) == ("running", "normal", False)
     target = offset(s.tcp_pose, dz=-0.02)
     cell.robot.move_linear(target, cell.limits.speed, cell.limits.acceleration)
-    wait_until(lambda: cell.settled_at(target), 10, what="moving after the e-stop")
+    cell.wait_until(lambda: cell.settled_at(target), 10, what="moving after the e-stop")
 
 
 def test_a_dropped_link_is_reported_and_recover_restores_it(cell):
     cell.inject("robot_link_down", duration=0.5)
-    wait_until(lambda: _raises(cell.state, DeviceUnavailable), 5, what="the link drop to be reported")
+    cell.wait_until(lambda: _raises(cell.state, DeviceUnavailable), 5, what="the link drop to be reported")
     with pytest.raises(DeviceUnavailable):
         cell.robot.move_linear((0.5, 0.0, 0.5, 0.0, math.pi, 0.0), cell.limits.speed, cell.limits.acceleration)
     time.sleep(0.6)
@@ -140,7 +142,7 @@ def test_a_dropped_link_is_reported_and_recover_restores_it(cell):
     s = cell.state()
     target = offset(s.tcp_pose, dz=-0.02)
     cell.robot.move_linear(target, cell.limits.speed, cell.limits.acceleration)
-    wait_until(lambda: cell.settled_at(target), 10, what="moving after the link returned")
+    cell.wait_until(lambda: cell.settled_at(target), 10, what="moving after the link returned")
 
 
 def test_the_arm_stops_when_watchdog_kicks_stop(cell):
@@ -149,8 +151,13 @@ def test_the_arm_stops_when_watchdog_kicks_stop(cell):
     cell.robot.kick_watchdog()
     cell.robot.move_linear(target, 0.1, cell.limits.acceleration)
     cell.robot.kick_watchdog()
-    s = wait_until(lambda: (lambda s: s if not s.moving else None)(cell.state()), 10, what="the watchdog stop")
+    s = cell.wait_until(lambda: (lambda s: s if not s.moving else None)(cell.state()), 10, what="the watchdog stop")
     assert geometry.pose_distance(s.tcp_pose, target)[0] > 0.2, "stopped well before the target"
+    # after a watchdog stop, recover() makes the arm usable again (on a UR it restarts the script)
+    cell.robot.recover()
+    back = offset(s.tcp_pose, dz=-0.02)
+    cell.robot.move_linear(back, cell.limits.speed, cell.limits.acceleration)
+    cell.wait_until(lambda: cell.settled_at(back), 10, what="moving after the watchdog stop")
 
 
 def test_moves_are_refused_without_remote_control(cell):

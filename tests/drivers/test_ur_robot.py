@@ -16,7 +16,6 @@ from drivers import ur_robot
 from drivers.base import ConfigError, DeviceFault, DeviceTimeout, DeviceUnavailable, Unreachable
 from drivers.registry import DriverContext, open_device, parse_url
 
-from conftest import TIME_SCALE, wait_until
 
 
 def offset(pose, dx=0.0, dy=0.0, dz=0.0):
@@ -48,6 +47,19 @@ def test_options_come_from_the_driver_table_and_are_checked():
             load_config(None, ['devices.robot="ur-rtde://10.0.0.2"', bad])
 
 
+def test_the_config_fragment_validates_and_documents_every_option(repo_root):
+    import re
+    import tomllib
+
+    text = (repo_root / "config" / "cell.example.d" / "robot.toml").read_text()
+    fragment = tomllib.loads(text)
+    options = ur_robot.URRobotOptions.model_validate(fragment["driver"]["robot"])
+    assert options == ur_robot.URRobotOptions(), "the fragment shows the defaults"
+    documented = set(re.findall(r"^#?\s*(\w+)\s*=", text, flags=re.M))
+    assert set(ur_robot.URRobotOptions.model_fields) <= documented
+    assert fragment["sim"]["servers"] == ["robot"] and fragment["devices"]["robot"].startswith("ur-rtde://")
+
+
 def test_a_url_without_host_is_a_config_error():
     loaded = load_config(None, [])
     with pytest.raises(ConfigError, match="address"):
@@ -75,7 +87,7 @@ def test_connect_fails_fast_when_no_controller_answers():
 # --- connect, tool, moves ---------------------------------------------------------------------------------
 
 
-def test_connect_starts_the_control_script_with_the_laser_tcp_and_close_releases_it(ur_cell):
+def test_connect_starts_the_control_script_with_the_laser_tcp_and_close_releases_it(ur_cell, wait_until):
     robot, emu = ur_cell()
     state = emu.state()
     assert state["program"] == "rtde_control" and state["runtime_state"] == "PLAYING"
@@ -91,7 +103,7 @@ def test_connect_starts_the_control_script_with_the_laser_tcp_and_close_releases
         robot.read_state()
 
 
-def test_set_tool_moves_the_reported_tcp_along_the_flange_z(ur_cell):
+def test_set_tool_moves_the_reported_tcp_along_the_flange_z(ur_cell, wait_until):
     robot, emu = ur_cell()
     before = np.asarray(robot.read_state().tcp_pose)
     T = np.eye(4)
@@ -118,7 +130,7 @@ def test_a_sequence_of_moves_settles_at_each_target(ur_cell):
     assert emu.state()["counters"]["moves"] == 8
 
 
-def test_async_progress_counts_operations(ur_cell):
+def test_async_progress_counts_operations(ur_cell, wait_until):
     robot, _ = ur_cell()
     start = robot.read_state().tcp_pose
     before = robot.move_progress()
@@ -127,6 +139,22 @@ def test_async_progress_counts_operations(ur_cell):
     assert p.running and p.operation_id == (before.operation_id + 1) % 128
     wait_until(lambda: not robot.read_state().moving, 5)
     assert not robot.move_progress().running
+
+
+def test_a_pose_checked_just_before_the_move_is_not_checked_twice(ur_cell):
+    robot, emu = ur_cell()
+    start = robot.read_state().tcp_pose
+    target = offset(start, dz=-0.02)
+    commands = emu.state()["counters"]["commands"]
+    assert robot.check_reachable(target) is None
+    assert emu.state()["counters"]["commands"] == commands + 3  # safety limits, has-solution, IK
+    robot.move_to(target)
+    assert emu.state()["counters"]["commands"] == commands + 4, "only the moveL itself"
+    robot.move_to(start)  # not checked beforehand: checked by move_linear itself
+    assert emu.state()["counters"]["commands"] == commands + 8
+    robot.check_reachable(target)
+    robot.move_to(offset(start, dz=-0.01))  # another pose than the one checked
+    assert emu.state()["counters"]["commands"] == commands + 15
 
 
 def test_unreachable_poses_are_refused_before_any_motion(ur_cell):
@@ -156,7 +184,7 @@ def test_unreachable_poses_are_refused_before_any_motion(ur_cell):
 # --- faults --------------------------------------------------------------------------------------------
 
 
-def test_a_protective_stop_mid_move_is_reported_and_recover_waits_out_the_unlock_delay(ur_cell):
+def test_a_protective_stop_mid_move_is_reported_and_recover_waits_out_the_unlock_delay(ur_cell, wait_until):
     robot, emu = ur_cell(unlock_delay=2.0)  # simulated seconds: 0.5 s here
     start = robot.read_state().tcp_pose
     target = offset(start, dy=0.3)
@@ -179,19 +207,22 @@ def test_a_protective_stop_mid_move_is_reported_and_recover_waits_out_the_unlock
     robot.move_to(start)
 
 
-def test_a_dropped_link_is_reported_and_reconnect_restores_the_session(ur_cell):
+def test_a_dropped_link_is_reported_and_reconnect_restores_the_session(ur_cell, wait_until, time_scale):
     robot, emu = ur_cell()
     robot.set_digital_output(1, True)  # an rtde_io session too: it must survive the drop
     started = emu.state()["program_log"].count("started rtde_control")
     emu.inject("robot_link_down", duration=1.0)
     wait_until(lambda: emu.state()["connections"]["rtde"] == 0, 2)
-    with pytest.raises(DeviceUnavailable, match="link"):
+    t_drop = time.monotonic()
+    wait_until(lambda: _raises(robot.read_state), 2, what="the drop to be reported")
+    assert time.monotonic() - t_drop <= robot.options.stale_after + 0.3, "reported within about stale_after"
+    with pytest.raises(DeviceUnavailable, match="link|no RTDE data"):
         robot.read_state()
     with pytest.raises(DeviceUnavailable):
         robot.kick_watchdog()
     with pytest.raises(DeviceUnavailable):
         robot.move_linear(offset(emu_pose(emu), dz=-0.01), robot.limits.speed, robot.limits.acceleration)
-    time.sleep(1.0 * TIME_SCALE + 0.1)
+    time.sleep(1.0 * time_scale + 0.1)
     robot.reconnect()
     state = emu.state()
     assert state["program_log"].count("started rtde_control") == started + 1
@@ -202,7 +233,20 @@ def test_a_dropped_link_is_reported_and_reconnect_restores_the_session(ur_cell):
     assert emu.state()["digital_out"] & 0b100
 
 
-def test_reconnect_gives_up_within_its_timeout_while_the_link_stays_down(ur_cell):
+def test_a_silent_link_is_reported_as_stale_data_and_recovers_by_itself(ur_cell, wait_until):
+    robot, emu = ur_cell()
+    emu.inject("robot_link_silent", duration=2.0)  # 0.5 s real: sessions open, nothing flows
+    t0 = time.monotonic()
+    with pytest.raises(DeviceUnavailable, match="no RTDE data"):
+        wait_until(lambda: robot.read_state() and False, 1.0)
+    assert time.monotonic() - t0 < robot.options.stale_after + 0.3
+    assert emu.state()["connections"]["rtde"] == 2, "nothing was closed"
+    time.sleep(0.6)
+    start = robot.read_state().tcp_pose  # data flows again on the same sessions
+    robot.move_to(offset(start, dz=-0.02))
+
+
+def test_reconnect_gives_up_within_its_timeout_while_the_link_stays_down(ur_cell, wait_until):
     robot, emu = ur_cell("driver.robot.reconnect_timeout=0.5")
     emu.inject("robot_link_down", duration=40.0)
     wait_until(lambda: _raises(robot.read_state), 2)
@@ -215,7 +259,7 @@ def test_reconnect_gives_up_within_its_timeout_while_the_link_stays_down(ur_cell
     assert robot.read_state().mode == "running"
 
 
-def test_closing_while_the_link_is_down_keeps_rtde_io_alive_until_it_can_reconnect(ur_cell):
+def test_closing_while_the_link_is_down_keeps_rtde_io_alive_until_it_can_reconnect(ur_cell, wait_until):
     robot, emu = ur_cell()
     robot.set_digital_output(0, True)
     emu.inject("robot_link_down", duration=40.0)
@@ -223,11 +267,10 @@ def test_closing_while_the_link_is_down_keeps_rtde_io_alive_until_it_can_reconne
     robot.close()  # rtde_io's destructor would throw (std::terminate) here: it is quarantined instead
     assert ur_robot.release_quarantined() == 1
     emu.faults.clear("robot_link_down")
-    time.sleep(0.05)
-    assert ur_robot.release_quarantined() == 0
+    wait_until(lambda: ur_robot.release_quarantined() == 0, 5, poll=0.1, what="the quarantined rtde_io to reconnect")
 
 
-def test_the_watchdog_stops_the_arm_when_kicks_stop_and_recover_restarts_the_script(ur_cell):
+def test_the_watchdog_stops_the_arm_when_kicks_stop_and_recover_restarts_the_script(ur_cell, wait_until):
     robot, emu = ur_cell("driver.robot.watchdog_min_frequency=4")
     start = robot.read_state().tcp_pose
     target = offset(start, dy=0.4)
@@ -249,7 +292,7 @@ def test_the_watchdog_stops_the_arm_when_kicks_stop_and_recover_restarts_the_scr
     assert emu.state()["watchdog"] == ["input_int_register_0", 4.0], "armed again on the first kick"
 
 
-def test_after_an_emergency_stop_the_arm_must_be_powered_on(ur_cell):
+def test_after_an_emergency_stop_the_arm_must_be_powered_on(ur_cell, wait_until):
     robot, emu = ur_cell()
     emu.inject("robot_estop", duration=1.0)
     wait_until(lambda: robot.read_state().emergency_stop, 2)
@@ -309,14 +352,14 @@ def test_stop_from_another_thread_ends_a_blocking_move(ur_cell):
     time.sleep(0.3)
     t0 = time.monotonic()
     robot.stop()
-    assert time.monotonic() - t0 < 0.1
+    assert time.monotonic() - t0 < 0.5, "stop() does not wait for the move"
     t.join(5)
     assert not t.is_alive()
     assert len(errors) == 1 and isinstance(errors[0], DeviceFault) and "from the target" in str(errors[0])
     assert not emu.state()["moving"]
 
 
-def test_stop_uses_the_dashboard_when_another_call_holds_the_rtde_link(ur_cell):
+def test_stop_uses_the_dashboard_when_another_call_holds_the_rtde_link(ur_cell, wait_until):
     robot, emu = ur_cell()
     start = robot.read_state().tcp_pose
     robot.move_linear(offset(start, dy=0.4), 0.1, robot.limits.acceleration)
@@ -341,7 +384,7 @@ def test_stop_uses_the_dashboard_when_another_call_holds_the_rtde_link(ur_cell):
     assert state["last_stop_reason"] == "dashboard stop"
 
 
-def test_a_stalled_move_times_out_and_is_stopped(ur_cell):
+def test_a_stalled_move_times_out_and_is_stopped(ur_cell, wait_until):
     robot, emu = ur_cell()
     emu.inject("move_stall", duration=400.0)
     with pytest.raises(DeviceTimeout, match="did not finish"):

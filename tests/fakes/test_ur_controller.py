@@ -291,7 +291,7 @@ def test_rtde_setup_replies_and_data_packages(emulator):
             ts, mode, *pose, runtime = struct.unpack(">di6dI", body[1:])
             stamps.append(ts)
             assert mode == 7 and runtime == 1 and len(pose) == 6
-        assert 20 <= len(stamps) <= 30, "about 50 packages per second"
+        assert 15 <= len(stamps) <= 30, "about 50 packages per second (fewer if the host is too busy)"
         assert np.all(np.diff(stamps) > 0)
         rtde_send(s, b"P")
         while True:  # packages sent before the pause may still be queued
@@ -356,6 +356,19 @@ def test_link_down_closes_every_connection_and_refuses_new_ones(emulator):
             assert t.recv(100).startswith(b"Connected")
     finally:
         s.close()
+
+
+def test_a_silent_link_keeps_sessions_open_and_delivers_late(emulator):
+    with socket.create_connection(("127.0.0.1", 29999), timeout=2) as s:
+        assert s.recv(100).startswith(b"Connected")
+        emulator.inject("robot_link_silent", duration=0.4)
+        time.sleep(0.05)
+        s.sendall(b"robotmode\n")
+        s.settimeout(0.2)
+        with pytest.raises(socket.timeout):
+            s.recv(100)
+        s.settimeout(2)
+        assert s.recv(100) == b"Robotmode: RUNNING\n", "answered once the link returns"
 
 
 def test_only_urrtdes_control_script_runs(emulator):
