@@ -4,7 +4,9 @@ in-memory fake robot in the same run as the baseline.
 The emulator runs with ``time_scale = 0``: every move completes on the control tick after it
 starts, so what is timed is everything except motion: the reach check (isPoseWithinSafetyLimits,
 IK has-solution, IK: three register handshakes), the moveL handshake, and noticing that the move
-ended (async-progress register and the rtde_receive stream). ``move_to`` adds the settle check.
+ended (async-progress register and the rtde_receive stream). "check then move" is the
+supervisor's pattern per tile, ``check_reachable`` and then ``move_linear`` to the same pose: the
+driver does not repeat the three reach handshakes for a pose it has just checked.
 
     .venv/bin/python benches/bench_ur_robot.py --moves 200
 """
@@ -31,12 +33,16 @@ def _stats(xs: list[float]) -> tuple[float, float]:
     return statistics.median(xs) * 1e3, p99 * 1e3
 
 
-def run_moves(robot, start, moves: int, distance: float, speed: float, accel: float) -> dict[str, list[float]]:
+def run_moves(robot, start, moves: int, distance: float, speed: float, accel: float,
+              check_first: bool = False) -> dict[str, list[float]]:
+    """``check_first``: check_reachable(pose) then move_linear(pose), as the supervisor does per tile."""
     out: dict[str, list[float]] = {"command": [], "completion": [], "total": []}
     for i in range(moves):
         target = list(start)
         target[2] -= distance if i % 2 == 0 else 0.0
         t0 = time.perf_counter()
+        if check_first:
+            assert robot.check_reachable(target) is None
         robot.move_linear(target, speed, accel)
         t1 = time.perf_counter()
         while robot.read_state().moving:
@@ -71,6 +77,8 @@ def main(argv: list[str] | None = None) -> int:
             start = robot.read_state().tcp_pose
             run_moves(robot, start, 10, args.distance, limits.speed, limits.acceleration)  # warm up
             results["ur-rtde driver on emulator"] = run_moves(robot, start, args.moves, args.distance, limits.speed, limits.acceleration)
+            results["ur-rtde, check then move"] = run_moves(robot, start, args.moves, args.distance, limits.speed,
+                                                            limits.acceleration, check_first=True)
             reach = []
             for _ in range(50):
                 t0 = time.perf_counter()
@@ -85,6 +93,8 @@ def main(argv: list[str] | None = None) -> int:
     fstart = fake.read_state().tcp_pose
     run_moves(fake, fstart, 10, args.distance, limits.speed, limits.acceleration)
     results["fake robot (in memory)"] = run_moves(fake, fstart, args.moves, args.distance, limits.speed, limits.acceleration)
+    results["fake, check then move"] = run_moves(fake, fstart, args.moves, args.distance, limits.speed,
+                                                 limits.acceleration, check_first=True)
     fake.close()
 
     rate = loaded.config.driver.get("robot", {}).get("receive_frequency", 125.0)
@@ -97,9 +107,9 @@ def main(argv: list[str] | None = None) -> int:
             print(f"{name:28s} {part:12s} {med:10.3f} {p99:10.3f}")
     med_reach, p99_reach = _stats(reach)
     print(f"{'check_reachable alone':28s} {'':12s} {med_reach:10.3f} {p99_reach:10.3f}")
-    ur = statistics.median(results["ur-rtde driver on emulator"]["total"])
-    fk = statistics.median(results["fake robot (in memory)"]["total"])
-    print(f"ratio ur-rtde / fake (median total): {ur / fk:.0f}x")
+    for a, b in (("ur-rtde driver on emulator", "fake robot (in memory)"), ("ur-rtde, check then move", "fake, check then move")):
+        ratio = statistics.median(results[a]["total"]) / statistics.median(results[b]["total"])
+        print(f"ratio {a} / {b} (median total): {ratio:.0f}x")
     return 0
 
 

@@ -432,3 +432,30 @@ def test_cellctl_fake_robot_runs_in_the_foreground_until_sigint():
             proc.kill()
             proc.wait()
         proc.stderr.close()
+
+
+def test_sim_servers_start_the_emulator_and_the_world_routes_its_faults():
+    pytest.importorskip("rtde_control")
+    from drivers.registry import open_device
+    from fakes.servers import start_servers, stop_servers
+
+    loaded = load_config(None, ['sim.servers=["robot"]', 'devices.robot="ur-rtde://127.0.0.1"', "sim.time_scale=0.25"])
+    ctx = DriverContext(loaded.config, base_dir=loaded.base_dir)
+    world = SimWorld.of(ctx)
+    servers = start_servers(loaded.config, world)
+    robot = open_device("robot", ctx)
+    try:
+        robot.connect()
+        assert world.inject("robot_protective_stop") == "server:robot"
+        deadline = time.monotonic() + 2
+        while not robot.read_state().protective_stop:
+            assert time.monotonic() < deadline
+            time.sleep(0.01)
+        world.clear()
+        assert servers[0].state()["safety_mode"] == "PROTECTIVE_STOP", "latched until unlocked, like a robot"
+        robot.recover()
+        assert robot.read_state().safety == "normal"
+    finally:
+        robot.close()
+        stop_servers(servers)
+        stop_servers(servers)
