@@ -289,6 +289,7 @@ class URRobot:
         self._kicks = 0
         self._last_ts = -1.0
         self._last_ts_at = 0.0
+        self._reconnecting = False
 
     # --- Device --------------------------------------------------------------------------------
     def connect(self) -> None:
@@ -579,7 +580,7 @@ class URRobot:
         the TCP have not changed, which saves three handshakes per tile."""
         ok = self._reach_ok
         self._reach_ok = None
-        return ok is not None and ok[0] == target and max(abs(a - b) for a, b in zip(ok[1], raw.q)) < 1e-6
+        return ok is not None and ok[0] == target and max(abs(a - b) for a, b in zip(ok[1], raw.q, strict=True)) < 1e-6
 
     def _reach_reason_locked(self, target: Pose, raw: _Raw) -> str | None:
         """isPoseWithinSafetyLimits, then whether IK has a solution (get_inverse_kin raises inside
@@ -649,7 +650,13 @@ class URRobot:
         for 1/``watchdog_min_frequency`` s the controller stops the program and the arm."""
         if self.options.watchdog_min_frequency <= 0:
             return
-        with self._lock:
+        # the interlock monitor kicks: it must never queue behind a command. A command in flight
+        # writes input_int_register_0 itself, which feeds the watchdog just as a kick does; one
+        # stuck on a dead link is exactly when the controller's watchdog should fire.
+        if not self._lock.acquire(timeout=0.05):
+            log.debug("ur_robot.kick_skipped", reason="RTDE link busy")
+            return
+        try:
             c = self._require()
             if not c.isConnected():
                 raise DeviceUnavailable("RTDE link to the robot is down", device=DEVICE)
@@ -662,6 +669,8 @@ class URRobot:
                     raise self._command_failed("arm the RTDE watchdog")
                 self._watchdog_armed = True
             self._call("kick the RTDE watchdog", c.kickWatchdog)
+        finally:
+            self._lock.release()
 
     # --- extras ----------------------------------------------------------------------------------
     def move_to(self, pose: Sequence[float], speed: float | None = None, acceleration: float | None = None,
@@ -761,9 +770,13 @@ class URRobot:
                     if self._dash is None:
                         self._dash = _Dashboard(self.host, DASHBOARD_PORT, o.dashboard_timeout)
                         self._dash.connect()
-                    with self._rlock:
-                        if not self._r.isConnected():
-                            self._r.reconnect()
+                    if not self._r.isConnected():
+                        self._reconnecting = True  # readers fail fast instead of waiting for the lock
+                        try:
+                            with self._rlock:
+                                self._r.reconnect()
+                        finally:
+                            self._reconnecting = False
                     if not self._c.isConnected():
                         self._c.reconnect()
                     if self._io is not None:
@@ -815,6 +828,8 @@ class URRobot:
             time.monotonic() - self._last_ts_at > self.options.stale_after
 
     def _raw(self) -> _Raw:
+        if self._reconnecting:
+            raise DeviceUnavailable("reconnecting to the robot", device=DEVICE)
         with self._rlock:
             r = self._r
             if r is None:

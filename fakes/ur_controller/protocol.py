@@ -134,7 +134,7 @@ class Recipe:
 
     def pack(self, values: dict[str, Any]) -> bytes:
         flat: list[Any] = []
-        for name, kind in zip(self.names, self.types):
+        for name, kind in zip(self.names, self.types, strict=True):
             v = values.get(name, 0)
             if kind.startswith("VECTOR"):
                 flat.extend(v if v != 0 else [0] * int(kind[6]))
@@ -148,7 +148,7 @@ class Recipe:
         flat = self.struct.unpack(body)
         out: dict[str, Any] = {}
         i = 0
-        for name, kind in zip(self.names, self.types):
+        for name, kind in zip(self.names, self.types, strict=True):
             if kind.startswith("VECTOR"):
                 n = int(kind[6])
                 out[name] = list(flat[i : i + n])

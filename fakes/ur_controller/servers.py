@@ -127,7 +127,7 @@ class _RTDEConn(_Conn):
                 self.outputs[rid] = recipe
             else:
                 log.warning("ur_emulator.output_recipe_refused", frequency=frequency,
-                            unknown=[n for n, t in zip(names, types) if t not in p.TYPE_FORMAT])
+                            unknown=[n for n, t in zip(names, types, strict=True) if t not in p.TYPE_FORMAT])
             self.send(p.frame(command, bytes([rid]) + ",".join(types).encode()))
         elif command == p.CONTROL_PACKAGE_SETUP_INPUTS:
             names = p.split_names(body)

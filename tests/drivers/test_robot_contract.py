@@ -67,7 +67,7 @@ def test_linear_moves_reach_and_settle_at_their_targets(cell):
     for target in (offset(start, dy=0.03), offset(start, dy=0.03, dz=-0.02), start):
         cell.robot.move_linear(target, cell.limits.speed, cell.limits.acceleration)
         assert cell.state().moving, "a started move reports moving at once"
-        cell.wait_until(lambda: cell.settled_at(target), 10, what="settled at the target")
+        cell.wait_until(lambda target=target: cell.settled_at(target), 10, what="settled at the target")
 
 
 def test_stop_mid_move_halts_short_of_the_target_and_is_idempotent(cell):

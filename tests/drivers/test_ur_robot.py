@@ -384,6 +384,30 @@ def test_stop_uses_the_dashboard_when_another_call_holds_the_rtde_link(ur_cell, 
     assert state["last_stop_reason"] == "dashboard stop"
 
 
+def test_the_interlock_monitors_calls_do_not_queue_behind_a_busy_link(ur_cell):
+    robot, emu = ur_cell()
+    robot.kick_watchdog()
+    held, release = threading.Event(), threading.Event()
+
+    def busy():
+        with robot._lock:
+            held.set()
+            release.wait(5)
+
+    t = threading.Thread(target=busy, name="busy")
+    t.start()
+    held.wait(2)
+    try:
+        t0 = time.monotonic()
+        robot.kick_watchdog()
+        state = robot.read_state()
+        assert time.monotonic() - t0 < 0.2
+        assert state.mode == "running"
+    finally:
+        release.set()
+        t.join()
+
+
 def test_a_stalled_move_times_out_and_is_stopped(ur_cell, wait_until):
     robot, emu = ur_cell()
     emu.inject("move_stall", duration=400.0)
