@@ -24,7 +24,6 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from cellctl import log as cellctl_log  # noqa: E402
 from cellctl.config import load_config  # noqa: E402
 from drivers.registry import DriverContext, open_device  # noqa: E402
-from fakes.world import SimWorld  # noqa: E402
 
 
 def _stats(xs: list[float]) -> tuple[float, float]:
@@ -61,31 +60,24 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--receive-frequency", type=float, default=None, help="rtde_receive rate in Hz (driver default 125)")
     args = ap.parse_args(argv)
     cellctl_log.configure("warning", "console")
-    from fakes.ur_controller import URControllerEmulator
+    from fakes.ur_cell import URCell
 
-    overrides = ["sim.time_scale=0", 'devices.robot="ur-rtde://127.0.0.1"']
-    if args.receive_frequency:
-        overrides.append(f"driver.robot.receive_frequency={args.receive_frequency}")
-    loaded = load_config(None, overrides)
-    ctx = DriverContext(loaded.config, base_dir=loaded.base_dir)
-    limits = loaded.config.limits
+    overrides = [f"driver.robot.receive_frequency={args.receive_frequency}"] if args.receive_frequency else []
     results: dict[str, dict[str, list[float]]] = {}
-    with URControllerEmulator(loaded.config, SimWorld.of(ctx)) as _emu:
-        robot = open_device("robot", ctx)
-        robot.connect()
-        try:
-            start = robot.read_state().tcp_pose
-            run_moves(robot, start, 10, args.distance, limits.speed, limits.acceleration)  # warm up
-            results["ur-rtde driver on emulator"] = run_moves(robot, start, args.moves, args.distance, limits.speed, limits.acceleration)
-            results["ur-rtde, check then move"] = run_moves(robot, start, args.moves, args.distance, limits.speed,
-                                                            limits.acceleration, check_first=True)
-            reach = []
-            for _ in range(50):
-                t0 = time.perf_counter()
-                robot.check_reachable(start)
-                reach.append(time.perf_counter() - t0)
-        finally:
-            robot.close()
+    with URCell(*overrides, time_scale=0.0) as cell:
+        robot = cell.robot
+        loaded = cell.loaded
+        limits = loaded.config.limits
+        start = robot.read_state().tcp_pose
+        run_moves(robot, start, 10, args.distance, limits.speed, limits.acceleration)  # warm up
+        results["ur-rtde driver on emulator"] = run_moves(robot, start, args.moves, args.distance, limits.speed, limits.acceleration)
+        results["ur-rtde, check then move"] = run_moves(robot, start, args.moves, args.distance, limits.speed,
+                                                        limits.acceleration, check_first=True)
+        reach = []
+        for _ in range(50):
+            t0 = time.perf_counter()
+            robot.check_reachable(start)
+            reach.append(time.perf_counter() - t0)
 
     fake_loaded = load_config(None, ["sim.time_scale=0", 'devices.robot="fake://"'])
     fake = open_device("robot", DriverContext(fake_loaded.config))

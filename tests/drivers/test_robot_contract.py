@@ -11,7 +11,11 @@ from typing import Any, Callable
 import pytest
 
 from cellctl import geometry
+from cellctl.config import load_config
 from drivers.base import CellError, DeviceFault, DeviceUnavailable, Robot, RobotState, Unreachable
+from drivers.registry import DriverContext, open_device
+from fakes.ur_cell import TIME_SCALE, ur_cells
+from fakes.ur_cell import wait_for as wait_until
 
 
 
@@ -38,12 +42,18 @@ class Cell:
 
 
 @pytest.fixture(params=["fake", "ur-rtde"])
-def cell(request, fake_cell, ur_cell, wait_until, time_scale) -> Cell:
+def cell(request) -> Any:
     if request.param == "fake":
-        robot, config = fake_cell()
-        return Cell("fake", robot, robot.inject, config.limits, wait_until, time_scale)
-    robot, emu = ur_cell("driver.robot.power_on_after_estop=true")
-    return Cell("ur-rtde", robot, emu.inject, robot.limits, wait_until, time_scale)
+        loaded = load_config(None, [f"sim.time_scale={TIME_SCALE}", 'devices.robot="fake://"'])
+        robot = open_device("robot", DriverContext(loaded.config, base_dir=loaded.base_dir))
+        robot.connect()
+        yield Cell("fake", robot, robot.inject, loaded.config.limits, wait_until, TIME_SCALE)
+        robot.close()
+        return
+    pytest.importorskip("rtde_control")
+    with ur_cells() as make:
+        robot, emu = make("driver.robot.power_on_after_estop=true")
+        yield Cell("ur-rtde", robot, emu.inject, robot.limits, wait_until, TIME_SCALE)
 
 
 def offset(pose, dx=0.0, dy=0.0, dz=0.0):

@@ -15,7 +15,17 @@ from cellctl.config import load_config
 from drivers import ur_robot
 from drivers.base import ConfigError, DeviceFault, DeviceTimeout, DeviceUnavailable, Unreachable
 from drivers.registry import DriverContext, open_device, parse_url
+from fakes.ur_cell import TIME_SCALE, ur_cells
+from fakes.ur_cell import wait_for as wait_until
 
+
+
+@pytest.fixture
+def ur_cell():
+    """``ur_cell(*config_overrides, host=, connect=, **emulator_settings) -> (robot, emulator)``."""
+    pytest.importorskip("rtde_control")
+    with ur_cells() as make:
+        yield make
 
 
 def offset(pose, dx=0.0, dy=0.0, dz=0.0):
@@ -87,7 +97,7 @@ def test_connect_fails_fast_when_no_controller_answers():
 # --- connect, tool, moves ---------------------------------------------------------------------------------
 
 
-def test_connect_starts_the_control_script_with_the_laser_tcp_and_close_releases_it(ur_cell, wait_until):
+def test_connect_starts_the_control_script_with_the_laser_tcp_and_close_releases_it(ur_cell):
     robot, emu = ur_cell()
     state = emu.state()
     assert state["program"] == "rtde_control" and state["runtime_state"] == "PLAYING"
@@ -103,7 +113,7 @@ def test_connect_starts_the_control_script_with_the_laser_tcp_and_close_releases
         robot.read_state()
 
 
-def test_set_tool_moves_the_reported_tcp_along_the_flange_z(ur_cell, wait_until):
+def test_set_tool_moves_the_reported_tcp_along_the_flange_z(ur_cell):
     robot, emu = ur_cell()
     before = np.asarray(robot.read_state().tcp_pose)
     T = np.eye(4)
@@ -130,7 +140,7 @@ def test_a_sequence_of_moves_settles_at_each_target(ur_cell):
     assert emu.state()["counters"]["moves"] == 8
 
 
-def test_async_progress_counts_operations(ur_cell, wait_until):
+def test_async_progress_counts_operations(ur_cell):
     robot, _ = ur_cell()
     start = robot.read_state().tcp_pose
     before = robot.move_progress()
@@ -184,7 +194,7 @@ def test_unreachable_poses_are_refused_before_any_motion(ur_cell):
 # --- faults --------------------------------------------------------------------------------------------
 
 
-def test_a_protective_stop_mid_move_is_reported_and_recover_waits_out_the_unlock_delay(ur_cell, wait_until):
+def test_a_protective_stop_mid_move_is_reported_and_recover_waits_out_the_unlock_delay(ur_cell):
     robot, emu = ur_cell(unlock_delay=2.0)  # simulated seconds: 0.5 s here
     start = robot.read_state().tcp_pose
     target = offset(start, dy=0.3)
@@ -207,7 +217,7 @@ def test_a_protective_stop_mid_move_is_reported_and_recover_waits_out_the_unlock
     robot.move_to(start)
 
 
-def test_a_dropped_link_is_reported_and_reconnect_restores_the_session(ur_cell, wait_until, time_scale):
+def test_a_dropped_link_is_reported_and_reconnect_restores_the_session(ur_cell):
     robot, emu = ur_cell()
     robot.set_digital_output(1, True)  # an rtde_io session too: it must survive the drop
     started = emu.state()["program_log"].count("started rtde_control")
@@ -222,7 +232,7 @@ def test_a_dropped_link_is_reported_and_reconnect_restores_the_session(ur_cell, 
         robot.kick_watchdog()
     with pytest.raises(DeviceUnavailable):
         robot.move_linear(offset(emu_pose(emu), dz=-0.01), robot.limits.speed, robot.limits.acceleration)
-    time.sleep(1.0 * time_scale + 0.1)
+    time.sleep(1.0 * TIME_SCALE + 0.1)
     robot.reconnect()
     state = emu.state()
     assert state["program_log"].count("started rtde_control") == started + 1
@@ -233,7 +243,7 @@ def test_a_dropped_link_is_reported_and_reconnect_restores_the_session(ur_cell, 
     assert emu.state()["digital_out"] & 0b100
 
 
-def test_a_silent_link_is_reported_as_stale_data_and_recovers_by_itself(ur_cell, wait_until):
+def test_a_silent_link_is_reported_as_stale_data_and_recovers_by_itself(ur_cell):
     robot, emu = ur_cell()
     emu.inject("robot_link_silent", duration=2.0)  # 0.5 s real: sessions open, nothing flows
     t0 = time.monotonic()
@@ -246,7 +256,7 @@ def test_a_silent_link_is_reported_as_stale_data_and_recovers_by_itself(ur_cell,
     robot.move_to(offset(start, dz=-0.02))
 
 
-def test_reconnect_gives_up_within_its_timeout_while_the_link_stays_down(ur_cell, wait_until):
+def test_reconnect_gives_up_within_its_timeout_while_the_link_stays_down(ur_cell):
     robot, emu = ur_cell("driver.robot.reconnect_timeout=0.5")
     emu.inject("robot_link_down", duration=40.0)
     wait_until(lambda: _raises(robot.read_state), 2)
@@ -259,7 +269,7 @@ def test_reconnect_gives_up_within_its_timeout_while_the_link_stays_down(ur_cell
     assert robot.read_state().mode == "running"
 
 
-def test_closing_while_the_link_is_down_keeps_rtde_io_alive_until_it_can_reconnect(ur_cell, wait_until):
+def test_closing_while_the_link_is_down_keeps_rtde_io_alive_until_it_can_reconnect(ur_cell):
     robot, emu = ur_cell()
     robot.set_digital_output(0, True)
     emu.inject("robot_link_down", duration=40.0)
@@ -270,7 +280,7 @@ def test_closing_while_the_link_is_down_keeps_rtde_io_alive_until_it_can_reconne
     wait_until(lambda: ur_robot.release_quarantined() == 0, 5, poll=0.1, what="the quarantined rtde_io to reconnect")
 
 
-def test_the_watchdog_stops_the_arm_when_kicks_stop_and_recover_restarts_the_script(ur_cell, wait_until):
+def test_the_watchdog_stops_the_arm_when_kicks_stop_and_recover_restarts_the_script(ur_cell):
     robot, emu = ur_cell("driver.robot.watchdog_min_frequency=4")
     start = robot.read_state().tcp_pose
     target = offset(start, dy=0.4)
@@ -292,7 +302,7 @@ def test_the_watchdog_stops_the_arm_when_kicks_stop_and_recover_restarts_the_scr
     assert emu.state()["watchdog"] == ["input_int_register_0", 4.0], "armed again on the first kick"
 
 
-def test_after_an_emergency_stop_the_arm_must_be_powered_on(ur_cell, wait_until):
+def test_after_an_emergency_stop_the_arm_must_be_powered_on(ur_cell):
     robot, emu = ur_cell()
     emu.inject("robot_estop", duration=1.0)
     wait_until(lambda: robot.read_state().emergency_stop, 2)
@@ -359,7 +369,7 @@ def test_stop_from_another_thread_ends_a_blocking_move(ur_cell):
     assert not emu.state()["moving"]
 
 
-def test_stop_uses_the_dashboard_when_another_call_holds_the_rtde_link(ur_cell, wait_until):
+def test_stop_uses_the_dashboard_when_another_call_holds_the_rtde_link(ur_cell):
     robot, emu = ur_cell()
     start = robot.read_state().tcp_pose
     robot.move_linear(offset(start, dy=0.4), 0.1, robot.limits.acceleration)
@@ -408,7 +418,7 @@ def test_the_interlock_monitors_calls_do_not_queue_behind_a_busy_link(ur_cell):
         t.join()
 
 
-def test_a_stalled_move_times_out_and_is_stopped(ur_cell, wait_until):
+def test_a_stalled_move_times_out_and_is_stopped(ur_cell):
     robot, emu = ur_cell()
     emu.inject("move_stall", duration=400.0)
     with pytest.raises(DeviceTimeout, match="did not finish"):

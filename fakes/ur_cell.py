@@ -1,0 +1,99 @@
+"""The robot of a simulated cell as the real ur-rtde driver on the emulated UR controller.
+
+For tests and benchmarks: one call starts the emulator (a child process, see
+``fakes/ur_controller/emulator.py``) and opens the ``ur-rtde://`` driver on it through the registry,
+as `cellctl sim` would; one call closes both again.
+"""
+
+from __future__ import annotations
+
+import time
+from contextlib import contextmanager
+from typing import Any, Callable, Iterator
+
+from cellctl.config import LoadedConfig, load_config
+from drivers.registry import DriverContext, open_device
+from fakes.world import SimWorld
+
+TIME_SCALE = 0.25  # simulated motion four times faster than real time: short tests, real handshakes
+UNLOCK_DELAY = 0.4  # simulated seconds before a protective stop may be unlocked (UR: 5)
+
+
+def ur_config(overrides: tuple[str, ...] | list[str] = (), host: str = "127.0.0.1",
+              time_scale: float = TIME_SCALE) -> LoadedConfig:
+    """The simulated cell with its robot on ``ur-rtde://host``."""
+    return load_config(None, [f"sim.time_scale={time_scale}", f'devices.robot="ur-rtde://{host}"', *overrides])
+
+
+class URCell:
+    """Emulator started and the driver constructed (and, unless ``connect=False``, connected);
+    ``close()`` closes the driver and stops the emulator. Keyword arguments are emulator
+    ``Settings`` (``unlock_delay``, ``home_q``, ...)."""
+
+    def __init__(self, *overrides: str, host: str = "127.0.0.1", connect: bool = True,
+                 time_scale: float = TIME_SCALE, **emulator: Any) -> None:
+        self.loaded = ur_config(overrides, host, time_scale)
+        self.config = self.loaded.config
+        self.ctx = DriverContext(self.config, base_dir=self.loaded.base_dir)
+        self.world = SimWorld.of(self.ctx)
+        self.host = host
+        self._connect = connect
+        self._emulator_settings = {"unlock_delay": UNLOCK_DELAY, **emulator}
+        self.emulator: Any = None
+        self.robot: Any = None
+
+    def start(self) -> "URCell":
+        from fakes.ur_controller import URControllerEmulator
+
+        try:
+            self.emulator = URControllerEmulator(self.config, self.world, host=self.host, **self._emulator_settings)
+            self.emulator.start()
+            self.robot = open_device("robot", self.ctx)
+            if self._connect:
+                self.robot.connect()
+        except BaseException:
+            self.close()
+            raise
+        return self
+
+    def close(self) -> None:
+        if self.robot is not None:
+            self.robot.close()
+        if self.emulator is not None:
+            self.emulator.stop()
+
+    def __enter__(self) -> "URCell":
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+@contextmanager
+def ur_cells() -> Iterator[Callable[..., tuple[Any, Any]]]:
+    """``make(*overrides, host=, connect=, **emulator_settings) -> (robot, emulator)``, as often
+    as needed; every cell made is closed on exit (a pytest fixture is one ``with`` around it)."""
+    made: list[URCell] = []
+
+    def make(*overrides: str, **kw: Any) -> tuple[Any, Any]:
+        cell = URCell(*overrides, **kw).start()
+        made.append(cell)
+        return cell.robot, cell.emulator
+
+    try:
+        yield make
+    finally:
+        for cell in reversed(made):
+            cell.close()
+
+
+def wait_for(pred: Callable[[], Any], timeout: float = 5.0, poll: float = 0.01, what: str = "condition") -> Any:
+    """Poll until ``pred()`` is truthy and return its value; AssertionError naming ``what`` on timeout."""
+    deadline = time.monotonic() + timeout
+    while True:
+        value = pred()
+        if value:
+            return value
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+        time.sleep(poll)
