@@ -30,11 +30,12 @@ from dataclasses import dataclass
 from typing import Any, Literal, Sequence
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from cellctl import geometry
 from cellctl.log import get as get_logger
 from drivers.base import (
+    CellError,
     ConfigError,
     DeviceFault,
     DeviceTimeout,
@@ -98,6 +99,10 @@ class URRobotOptions(BaseModel):
     script_start_timeout: float = Field(6.0, gt=0)
     recover_timeout: float = Field(10.0, gt=0)
     reconnect_timeout: float = Field(10.0, gt=0)
+    auto_reconnect: bool = True
+    relink_grace: float = Field(2.5, ge=0)
+    backoff_min: float = Field(0.5, gt=0)
+    backoff_max: float = Field(5.0, gt=0)
     require_remote_control: bool = True
     check_remote_each_move: bool = True
     power_on_after_estop: bool = False
@@ -105,6 +110,12 @@ class URRobotOptions(BaseModel):
     payload_cog: tuple[float, float, float] | None = None
     laser_output: int | None = Field(None, ge=0, le=7)
     output_confirm_timeout: float = Field(0.1, gt=0)
+
+    @model_validator(mode="after")
+    def _backoff_order(self) -> "URRobotOptions":
+        if self.backoff_min > self.backoff_max:
+            raise ValueError(f"backoff_min ({self.backoff_min}) must not exceed backoff_max ({self.backoff_max})")
+        return self
 
     @field_validator("frequency", "receive_frequency")
     @classmethod
@@ -290,6 +301,9 @@ class URRobot:
         self._last_ts = -1.0
         self._last_ts_at = 0.0
         self._reconnecting = False
+        self._relink_stop = threading.Event()
+        self._relink_lock = threading.Lock()
+        self._relink_thread: threading.Thread | None = None
 
     # --- Device --------------------------------------------------------------------------------
     def connect(self) -> None:
@@ -373,6 +387,14 @@ class URRobot:
     def close(self) -> None:
         """Stop the control script (the arm stops), then release every link. Safe to call twice.
         Takes about a second: ur-rtde's disconnect() and destructors each sleep 0.5 s."""
+        self._relink_stop.set()
+        try:
+            self._close_locked_section()
+        finally:
+            self._relink_join()
+            self._relink_stop.clear()
+
+    def _close_locked_section(self) -> None:
         with self._lock:
             c = self._c
             if c is not None:
@@ -758,43 +780,90 @@ class URRobot:
 
     def reconnect(self) -> None:
         """After a dropped link: ur-rtde's own ``reconnect()`` for each interface that lost it (the
-        control interface re-uploads its script), else a fresh connect; then the TCP and payload."""
+        control interface re-uploads its script), retried until ``reconnect_timeout``; then the TCP
+        and payload. The driver also does this by itself in the background (``auto_reconnect``)."""
         o = self.options
         deadline = time.monotonic() + o.reconnect_timeout
         with self._lock:
             self._require()
-            last: Exception | None = None
             while True:
                 try:
-                    self._probe_rtde(min(1.0, o.connect_timeout))
-                    if self._dash is None:
-                        self._dash = _Dashboard(self.host, DASHBOARD_PORT, o.dashboard_timeout)
-                        self._dash.connect()
-                    if not self._r.isConnected():
-                        self._reconnecting = True  # readers fail fast instead of waiting for the lock
-                        try:
-                            with self._rlock:
-                                self._r.reconnect()
-                        finally:
-                            self._reconnecting = False
-                    if not self._c.isConnected():
-                        self._c.reconnect()
-                    if self._io is not None:
-                        self._io.reconnect()
-                        self._io_suspect = False
+                    self._reconnect_attempt_locked()
                     break
                 except (RuntimeError, DeviceUnavailable) as exc:
-                    last = exc
                     if time.monotonic() > deadline:
-                        raise DeviceUnavailable(f"could not reconnect to {self.host} within {o.reconnect_timeout:g} s: {last}",
+                        raise DeviceUnavailable(f"could not reconnect to {self.host} within {o.reconnect_timeout:g} s: {exc}",
                                                 device=DEVICE) from None
                     time.sleep(0.2)
-            self._last_ts, self._last_ts_at = -1.0, time.monotonic()
-            self._wait_script(time.monotonic() + o.script_start_timeout)
-            self._watchdog_armed = False
-            self._pending_op = None
-            self._apply_tool_locked()
-            log.info("ur_robot.reconnected", host=self.host)
+            self._after_reconnect_locked()
+
+    def _reconnect_attempt_locked(self) -> None:
+        o = self.options
+        self._probe_rtde(min(1.0, o.connect_timeout))
+        if self._dash is None:
+            self._dash = _Dashboard(self.host, DASHBOARD_PORT, o.dashboard_timeout)
+            self._dash.connect()
+        if not self._r.isConnected():
+            self._reconnecting = True  # readers fail fast instead of waiting for the lock
+            try:
+                with self._rlock:
+                    self._r.reconnect()
+            finally:
+                self._reconnecting = False
+        if not self._c.isConnected():
+            self._c.reconnect()
+        if self._io is not None:
+            self._io.reconnect()
+            self._io_suspect = False
+
+    def _after_reconnect_locked(self) -> None:
+        self._last_ts, self._last_ts_at = -1.0, time.monotonic()
+        self._wait_script(time.monotonic() + self.options.script_start_timeout)
+        self._watchdog_armed = False
+        self._pending_op = None
+        self._apply_tool_locked()
+        log.info("ur_robot.reconnected", host=self.host)
+
+    def _link_ok(self) -> bool:
+        return self._c is not None and self._c.isConnected() and self._r.isConnected() and not self._stale()
+
+    def _relink_start(self) -> None:
+        """The link is down: reconnect in the background with back-off, as the Modbus links do,
+        so calls fail fast meanwhile and work again once the controller answers."""
+        if not self.options.auto_reconnect or self._c is None or self._relink_stop.is_set():
+            return
+        with self._relink_lock:
+            t = self._relink_thread
+            if t is not None and t.is_alive():
+                return
+            self._relink_thread = threading.Thread(target=self._relink_loop, name="ur-reconnect", daemon=True)
+            self._relink_thread.start()
+
+    def _relink_loop(self) -> None:
+        o = self.options
+        # ur-rtde's control interface makes one reconnect attempt of its own when its stream
+        # breaks (its dashboard connect may take 2 s): ours must not overlap it
+        delay = max(o.backoff_min, o.relink_grace)
+        while not self._relink_stop.wait(delay):
+            delay = min(max(delay, o.backoff_min) * 2, o.backoff_max)
+            if not self._lock.acquire(timeout=0.1):
+                continue
+            try:
+                if self._c is None or self._link_ok():
+                    return
+                self._reconnect_attempt_locked()
+                self._after_reconnect_locked()
+                return
+            except (RuntimeError, CellError) as exc:
+                log.debug("ur_robot.reconnect_attempt_failed", error=str(exc))
+            finally:
+                self._lock.release()
+
+    def _relink_join(self) -> None:
+        t = self._relink_thread
+        if t is not None:
+            t.join(10.0)
+        self._relink_thread = None
 
     # --- internals ---------------------------------------------------------------------------------
     def _require(self) -> Any:
@@ -836,12 +905,14 @@ class URRobot:
                 raise DeviceUnavailable("not connected", device=DEVICE)
             if not r.isConnected():
                 self._io_suspect = self._io is not None
+                self._relink_start()
                 raise DeviceUnavailable("RTDE link to the robot is down", device=DEVICE)
             ts = r.getTimestamp()
             now = time.monotonic()
             if ts != self._last_ts:
                 self._last_ts, self._last_ts_at = ts, now
             elif now - self._last_ts_at > self.options.stale_after:
+                self._relink_start()
                 raise DeviceUnavailable(f"no RTDE data from the robot for {now - self._last_ts_at:.2f} s", device=DEVICE)
             return _Raw(
                 pose=_pose(r.getActualTCPPose()),

@@ -243,6 +243,22 @@ def test_a_dropped_link_is_reported_and_reconnect_restores_the_session(ur_cell):
     assert emu.state()["digital_out"] & 0b100
 
 
+def test_after_a_drop_the_driver_reconnects_by_itself(ur_cell):
+    robot, emu = ur_cell("driver.robot.relink_grace=0.3", "driver.robot.backoff_min=0.2")
+    started = emu.state()["program_log"].count("started rtde_control")
+    emu.inject("robot_link_down", duration=2.0)  # 0.5 s real
+    wait_until(lambda: _raises(robot.read_state), 2, what="the drop to be reported")
+    assert any(t.name == "ur-reconnect" for t in threading.enumerate())
+    wait_until(lambda: not any(t.name == "ur-reconnect" for t in threading.enumerate()), 6,
+               poll=0.05, what="the background reconnect to finish")
+    state = robot.read_state()  # nobody called recover() or reconnect()
+    assert state.mode == "running"
+    emu_state = emu.state()
+    assert emu_state["program_log"].count("started rtde_control") == started + 1
+    assert emu_state["tcp_offset"] == pytest.approx(geometry.matrix_to_pose(robot.ctx.config.T_flange_laser), abs=1e-9)
+    robot.move_to(offset(state.tcp_pose, dz=-0.02))
+
+
 def test_a_silent_link_is_reported_as_stale_data_and_recovers_by_itself(ur_cell):
     robot, emu = ur_cell()
     emu.inject("robot_link_silent", duration=2.0)  # 0.5 s real: sessions open, nothing flows
