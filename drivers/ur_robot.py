@@ -20,8 +20,10 @@ Behaviour of ur-rtde 1.6.5 this driver works around, each checked against the em
 from __future__ import annotations
 
 import atexit
+import concurrent.futures
 import ctypes
 import math
+import queue
 import re
 import socket
 import threading
@@ -92,6 +94,7 @@ class URRobotOptions(BaseModel):
     watchdog_rearm_every: int = Field(20, ge=1)
     stop_deceleration: float = Field(4.0, gt=0, le=40.0)
     stop_timeout: float = Field(0.2, gt=0)
+    command_timeout: float = Field(2.0, gt=0)
     stale_after: float = Field(0.2, gt=0)
     moving_speed: float = Field(1e-4, gt=0)
     settle_grace: float = Field(0.1, gt=0)
@@ -268,6 +271,66 @@ class _Dashboard:
             self._close_locked()
 
 
+class _Wedged(Exception):
+    """An earlier ur-rtde call is still running past its deadline."""
+
+
+class _Executor:
+    """The one thread that calls into rtde_control and rtde_io, so a caller waits at most its
+    deadline. ur-rtde 1.6.5's sendCommand, in flight when the controller drops the connection,
+    waits on cached state that no new data will change, for up to its 300 s execution timeout:
+    that call is left to finish here while the session counts as wedged and every other call
+    fails fast (main's Modbus links keep the same promise with their event-loop thread)."""
+
+    def __init__(self, name: str):
+        self._q: queue.SimpleQueue[Any] = queue.SimpleQueue()
+        self.wedged_since: float | None = None
+        self._thread = threading.Thread(target=self._run, name=name, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while True:
+            item = self._q.get()
+            if item is None:
+                return
+            fn, args, future = item
+            if not future.set_running_or_notify_cancel():
+                continue
+            try:
+                future.set_result(fn(*args))
+            except BaseException as exc:  # noqa: BLE001 - handed to the caller
+                future.set_exception(exc)
+            if self.wedged_since is not None:
+                log.warning("ur_robot.stuck_call_returned", after_s=round(time.monotonic() - self.wedged_since, 1))
+                self.wedged_since = None
+
+    def call(self, fn: Any, args: tuple[Any, ...], budget: float) -> Any:
+        if self.wedged_since is not None:
+            raise _Wedged(f"an earlier ur-rtde call has been stuck for {time.monotonic() - self.wedged_since:.0f} s on a "
+                          "lost link (ur-rtde gives up after at most 300 s)")
+        future: concurrent.futures.Future[Any] = concurrent.futures.Future()
+        self._q.put((fn, args, future))
+        try:
+            return future.result(budget)
+        except concurrent.futures.TimeoutError:
+            if not future.cancel():  # it is running: leave it, and refuse calls until it returns
+                self.wedged_since = time.monotonic()
+            raise
+
+    def then(self, fn: Any, *args: Any) -> None:
+        """Run ``fn`` after whatever is in flight (disposal of a wedged session), then stop."""
+        self._q.put((fn, args, concurrent.futures.Future()))
+        self._q.put(None)
+
+    def stop(self) -> bool:
+        """Stop the thread; False if a stuck call keeps it (it stops once that call returns)."""
+        self._q.put(None)
+        if self.wedged_since is not None:
+            return False
+        self._thread.join(5.0)
+        return not self._thread.is_alive()
+
+
 class URRobot:
     """The cell's robot on a UR controller. Construct with the ``ur-rtde://HOST`` URL; nothing is
     opened until ``connect()``."""
@@ -288,6 +351,7 @@ class URRobot:
         self._c: Any = None
         self._r: Any = None
         self._io: Any = None
+        self._x: _Executor | None = None  # runs every rtde_control / rtde_io call
         self._io_suspect = False
         self._dash: _Dashboard | None = None
         self._stop_dash: _Dashboard | None = None  # separate link so stop() never queues behind a command
@@ -365,6 +429,7 @@ class URRobot:
             self._c = rc.RTDEControlInterface(self.host, o.frequency, flags)
         except RuntimeError as exc:
             raise self._connect_error(exc) from None
+        self._x = _Executor("ur-rtde-calls")
         self._last_ts, self._last_ts_at = -1.0, time.monotonic()
         deadline = time.monotonic() + o.connect_timeout
         while self._r.getTimestamp() <= 0.0:
@@ -401,9 +466,9 @@ class URRobot:
                 try:
                     # only over a live link: stopScript waits (up to ur-rtde's 300 s execution
                     # timeout) for a runtime state that a dead link never updates
-                    if self._raw().program_running and c.isConnected() and c.isProgramRunning():
-                        c.stopScript()
-                except DeviceUnavailable as exc:
+                    if self._raw().program_running and self._c_connected() and self._xs(c.isProgramRunning, False):
+                        self._xc("stop the control script", c.stopScript, budget=self.options.script_start_timeout)
+                except (DeviceUnavailable, DeviceTimeout) as exc:
                     log.warning("ur_robot.close_without_link", error=str(exc),
                                 note="the control script stays with the controller; its watchdog stops the arm")
                 except RuntimeError as exc:
@@ -411,8 +476,24 @@ class URRobot:
             self._teardown()
 
     def _teardown(self) -> None:
-        c, r, io = self._c, self._r, self._io
-        self._c = self._r = self._io = None
+        c, r, io, x = self._c, self._r, self._io, self._x
+        self._c = self._r = self._io = self._x = None
+        if x is not None and x.wedged_since is not None:
+            # a stuck call still uses these objects: they are released after it returns
+            log.warning("ur_robot.teardown_deferred", note="a ur-rtde call is stuck on the lost link")
+            x.then(self._dispose_session, c, r, io)
+            self._close_dashboards()
+            return
+        self._dispose_session(c, r, io)
+        if x is not None:
+            x.stop()
+        self._close_dashboards()
+        self._target = None
+        self._pending_op = None
+        self._reach_ok = None
+        self._watchdog_armed = False
+
+    def _dispose_session(self, c: Any, r: Any, io: Any) -> None:
         jobs = []
         for name, obj in (("control", c), ("receive", r)):
             if obj is not None:
@@ -424,11 +505,6 @@ class URRobot:
         if io is not None:
             self._dispose_io(io)
         del c, r, io  # destructors run here (each sleeps 0.5 s with the GIL held)
-        self._close_dashboards()
-        self._target = None
-        self._pending_op = None
-        self._reach_ok = None
-        self._watchdog_armed = False
 
     @staticmethod
     def _disconnect_quietly(name: str, obj: Any) -> None:
@@ -508,26 +584,14 @@ class URRobot:
             self._read_progress_locked()
 
     def stop(self) -> None:
-        """stopL through the control script, on a helper thread given ``stop_timeout``: a command
-        in flight when the link dies blocks inside ur-rtde for minutes, and stop() must not wait
-        on that. If the RTDE path is busy, gone or late, the program is stopped through the
-        dashboard instead; the arm stops either way."""
+        """stopL through the control script within ``stop_timeout``; if another call holds the
+        RTDE link, or the link is gone, wedged or slow, stop the program through the dashboard
+        instead. The arm stops either way; stop() never waits on a move or a stuck call."""
         self._pending_op = None
         if self._c is None:
             return
-        done = threading.Event()
-        result: dict[str, bool] = {}
-
-        def via_rtde() -> None:
-            try:
-                result["ok"] = self._stop_via_rtde()
-            finally:
-                done.set()
-
-        threading.Thread(target=via_rtde, name="ur-stop", daemon=True).start()
-        if done.wait(self.options.stop_timeout) and result.get("ok"):
-            return
-        self._dashboard_stop()
+        if not self._stop_via_rtde():
+            self._dashboard_stop()
 
     def _stop_via_rtde(self) -> bool:
         if not self._lock.acquire(timeout=0.02):
@@ -539,12 +603,12 @@ class URRobot:
             raw = self._raw()
             if not raw.program_running:
                 return True  # no program, no motion of ours: the controller already stopped it
-            if not c.isConnected():
+            if not self._c_connected():
                 return False
-            c.stopL(self.options.stop_deceleration, True)
+            self._xc("stop the arm", c.stopL, self.options.stop_deceleration, True, budget=self.options.stop_timeout)
             log.info("ur_robot.stop", via="stopL")
             return True
-        except (RuntimeError, DeviceUnavailable) as exc:
+        except CellError as exc:
             log.warning("ur_robot.stopl_failed", error=str(exc))
             return False
         finally:
@@ -635,7 +699,7 @@ class URRobot:
         with self._lock:
             if self._c is None:
                 raise DeviceUnavailable("not connected", device=DEVICE)
-            if not (self._c.isConnected() and self._r.isConnected()) or self._stale():
+            if not self._link_ok():
                 self.reconnect()
             raw = self._raw()
             if raw.emergency_stop:
@@ -658,7 +722,7 @@ class URRobot:
                     time.sleep(0.2)
                 self._wait(lambda r: not r.protective_stop, deadline, "the protective stop to clear")
             if not self._raw().program_running:
-                if not self._call("re-upload the control script", self._c.reuploadScript):
+                if not self._xc("re-upload the control script", self._c.reuploadScript, budget=o.script_start_timeout):
                     raise self._command_failed("re-upload the control script")
                 self._wait_script(time.monotonic() + o.script_start_timeout)
                 self._watchdog_armed = False
@@ -680,7 +744,7 @@ class URRobot:
             return
         try:
             c = self._require()
-            if not c.isConnected():
+            if not self._c_connected():
                 raise DeviceUnavailable("RTDE link to the robot is down", device=DEVICE)
             if not self._raw().program_running:
                 self._watchdog_armed = False
@@ -753,10 +817,10 @@ class URRobot:
         with self._lock:
             io = self._io_interface()
             try:
-                ok = io.setStandardDigitalOut(n, bool(on))
-            except RuntimeError as exc:
+                ok = self._xc(f"set digital output {n}", io.setStandardDigitalOut, n, bool(on))
+            except CellError:
                 self._io_suspect = True
-                raise DeviceUnavailable(f"digital output {n}: {exc}", device=DEVICE) from None
+                raise
             if not ok:
                 raise DeviceFault(f"digital output {n} was not set", device=DEVICE)
         deadline = time.monotonic() + self.options.output_confirm_timeout
@@ -810,10 +874,10 @@ class URRobot:
                     self._r.reconnect()
             finally:
                 self._reconnecting = False
-        if not self._c.isConnected():
-            self._c.reconnect()
+        if not self._c_connected():
+            self._xc("reconnect rtde_control", self._c.reconnect, budget=o.reconnect_timeout)
         if self._io is not None:
-            self._io.reconnect()
+            self._xc("reconnect rtde_io", self._io.reconnect, budget=o.reconnect_timeout)
             self._io_suspect = False
 
     def _after_reconnect_locked(self) -> None:
@@ -825,7 +889,7 @@ class URRobot:
         log.info("ur_robot.reconnected", host=self.host)
 
     def _link_ok(self) -> bool:
-        return self._c is not None and self._c.isConnected() and self._r.isConnected() and not self._stale()
+        return self._c is not None and self._c_connected() and self._r.isConnected() and not self._stale()
 
     def _relink_start(self) -> None:
         """The link is down: reconnect in the background with back-off, as the Modbus links do,
@@ -885,10 +949,7 @@ class URRobot:
             except RuntimeError as exc:
                 raise DeviceUnavailable(f"rtde_io could not connect: {exc}", device=DEVICE) from None
         elif self._io_suspect:
-            try:
-                self._io.reconnect()
-            except RuntimeError as exc:
-                raise DeviceUnavailable(f"rtde_io could not reconnect: {exc}", device=DEVICE) from None
+            self._xc("reconnect rtde_io", self._io.reconnect, budget=self.options.reconnect_timeout)
             self._io_suspect = False
         return self._io
 
@@ -929,15 +990,14 @@ class URRobot:
     def _read_progress_locked(self) -> MoveProgress:
         c = self._c
         if c is not None:
-            try:
-                self._progress = MoveProgress.decode(c.getAsyncOperationProgressEx().value())
-            except RuntimeError:
-                pass  # no state yet (reconnecting): keep the last reading
+            status = self._xs(c.getAsyncOperationProgressEx, None)
+            if status is not None:
+                self._progress = MoveProgress.decode(status.value())
         return self._progress
 
     def _ready_for_motion(self) -> _Raw:
-        c = self._require()
-        if not c.isConnected():
+        self._require()
+        if not self._c_connected():
             raise DeviceUnavailable("RTDE link to the robot is down", device=DEVICE)
         raw = self._raw()
         if raw.emergency_stop:
@@ -953,14 +1013,42 @@ class URRobot:
                               "or a fault); recover() restarts it", device=DEVICE)
         return raw
 
-    def _call(self, what: str, fn: Any, *args: Any) -> Any:
-        """One ur-rtde command. Some throw where others return False when sendCommand fails (a
-        protective stop arriving mid-call, a dropped link): both become a diagnosed CellError."""
+    def _xc(self, what: str, fn: Any, *args: Any, budget: float | None = None) -> Any:
+        """One rtde_control / rtde_io call on the executor, within ``budget`` (default
+        ``command_timeout``). Some ur-rtde calls throw where others return False when sendCommand
+        fails (a protective stop arriving mid-call, a dropped link): both become a diagnosed
+        CellError; a call past its deadline becomes DeviceTimeout and starts a reconnect."""
+        x = self._x
+        if x is None:
+            raise DeviceUnavailable(f"could not {what}: not connected", device=DEVICE)
+        budget = self.options.command_timeout if budget is None else budget
         try:
-            return fn(*args)
+            return x.call(fn, args, budget)
+        except _Wedged as exc:
+            raise DeviceUnavailable(f"could not {what}: {exc}", device=DEVICE) from None
+        except concurrent.futures.TimeoutError:
+            self._relink_start()
+            raise DeviceTimeout(f"could not {what}: ur-rtde did not return within {budget:g} s; the RTDE link is "
+                                "presumed lost", device=DEVICE) from None
         except RuntimeError as exc:
             log.warning("ur_robot.command_error", what=what, error=str(exc))
             raise self._command_failed(what) from None
+
+    _call = _xc
+
+    def _xs(self, fn: Any, default: Any) -> Any:
+        """A cached-state read of rtde_control (no command), on the executor; ``default`` while
+        the session is wedged or the read fails."""
+        x = self._x
+        if x is None:
+            return default
+        try:
+            return x.call(fn, (), 0.5)
+        except (_Wedged, concurrent.futures.TimeoutError, RuntimeError):
+            return default
+
+    def _c_connected(self) -> bool:
+        return self._c is not None and bool(self._xs(self._c.isConnected, False))
 
     def _check_script(self, what: str) -> None:
         """A command answered False: tell a refusal from a script that is not there to answer."""
@@ -995,7 +1083,8 @@ class URRobot:
     def _wait_script(self, deadline: float) -> None:
         """Until both streams show the control script running: ur-rtde's sendCommand refuses at
         once while its own (control-stream) copy of runtime_state still says STOPPED."""
-        self._wait(lambda r: r.program_running and self._c.isProgramRunning(), deadline, "the control script to start")
+        self._wait(lambda r: r.program_running and self._xs(self._c.isProgramRunning, False), deadline,
+                   "the control script to start")
 
     def _dash_until(self, dash: _Dashboard, command: str, ok: Any, deadline: float, what: str) -> None:
         reply = dash.ask(command)

@@ -272,6 +272,33 @@ def test_a_silent_link_is_reported_as_stale_data_and_recovers_by_itself(ur_cell)
     robot.move_to(offset(start, dz=-0.02))
 
 
+def test_a_command_caught_by_a_lost_link_gives_up_at_its_deadline_and_the_rest_fail_fast(ur_cell):
+    robot, emu = ur_cell("driver.robot.command_timeout=0.3")
+    start = robot.read_state().tcp_pose
+    emu.inject("robot_link_silent", duration=6.0)  # 1.5 s real: ur-rtde's sendCommand would wait 300 s
+    time.sleep(0.02)
+    t0 = time.monotonic()
+    with pytest.raises(DeviceTimeout, match="did not return within 0.3"):
+        robot._lock.acquire()
+        try:
+            robot._reach_reason_locked(offset(start, dz=-0.01), robot._raw())
+        finally:
+            robot._lock.release()
+    assert time.monotonic() - t0 < 1.0
+    t0 = time.monotonic()
+    with pytest.raises(DeviceUnavailable):
+        robot.move_linear(offset(start, dz=-0.01), robot.limits.speed, robot.limits.acceleration)
+    with pytest.raises(DeviceUnavailable):
+        robot.stop()  # dashboard fallback: the controller is silent too
+    with pytest.raises(DeviceUnavailable):
+        robot.kick_watchdog()  # reported to the interlock monitor, not blocked
+    assert time.monotonic() - t0 < 2.0, "nothing queues behind the stuck call"
+    wait_until(lambda: not _raises(robot.read_state), 5, poll=0.05, what="the link to return")
+    wait_until(lambda: robot._x is not None and robot._x.wedged_since is None, 5, poll=0.05,
+               what="the stuck call to return")
+    robot.move_to(offset(start, dz=-0.01))
+
+
 def test_reconnect_gives_up_within_its_timeout_while_the_link_stays_down(ur_cell):
     robot, emu = ur_cell("driver.robot.reconnect_timeout=0.5")
     emu.inject("robot_link_down", duration=40.0)
