@@ -14,7 +14,16 @@ Behaviour of ur-rtde 1.6.5 this driver works around, each checked against the em
   then throws and its destructor calls ``std::terminate``. It is created only when an output is
   used, reconnected before reuse or disposal, and never destroyed while its link is dead;
 - a digital output write can vanish into a dead socket while reporting success: outputs are
-  confirmed from ``actual_digital_output_bits``.
+  confirmed from ``actual_digital_output_bits``;
+- a command in flight when the controller drops the connection waits in ``sendCommand`` on cached
+  state for up to 300 s: every rtde_control / rtde_io call runs on one executor thread with a
+  deadline (``command_timeout``), so callers never wait longer; the session then counts as wedged
+  and calls fail fast until ur-rtde gives up;
+- nothing in ur-rtde reconnects after its one immediate attempt: the driver reconnects in the
+  background with back-off (``auto_reconnect``), as the Modbus links do.
+
+Threads: the interlock monitor's calls (``read_state``, ``kick_watchdog``, ``stop``) never queue
+behind a command; ``stop`` falls back to the dashboard's ``stop`` when the RTDE path is busy.
 """
 
 from __future__ import annotations
