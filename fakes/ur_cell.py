@@ -87,6 +87,37 @@ def ur_cells() -> Iterator[Callable[..., tuple[Any, Any]]]:
             cell.close()
 
 
+def offset(pose: Any, dx: float = 0.0, dy: float = 0.0, dz: float = 0.0) -> tuple[float, ...]:
+    """``pose`` moved by (dx, dy, dz) in the base frame, orientation kept."""
+    p = list(pose)
+    p[0] += dx
+    p[1] += dy
+    p[2] += dz
+    return tuple(p)
+
+
+@contextmanager
+def link_held(robot: Any) -> Iterator[None]:
+    """Another thread holds the driver's RTDE link (as a long command would) for the block."""
+    import threading
+
+    held, release = threading.Event(), threading.Event()
+
+    def hold() -> None:
+        with robot._lock:
+            held.set()
+            release.wait(10)
+
+    t = threading.Thread(target=hold, name="link-held")
+    t.start()
+    held.wait(5)
+    try:
+        yield
+    finally:
+        release.set()
+        t.join()
+
+
 def wait_for(pred: Callable[[], Any], timeout: float = 5.0, poll: float = 0.01, what: str = "condition") -> Any:
     """Poll until ``pred()`` is truthy and return its value; AssertionError naming ``what`` on timeout."""
     deadline = time.monotonic() + timeout

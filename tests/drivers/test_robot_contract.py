@@ -14,7 +14,7 @@ from cellctl import geometry
 from cellctl.config import load_config
 from drivers.base import CellError, DeviceFault, DeviceUnavailable, Robot, RobotState, Unreachable
 from drivers.registry import DriverContext, open_device
-from fakes.ur_cell import TIME_SCALE, ur_cells
+from fakes.ur_cell import TIME_SCALE, offset, ur_cells
 from fakes.ur_cell import wait_for as wait_until
 
 
@@ -54,14 +54,6 @@ def cell(request) -> Any:
     with ur_cells() as make:
         robot, emu = make("driver.robot.power_on_after_estop=true")
         yield Cell("ur-rtde", robot, emu.inject, robot.limits, wait_until, TIME_SCALE)
-
-
-def offset(pose, dx=0.0, dy=0.0, dz=0.0):
-    p = list(pose)
-    p[0] += dx
-    p[1] += dy
-    p[2] += dz
-    return tuple(p)
 
 
 def test_satisfies_the_protocol_and_reports_a_ready_arm(cell):

@@ -15,7 +15,7 @@ from cellctl.config import load_config
 from drivers import ur_robot
 from drivers.base import ConfigError, DeviceFault, DeviceTimeout, DeviceUnavailable, Unreachable
 from drivers.registry import DriverContext, open_device, parse_url
-from fakes.ur_cell import TIME_SCALE, ur_cells
+from fakes.ur_cell import TIME_SCALE, link_held, offset, ur_cells
 from fakes.ur_cell import wait_for as wait_until
 
 
@@ -26,14 +26,6 @@ def ur_cell():
     pytest.importorskip("rtde_control")
     with ur_cells() as make:
         yield make
-
-
-def offset(pose, dx=0.0, dy=0.0, dz=0.0):
-    p = list(pose)
-    p[0] += dx
-    p[1] += dy
-    p[2] += dz
-    return tuple(p)
 
 
 def emu_pose(emu) -> np.ndarray:
@@ -416,23 +408,10 @@ def test_stop_uses_the_dashboard_when_another_call_holds_the_rtde_link(ur_cell):
     robot, emu = ur_cell()
     start = robot.read_state().tcp_pose
     robot.move_linear(offset(start, dy=0.4), 0.1, robot.limits.acceleration)
-    held, release = threading.Event(), threading.Event()
-
-    def busy():
-        with robot._lock:
-            held.set()
-            release.wait(5)
-
-    t = threading.Thread(target=busy, name="busy")
-    t.start()
-    held.wait(2)
-    try:
+    with link_held(robot):
         t0 = time.monotonic()
         robot.stop()
         assert time.monotonic() - t0 < 0.5
-    finally:
-        release.set()
-        t.join()
     state = wait_until(lambda: (lambda s: s if not s["moving"] else None)(emu.state()), 2)
     assert state["last_stop_reason"] == "dashboard stop"
 
@@ -440,25 +419,12 @@ def test_stop_uses_the_dashboard_when_another_call_holds_the_rtde_link(ur_cell):
 def test_the_interlock_monitors_calls_do_not_queue_behind_a_busy_link(ur_cell):
     robot, emu = ur_cell()
     robot.kick_watchdog()
-    held, release = threading.Event(), threading.Event()
-
-    def busy():
-        with robot._lock:
-            held.set()
-            release.wait(5)
-
-    t = threading.Thread(target=busy, name="busy")
-    t.start()
-    held.wait(2)
-    try:
+    with link_held(robot):
         t0 = time.monotonic()
         robot.kick_watchdog()
         state = robot.read_state()
         assert time.monotonic() - t0 < 0.2
         assert state.mode == "running"
-    finally:
-        release.set()
-        t.join()
 
 
 def test_a_stalled_move_times_out_and_is_stopped(ur_cell):
