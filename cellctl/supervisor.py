@@ -1388,10 +1388,27 @@ class Supervisor:
             time.sleep(0.001)
 
     def _move_and_settle(self, pose: Sequence[float]) -> None:
+        try:
+            self._move_and_settle_once(pose)
+        except (_Fault, _Interrupted):
+            raise
+        except CellError as exc:
+            # a robot call failed mid-move: a protective stop, say, that the monitor is about to
+            # hold on; let it decide, and make a lost link the fault only if it does not
+            try:
+                self._robot_ok(self.devices.robot.read_state())
+            except (_Fault, _Interrupted):
+                raise
+            except CellError:
+                pass
+            self._await_reaction("device_link", f"robot: {exc}")
+
+    def _move_and_settle_once(self, pose: Sequence[float]) -> None:
         d = self.devices
         lim = self.config.limits
         why = d.robot.check_reachable(pose)
         if why:
+            self._robot_ok(d.robot.read_state())  # a stopped robot answers "unreachable" to anything
             raise _Fault("move_timeout", f"pose unreachable: {why}")
         self._await_fresh("before a move")
         rs = d.robot.read_state()

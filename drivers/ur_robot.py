@@ -91,7 +91,7 @@ _FLAG_ATTR = {name: f"FLAG_{name.upper()}" for name in FlagName.__args__}  # typ
 
 class URRobotOptions(BaseModel):
     """``[driver.robot]`` for ``ur-rtde://HOST``; TCP, payload and speeds come from ``[frames]``
-    and ``[limits]`` (config/cell.example.d/robot.toml documents every key)."""
+    and ``[limits]`` (config/cell.example.toml documents every key)."""
 
     model_config = ConfigDict(extra="forbid", frozen=True)
     connect_timeout: float = Field(5.0, gt=0)
@@ -1060,10 +1060,21 @@ class URRobot:
         return self._c is not None and bool(self._xs(self._c.isConnected, False))
 
     def _check_script(self, what: str) -> None:
-        """A command answered False: tell a refusal from a script that is not there to answer."""
+        """A command answered False: tell a refusal from a script that is not there to answer. A
+        stop that ended the script may not be in the RTDE data yet, so wait for two fresh packages
+        before calling it a refusal."""
+        rate = self.options.receive_frequency if self.options.receive_frequency > 0 else 500.0
+        deadline = time.monotonic() + max(0.05, 3.0 / rate)
         raw = self._raw()
-        if raw.protective_stop or raw.emergency_stop or not raw.program_running:
-            raise self._command_failed(what, raw)
+        seen = {raw.timestamp}
+        while True:
+            if raw.protective_stop or raw.emergency_stop or not raw.program_running:
+                raise self._command_failed(what, raw)
+            if len(seen) > 2 or time.monotonic() > deadline:
+                return
+            time.sleep(0.5 / rate)
+            raw = self._raw()
+            seen.add(raw.timestamp)
 
     def _command_failed(self, what: str, raw: _Raw | None = None) -> Exception:
         try:

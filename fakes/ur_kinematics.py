@@ -14,6 +14,7 @@ from dataclasses import dataclass
 from typing import Sequence
 
 import numpy as np
+from scipy import optimize
 
 from cellctl import geometry
 
@@ -107,14 +108,25 @@ def inverse(arm: URArm, T_base_flange: np.ndarray, eps: float = 1e-9, verify: bo
                 t6s += [q6_des] + list(np.linspace(-np.pi, np.pi, 72, endpoint=False))
             T01_inv = geometry.invert(_dh(t1, d1, 0.0, arm.alpha[0]))
             T45 = _dh(t5, d5, 0.0, arm.alpha[4])
-            for t6 in t6s:
-                # T14 = inv(T01) T06 inv(T45 T56)
-                T14 = T01_inv @ T @ geometry.invert(T45 @ _dh(t6, d6, 0.0, arm.alpha[5]))
+
+            def elbow(t6: float) -> tuple[np.ndarray, np.ndarray, float, float]:
+                T14 = T01_inv @ T @ geometry.invert(T45 @ _dh(t6, d6, 0.0, arm.alpha[5]))  # inv(T01) T06 inv(T46)
                 p13 = T14[:3, 3] - d4 * T14[:3, 1]
                 n13 = float(np.linalg.norm(p13))
-                c3 = (n13 * n13 - a2 * a2 - a3 * a3) / (2.0 * a2 * a3)
-                if abs(c3) > 1.0 + 1e-9:
-                    continue
+                return T14, p13, n13, (n13 * n13 - a2 * a2 - a3 * a3) / (2.0 * a2 * a3)
+
+            closing = next(((t6, e) for t6 in t6s if abs((e := elbow(t6))[3]) <= 1.0 + 1e-7), None)
+            if closing is None and len(t6s) > 2:
+                # singular wrist at the edge of reach (arm stretched): one q6 closes the elbow
+                # exactly and the scan steps over it, so home in on the scan's nearest miss
+                best = min(t6s, key=lambda t6: abs(elbow(t6)[3]))
+                step = np.pi / 36
+                fit = optimize.minimize_scalar(lambda t6: abs(elbow(t6)[3]), bounds=(best - step, best + step),
+                                               method="bounded", options={"xatol": 1e-12})
+                if abs(elbow(fit.x)[3]) <= 1.0 + 1e-7:
+                    closing = (float(fit.x), elbow(fit.x))
+            if closing is not None:
+                t6, (T14, p13, n13, c3) = closing
                 c3 = float(np.clip(c3, -1.0, 1.0))
                 t3s = (np.arccos(c3), -np.arccos(c3))
                 for t3 in t3s[:1] if t3s[0] == t3s[1] else t3s:
@@ -122,7 +134,6 @@ def inverse(arm: URArm, T_base_flange: np.ndarray, eps: float = 1e-9, verify: bo
                     T34 = geometry.invert(_dh(t2, 0.0, a2, arm.alpha[1]) @ _dh(t3, 0.0, a3, arm.alpha[2])) @ T14
                     t4 = float(np.arctan2(T34[1, 0], T34[0, 0]))
                     solutions.append(np.array([_wrap(v) for v in (t1, t2, t3, t4, t5, t6)]))
-                break  # this q6 closes the elbow: done with this wrist branch
     if verify:
         solutions = [q for q in solutions if np.allclose(forward(arm, q), T, atol=1e-6)]
     return solutions

@@ -439,6 +439,25 @@ class Controller:
             return 0.0
         return self.speed_slider
 
+    def _follow(self, T_from: np.ndarray, T_to: np.ndarray, q: np.ndarray) -> np.ndarray | None:
+        """Joint positions at ``T_to`` reached continuously along the line from ``T_from``: the
+        line is walked in steps small enough for no joint to jump (a long step happens when the
+        simulation runs much faster than real time), or None where the arm cannot follow it."""
+        steps = max(1, int(np.ceil(np.linalg.norm(T_to[:3, 3] - T_from[:3, 3]) / 0.01)))
+        r_rel = geometry.matrix_to_rotvec(T_from[:3, :3].T @ T_to[:3, :3])
+        for k in range(1, steps + 1):
+            s = k / steps
+            T = np.eye(4)
+            T[:3, 3] = T_from[:3, 3] + s * (T_to[:3, 3] - T_from[:3, 3])
+            T[:3, :3] = T_from[:3, :3] @ geometry.rotvec_to_matrix(s * r_rel)
+            q_next = self._ik(T, q, verify=False)
+            if q_next is None or np.max(np.abs(q_next - q)) > 0.5:
+                log.info("ur_emulator.follow_failed", step=k, steps=steps, no_ik=q_next is None,
+                         jump=None if q_next is None else float(np.max(np.abs(q_next - q))), q=q.round(3).tolist())
+                return None
+            q = q_next
+        return q
+
     def _advance_motion(self, dt_real: float) -> None:
         m = self.motion
         T_prev = self.T_tcp
@@ -455,8 +474,8 @@ class Controller:
                     self.protective_stop("TCP position limit")
                     m.done = True
                 elif m.done or self._ticks % self._ik_every == 0:
-                    q = self._ik(T, self.q, verify=False)
-                    if q is None or np.max(np.abs(q - self.q)) > 0.5:
+                    q = self._follow(self._fk(self.q), T, self.q)  # from where q is, not the last T
+                    if q is None:
                         # no continuous joint solution on the way: the arm cannot follow the line
                         self.protective_stop("linear move through a singularity or out of reach")
                         m.done = True

@@ -14,11 +14,13 @@ from drivers.modbus_enclosure import ModbusEnclosureOptions
 from drivers.modbus_scanhead import ModbusScanHeadOptions
 from drivers.registry import validate_driver_options
 from drivers.serial_laser import SerialLaserOptions
+from drivers.ur_robot import URRobotOptions
 from fakes.protocol_cell import ProtocolCell
 
 CONFIG = Path(__file__).resolve().parents[2] / "config"
 EXAMPLE = CONFIG / "cell.example.toml"
-MODELS = {"enclosure": ModbusEnclosureOptions, "laser": ModbusScanHeadOptions, "laser_source": SerialLaserOptions}
+MODELS = {"enclosure": ModbusEnclosureOptions, "laser": ModbusScanHeadOptions, "laser_source": SerialLaserOptions,
+          "robot": URRobotOptions}
 
 
 def _keys(data: Any, prefix: str = "") -> set[str]:
@@ -68,6 +70,7 @@ def test_the_sim_protocol_config_runs_the_drivers_on_the_simulators(tmp_path):
         'devices.enclosure="modbus-tcp://127.0.0.1:0?unit=1"',
         'devices.laser="modbus-tcp://127.0.0.1:0?unit=2"',
         f'devices.laser_source="serial://{tmp_path}/laser?baud=57600"',
+        'sim.servers=["plc", "laser"]',  # the robot's emulator has tests of its own
     ])
     config = validate(data, "sim-protocol")
     with ProtocolCell(config) as cell:

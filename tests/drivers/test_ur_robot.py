@@ -49,19 +49,6 @@ def test_options_come_from_the_driver_table_and_are_checked():
             load_config(None, ['devices.robot="ur-rtde://10.0.0.2"', bad])
 
 
-def test_the_config_fragment_validates_and_documents_every_option(repo_root):
-    import re
-    import tomllib
-
-    text = (repo_root / "config" / "cell.example.d" / "robot.toml").read_text()
-    fragment = tomllib.loads(text)
-    options = ur_robot.URRobotOptions.model_validate(fragment["driver"]["robot"])
-    assert options == ur_robot.URRobotOptions(), "the fragment shows the defaults"
-    documented = set(re.findall(r"^#?\s*(\w+)\s*=", text, flags=re.M))
-    assert set(ur_robot.URRobotOptions.model_fields) <= documented
-    assert fragment["sim"]["servers"] == ["robot"] and fragment["devices"]["robot"].startswith("ur-rtde://")
-
-
 def test_a_url_without_host_is_a_config_error():
     loaded = load_config(None, [])
     with pytest.raises(ConfigError, match="address"):
