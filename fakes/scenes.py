@@ -264,6 +264,11 @@ def _l_outline() -> Polygon:
     return _rect(0.40, 0.30).difference(box(0.0, 0.0, 0.2, 0.15))
 
 
+def _hexagon_outline(radius: float) -> Polygon:
+    a = np.linspace(0.0, 2 * np.pi, 6, endpoint=False)
+    return Polygon(np.stack([radius * np.cos(a), radius * np.sin(a)], axis=1))
+
+
 SCENES: dict[str, Callable[[], Scene]] = {
     "bent_coupon": lambda: Scene("bent_coupon", Cylinder(0.4), _rect(0.30, 0.20)),
     "rotated_coupon": lambda: Scene(
@@ -278,6 +283,11 @@ SCENES: dict[str, Callable[[], Scene]] = {
         "ripple_coupon", Cylinder(0.4), _rect(0.30, 0.20), ripple_amplitude=0.0004, outlier_fraction=0.004
     ),
     "dome_panel": lambda: Scene("dome_panel", Bump(0.025, 0.07), _rect(0.32, 0.24)),
+    # pointed corners: tiles centred off the part, where the fitted model has no data
+    "hexagon_panel": lambda: Scene(
+        "hexagon_panel", Cylinder(0.6), _hexagon_outline(0.13), T_base_part=fixture_pose(spin=np.radians(45))
+    ),
+    "triangle_panel": lambda: Scene("triangle_panel", Flat(), Polygon([(-0.15, -0.1), (0.15, -0.1), (0.0, 0.12)])),
     # sheets lying straight on the table, only their thickness proud of it
     "plate_on_table": lambda: Scene("plate_on_table", Flat(), _rect(0.30, 0.20), standoff=0.002),
     "coupon_on_table": lambda: Scene("coupon_on_table", Cylinder(0.4), _rect(0.30, 0.20), standoff=0.002),

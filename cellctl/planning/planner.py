@@ -213,6 +213,14 @@ def _frames(surface: Surface, tiles: list[_Tile]) -> None:
     uv = np.array([t.uv for t in tiles])
     p = surface.point(uv[:, 0], uv[:, 1])
     n = surface.normal(uv[:, 0], uv[:, 1])
+    if surface.domain is not None:
+        # beyond the outer edge; over a hole the model interpolates from all round and stands
+        outer = shapely.union_all([Polygon(g.exterior) for g in _parts(surface.domain)])
+        off = np.flatnonzero(~shapely.contains_xy(outer, uv[:, 0], uv[:, 1]))
+        for i in off:
+            got = _extrapolated_frame(surface, uv[i], tiles[i].size)
+            if got is not None:
+                p[i], n[i] = got
     xh = np.array([t.x_hint for t in tiles])
     x = xh - np.sum(xh * n, axis=1, keepdims=True) * n
     bad = np.linalg.norm(x, axis=1) < 1e-9
@@ -222,6 +230,30 @@ def _frames(surface: Surface, tiles: list[_Tile]) -> None:
     y = np.cross(-n, x)
     for i, t in enumerate(tiles):
         t.p, t.n, t.x, t.y = p[i], n[i], x[i], y[i]
+
+
+def _extrapolated_frame(surface: Surface, uv: np.ndarray, size: float) -> tuple[np.ndarray, np.ndarray] | None:
+    """Point and normal at a tile centre that lies off the part. The model has no data there
+    and its own continuation wanders; a quadratic fitted to the model over the part under the
+    tile carries the part's curvature out to the centre instead."""
+    k = np.linspace(-1.0, 1.0, 17) * size
+    du, dv = (a.ravel() for a in np.meshgrid(k, k))
+    on = shapely.contains_xy(surface.domain, uv[0] + du, uv[1] + dv)
+    if on.sum() < 12:
+        return None
+    du, dv = du[on], dv[on]
+    z = surface.field.height(uv[0] + du, uv[1] + dv)
+    A = np.stack([np.ones_like(du), du, dv, du * du, du * dv, dv * dv], axis=1)
+    for cols in (6, 3):  # a sliver of part may not span a quadratic: a plane then
+        c, _, rank, _ = np.linalg.lstsq(A[:, :cols] / np.r_[1.0, size, size, size**2, size**2, size**2][:cols], z, rcond=1e-6)
+        if rank == cols:
+            break
+    else:
+        return None
+    h, gu, gv = c[0], c[1] / size, c[2] / size
+    n_local = np.array([-gu, -gv, 1.0]) / np.sqrt(gu * gu + gv * gv + 1.0)
+    R, o = surface.T_base_local[:3, :3], surface.T_base_local[:3, 3]
+    return R @ np.array([uv[0], uv[1], h]) + o, R @ n_local
 
 
 def _cast(surface: Surface, tiles: list[_Tile], gx: np.ndarray, gy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -2,14 +2,16 @@
 
 import numpy as np
 import pytest
+import shapely
 from dataclasses import replace
 
 from cellctl import geometry
 from cellctl.config import load_config
+from cellctl.perception.pipeline import perceive
 from cellctl.planning.planner import PlanParams, plan_surface
 from drivers.base import PlanError
 from fakes.plan_score import score
-from fakes.scenes import make_scene, rotate_scene
+from fakes.scenes import make_scene, rotate_scene, scene_capture
 
 
 @pytest.fixture(scope="module")
@@ -43,6 +45,20 @@ def test_plan_meets_the_targets_against_the_true_part(planned, params, name):
     assert s.out_of_focus_area == 0.0, s
     assert s.beam_error_max_deg <= 1.0, s
     assert all(t.focus_error <= params.depth_of_field / 2 for t in plan.tiles)
+
+
+@pytest.mark.parametrize("name", ["hexagon_panel", "triangle_panel"])
+def test_tiles_centred_off_a_pointed_part_keep_the_beam_on_the_true_normal(params, name):
+    """Past a corner the fitted model has no data under the tile centre: the planner carries the
+    part's curvature out from the paint under the tile, rather than trusting the model there."""
+    scene = make_scene(name)
+    surface = perceive([scene_capture(scene)], load_config().config.perception).surface
+    plan = plan_surface(surface, params)
+    local = scene.to_part(np.array([t.waypoint for t in plan.tiles]))
+    assert not shapely.contains_xy(scene.outline, local[:, 0], local[:, 1]).all()  # some centres are off it
+    s = score(plan, scene)
+    assert s.beam_error_max_deg <= 0.8, s
+    assert s.coverage >= 0.995 and s.off_part_fraction <= 0.03, s
 
 
 def test_rotated_part_takes_no_more_tiles(planned, params):
