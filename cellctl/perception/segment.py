@@ -280,9 +280,11 @@ def _grow_back(comp: np.ndarray, link_u: np.ndarray, link_v: np.ndarray, allowed
     return comp
 
 
-def _segment_at(capture: Capture, prompt: tuple[int, int], params: SegmentParams
+def _segment_at(capture: Capture, prompt: tuple[int, int], params: SegmentParams, shown: tuple[int, int] | None = None
                 ) -> tuple[np.ndarray, float, np.ndarray | None]:
-    """The part's region at this capture's resolution: (mask, depth noise, background or None)."""
+    """The part's region at this capture's resolution: (mask, depth noise, background or None).
+    ``shown`` is the prompt as the operator gave it (full-resolution pixels), for the log."""
+    shown = prompt if shown is None else shown
     valid = capture.depth > 0
     P = camera_points(capture)
     z = P[..., 2]
@@ -313,7 +315,7 @@ def _segment_at(capture: Capture, prompt: tuple[int, int], params: SegmentParams
                 background = None
             else:
                 _log.warning("prompt on the background plane, using the nearest part region",
-                             source=capture.source, prompt=(u, v))
+                             source=capture.source, prompt=shown)
                 comp = labels == best
         if background is not None and not background[v, u]:
             comp = _component_at(labels, (u, v))
@@ -324,7 +326,7 @@ def _segment_at(capture: Capture, prompt: tuple[int, int], params: SegmentParams
             # the prompt fell on the background (say through a hole): take the nearest part-like region
             best = _nearest_region(labels, (u, v), min_part, exclude=comp)
             if best is not None:
-                _log.warning("prompt on background, using nearest part region", source=capture.source, prompt=(u, v))
+                _log.warning("prompt on background, using nearest part region", source=capture.source, prompt=shown)
                 comp = labels == best
     # win back the pixels that edge and crease marking ate along the part's border, but only
     # across depth-continuous links and never onto the background plane
@@ -366,7 +368,7 @@ def segment_depth(capture: Capture, prompt: tuple[int, int] | None, params: Segm
         hu, hw = min(u // 2, hv.shape[1] - 1), min(v // 2, hv.shape[0] - 1)
         if not hv[hw, hu]:
             hu, hw = _prompt_pixel(half, (hu, hw), hv)
-        comp_h, _, bg_h = _segment_at(half, (hu, hw), params)
+        comp_h, _, bg_h = _segment_at(half, (hu, hw), params, shown=(u, v))
         z = capture.depth_m()
         noise = estimate_noise(z, valid)
         link_u, link_v = _links(z, valid, noise, params.depth_jump)
