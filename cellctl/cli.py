@@ -185,7 +185,9 @@ def cmd_plan(args: argparse.Namespace) -> int:
     fit = result.surface.fit
     table.add_row("surface model", f"{result.surface.model} (RMS {fit.rms * 1000:.3f} mm, max {fit.max * 1000:.2f} mm)")
     for k, v in plan.metrics.items():
-        table.add_row(k, json.dumps(v) if isinstance(v, dict) else str(v))
+        if isinstance(v, dict):
+            v = ", ".join(f"{name} {x:g}" for name, x in v.items())
+        table.add_row(k, str(v))
     console.print(table)
     for r in plan.rejected[:20]:
         console.print(f"[red]rejected {r.id}: {r.reason}")

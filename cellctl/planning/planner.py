@@ -713,7 +713,7 @@ def _metrics(samples: Samples, tiles: list[_Tile], cov: np.ndarray, params: Plan
         "ablated_twice_m2": round(twice, 6),
         "ablated_twice_fraction": round(twice / part_area, 5) if part_area else 0.0,
         "worst_focus_error_m": round(max((t.focus_error for t in tiles), default=0.0), 7),
-        "depth_of_field_half_m": params.depth_of_field / 2,
-        "pitch_m": params.pitch,
+        "depth_of_field_half_m": round(params.depth_of_field / 2, 7),
+        "pitch_m": round(params.pitch, 7),
     }
 
