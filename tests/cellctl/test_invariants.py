@@ -297,5 +297,6 @@ def test_safety_invariants(tmp_path):
 
 
 @pytest.mark.nightly
+@pytest.mark.timeout(3600)  # 2000 examples take far longer than the default case limit
 def test_safety_invariants_nightly(tmp_path):
     _run(tmp_path, examples=2000, steps=60)
