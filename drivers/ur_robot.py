@@ -564,10 +564,15 @@ class URRobot:
         self._reach_ok = None
         log.info("ur_robot.tool_set", tcp=[round(v, 5) for v in tcp], payload=self.payload)
 
+    @property
+    def _receive_rate(self) -> float:
+        """Packages per second on the rtde_receive stream (-1 in the options: the robot's own rate)."""
+        return self.options.receive_frequency if self.options.receive_frequency > 0 else 500.0
+
     def _sync_receive(self) -> None:
         """Wait for an rtde_receive package sent after the last command completed, so the next
         read_state() reflects it (the two interfaces are separate RTDE streams)."""
-        rate = self.options.receive_frequency if self.options.receive_frequency > 0 else 500.0
+        rate = self._receive_rate
         ts0 = self._r.getTimestamp()
         deadline = time.monotonic() + self.options.stale_after
         while self._r.getTimestamp() < ts0 + 2.0 / rate and time.monotonic() < deadline:
@@ -1063,7 +1068,7 @@ class URRobot:
         """A command answered False: tell a refusal from a script that is not there to answer. A
         stop that ended the script may not be in the RTDE data yet, so wait for two fresh packages
         before calling it a refusal."""
-        rate = self.options.receive_frequency if self.options.receive_frequency > 0 else 500.0
+        rate = self._receive_rate
         deadline = time.monotonic() + max(0.05, 3.0 / rate)
         raw = self._raw()
         seen = {raw.timestamp}
