@@ -10,15 +10,7 @@ from cellctl.config import InterlocksSection
 from cellctl.interlocks import InterlockMonitor
 from cellctl.machine import State
 from drivers.base import INTERLOCK_INPUTS, DeviceUnavailable, InterlockReading, LaserState, RobotState
-
-
-def wait_for(pred, timeout=3.0):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if pred():
-            return True
-        time.sleep(0.001)
-    return False
+from fakes.polling import wait_for
 
 
 class Enclosure:

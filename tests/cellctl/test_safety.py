@@ -9,15 +9,7 @@ import pytest
 
 from cellctl.machine import State
 from fakes.plans import nearest_tile, write_grid_plan
-
-
-def wait_for(pred, timeout=10.0, step=0.001):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if pred():
-            return True
-        time.sleep(step)
-    return False
+from fakes.polling import wait_for
 
 
 @pytest.fixture

@@ -5,15 +5,7 @@ import time
 
 from cellctl.machine import State
 from cellctl.sim import run_job
-
-
-def wait_for(pred, timeout=20.0, step=0.005):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if pred():
-            return True
-        time.sleep(step)
-    return False
+from fakes.polling import wait_for
 
 
 def test_whole_job_on_fakes(sim_cell):
