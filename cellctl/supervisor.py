@@ -1218,10 +1218,10 @@ class Supervisor:
             self._tile(seq, "settled")
             d.laser.load_pattern(tile.pattern())
             d.laser_source.set_power(self.config.laser.power)
+            blocked = self._gate(tile.pose)  # reads devices: a lost link raises here
         except BaseException:
             _quiet(self._tile, seq, "planned")
             raise
-        blocked = self._gate(tile.pose)
         if blocked is not None:
             self._tile(seq, "planned")
             return self._gate_closed(*blocked, tile.pose)

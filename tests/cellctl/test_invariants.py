@@ -19,15 +19,18 @@ calls an observer from inside ``fire()``) and sampled while the beam is on (a ch
 
 from __future__ import annotations
 
+import functools
 import shutil
 import tempfile
 import threading
 import time
+import traceback
 from collections import Counter
 from pathlib import Path
 
 import pytest
 from hypothesis import HealthCheck, settings
+from hypothesis.errors import Flaky
 from hypothesis import strategies as st
 from hypothesis.stateful import RuleBasedStateMachine, initialize, invariant, rule, run_state_machine_as_test
 
@@ -47,6 +50,23 @@ FAULTS = ["door_open", "estop", "fume_fail", "air_low", "light_curtain", "key_of
           "laser_fault", "laser_no_reply", "robot_protective_stop", "robot_link_down", "move_stall"]
 EMITTING_STATES = (State.EXECUTE, State.HOLDING, State.STOPPING)
 REST_STATES = (State.IDLE, State.STOPPED, State.HELD, State.SUSPENDED, State.ABORTED, State.COMPLETE)
+
+FIRST_FAILURES: list[str] = []  # as first seen: a timing-dependent failure may not replay the same way
+
+
+def recorded(fn):
+    """Keep the first failure's traceback, so that when hypothesis cannot replay it (a thread's
+    timing differs) the test still reports what broke rather than only that the replay was flaky."""
+
+    @functools.wraps(fn)
+    def wrapper(self, *args, **kwargs):
+        try:
+            return fn(self, *args, **kwargs)
+        except Exception as exc:
+            FIRST_FAILURES.append(f"{fn.__name__}: " + "".join(traceback.format_exception(exc)))
+            raise
+
+    return wrapper
 
 
 class Checker:
@@ -142,6 +162,7 @@ class CellMachine(RuleBasedStateMachine):
         return reply
 
     @initialize()
+    @recorded
     def start_a_job(self):
         self._cmd("reset")
         assert self.sup.wait_until(lambda s: s == State.IDLE, 5)
@@ -149,31 +170,38 @@ class CellMachine(RuleBasedStateMachine):
         self._cmd("start")
 
     @rule(name=st.sampled_from(COMMANDS))
+    @recorded
     def command(self, name):
         self._cmd(name)
 
     @rule()
+    @recorded
     def load_again(self):
         self._cmd("load", {"job": {"name": "again", "plan": self.plan_path}})
 
     @rule(mode=st.sampled_from(["Production", "Manual"]))
+    @recorded
     def mode(self, mode):
         self._cmd("mode", {"mode": mode})
 
     @rule(kind=st.sampled_from(FAULTS), duration=st.one_of(st.none(), st.floats(0.5, 30.0)),
           at=st.floats(0.0, 4.0))
+    @recorded
     def inject(self, kind, duration, at):
         self.cell.world().inject(kind, at=at, duration=duration)
 
     @rule()
+    @recorded
     def clear_faults(self):
         self.cell.world().clear()
 
     @rule(ms=st.integers(1, 40))
+    @recorded
     def wait(self, ms):
         time.sleep(ms / 1000)
 
     @rule(decision=st.sampled_from(["skip", "refire"]))
+    @recorded
     def decide(self, decision):
         job = self.sup.job
         if job is None:
@@ -185,6 +213,7 @@ class CellMachine(RuleBasedStateMachine):
             self.refires[(job.id, doubt[0])] += 1
 
     @rule(fix=st.booleans(), decision=st.sampled_from(["skip", "refire"]))
+    @recorded
     def operator_recovers(self, fix, decision):
         """What an operator does to get going again from wherever the cell stands (after fixing the
         cause, or not): decide the tiles in doubt, then unsuspend / unhold / clear, reset, start."""
@@ -206,6 +235,7 @@ class CellMachine(RuleBasedStateMachine):
                                                     State.ABORTING), 2)
 
     @rule()
+    @recorded
     def restart_daemon(self):
         """cellctl stopped and started again on the same journal and the same (living) devices."""
         old = self.sup
@@ -225,11 +255,13 @@ class CellMachine(RuleBasedStateMachine):
 
     # --- invariants ----------------------------------------------------------------------------------
     @invariant()
+    @recorded
     def nothing_unsafe_was_seen(self):
         assert self.checker.violations == [], self.checker.violations[:5]
         assert self.cell.world().observer_errors == []
 
     @invariant()
+    @recorded
     def no_exception_escaped(self):
         sup = self.sup
         assert all(sup.threads_alive().values()), sup.threads_alive()
@@ -237,6 +269,7 @@ class CellMachine(RuleBasedStateMachine):
         assert self.thread_errors == [], self.thread_errors
 
     @invariant()
+    @recorded
     def no_tile_fired_twice_by_accident(self):
         shots: Counter = Counter()
         for shot, job, seq in list(self.checker.keys):
@@ -245,6 +278,7 @@ class CellMachine(RuleBasedStateMachine):
             assert n <= 1 + self.refires[key], f"tile {key} fired {n}x with {self.refires[key]} refire(s)"
 
     @invariant()
+    @recorded
     def tiles_rest_in_a_resting_state(self):
         job = self.sup.job
         if job is None or job.plan is None:
@@ -261,6 +295,7 @@ class CellMachine(RuleBasedStateMachine):
                 if self.sup.machine.state in REST_STATES:
                     assert busy == [], f"in {state.label}: {busy}"
 
+    @recorded
     def teardown(self):
         try:
             self.cell.close()
@@ -287,9 +322,16 @@ class CellMachine(RuleBasedStateMachine):
 
 def _run(tmp_path, examples: int, steps: int) -> None:
     CellMachine.plan_path = str(write_grid_plan(tmp_path / "grid.json", 2, 3))
-    run_state_machine_as_test(CellMachine, settings=settings(
-        max_examples=examples, stateful_step_count=steps, deadline=None, database=None,
-        suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much]))
+    FIRST_FAILURES.clear()
+    try:
+        run_state_machine_as_test(CellMachine, settings=settings(
+            max_examples=examples, stateful_step_count=steps, deadline=None, database=None,
+            suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much]))
+    except Flaky:
+        if not FIRST_FAILURES:
+            raise
+        pytest.fail("an invariant broke, and hypothesis could not replay it; as first seen:\n"
+                    + FIRST_FAILURES[0], pytrace=False)
 
 
 def test_safety_invariants(tmp_path):

@@ -8,6 +8,7 @@ import time
 import pytest
 
 from cellctl.machine import State
+from drivers.base import DeviceUnavailable
 from fakes.plans import nearest_tile, write_grid_plan
 from fakes.polling import wait_for
 
@@ -303,6 +304,27 @@ def test_a_firing_record_the_last_check_refused_is_taken_back(sim_cell, grid):
         assert [t.fired for t in tiles] == [1] * 8, "the refused attempt is not counted as fired"
         assert len(laser.shots) == 8
         assert any("not fired" in e.message for e in cell.journal.events(sup.job.id))
+
+
+def test_a_link_lost_at_the_gate_leaves_the_tile_planned_not_settled(sim_cell, grid):
+    with sim_cell(SLOW) as cell:
+        sup = cell.supervisor
+        original = sup._gate
+        lost = {"seq": None}
+
+        def link_lost(pose):
+            if threading.current_thread() is sup._thread and lost["seq"] is None and sup._current_seq == 2:
+                lost["seq"] = sup._current_seq
+                raise DeviceUnavailable("robot: no RTDE link to the robot controller (test)")
+            return original(pose)
+
+        sup._gate = link_lost
+        start_job(cell, grid)
+        assert cell.wait(lambda s: s == State.ABORTED, 10)
+        sup.flush()
+        assert lost["seq"] == 2
+        assert cell.journal.tile_state(sup.job.id, 2) == "planned", "a resting job has no tile settled"
+        assert sup.faults[-1]["cause"] == "device_link"
 
 
 def test_a_tile_left_firing_is_never_fired_again_unasked(sim_cell, grid):
