@@ -292,6 +292,18 @@ class CellConfig(Section):
             )
         return self
 
+    @model_validator(mode="after")
+    def _one_fire_output(self) -> "CellConfig":
+        """A cell that fires the laser from the robot has one output for it: the URScript export
+        must not pulse another one."""
+        robot_output = self.driver.get("robot", {}).get("laser_output")
+        if robot_output is not None and robot_output != self.export.fire_output:
+            raise ValueError(
+                f"export.fire_output ({self.export.fire_output}) and driver.robot.laser_output ({robot_output}) "
+                "name different outputs for the same laser: set them equal"
+            )
+        return self
+
     # conveniences with frames named as the code uses them
     @property
     def T_flange_camera(self) -> np.ndarray:

@@ -82,6 +82,16 @@ def test_overlap_must_be_smaller_than_tile(sim_config_path):
         load_config(sim_config_path, ["plan.overlap=0.06"])
 
 
+UR = 'devices.robot="ur-rtde://10.0.0.2"'
+
+
+def test_robot_laser_output_and_export_fire_output_must_agree(sim_config_path):
+    with pytest.raises(ConfigError, match=r"export.fire_output \(0\) and driver.robot.laser_output \(5\)"):
+        load_config(sim_config_path, [UR, "driver.robot.laser_output=5"])
+    loaded = load_config(sim_config_path, [UR, "driver.robot.laser_output=5", "export.fire_output=5"])
+    assert loaded.config.export.fire_output == 5
+
+
 def test_bad_driver_url(sim_config_path):
     with pytest.raises(ConfigError, match="devices.robot: must be a driver URL"):
         load_config(sim_config_path, ["devices.robot='robot'"])

@@ -426,7 +426,7 @@ def test_a_stalled_move_times_out_and_is_stopped(ur_cell):
 
 
 def test_digital_outputs_are_set_and_confirmed(ur_cell):
-    robot, emu = ur_cell("driver.robot.laser_output=5")
+    robot, emu = ur_cell("driver.robot.laser_output=5", "export.fire_output=5")
     robot.set_digital_output(3, True)
     assert robot.digital_output(3) and emu.state()["digital_out"] == 0b1000
     robot.set_laser_output(True)
