@@ -297,7 +297,8 @@ class CellConfig(Section):
         """A cell that fires the laser from the robot has one output for it: the URScript export
         must not pulse another one."""
         robot_output = self.driver.get("robot", {}).get("laser_output")
-        if robot_output is not None and robot_output != self.export.fire_output:
+        # a value that is no output number is the driver's options to refuse, by name
+        if isinstance(robot_output, int) and robot_output != self.export.fire_output:
             raise ValueError(
                 f"export.fire_output ({self.export.fire_output}) and driver.robot.laser_output ({robot_output}) "
                 "name different outputs for the same laser: set them equal"

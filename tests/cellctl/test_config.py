@@ -90,6 +90,8 @@ def test_robot_laser_output_and_export_fire_output_must_agree(sim_config_path):
         load_config(sim_config_path, [UR, "driver.robot.laser_output=5"])
     loaded = load_config(sim_config_path, [UR, "driver.robot.laser_output=5", "export.fire_output=5"])
     assert loaded.config.export.fire_output == 5
+    with pytest.raises(ConfigError, match=r"driver.robot.laser_output: "):
+        load_config(sim_config_path, [UR, "driver.robot.laser_output='x'"])
 
 
 def test_bad_driver_url(sim_config_path):
