@@ -27,6 +27,8 @@ def cmd_config_check(args: argparse.Namespace) -> int:
     from cellctl.config import load_config
 
     loaded = load_config(args.file, args.overrides)
+    if not args.no_files:
+        _check_named_files(loaded)
     resolved = loaded.config.model_dump(mode="json")
     if args.json:
         print(json.dumps(resolved, indent=2))
@@ -34,6 +36,20 @@ def cmd_config_check(args: argparse.Namespace) -> int:
         print(f"# {loaded.path}: OK")
         _print_toml(resolved)
     return 0
+
+
+def _check_named_files(loaded) -> None:
+    """Every file the config names must be there (the daemon would stop on it at start): all the
+    missing ones in one error, a line each."""
+    named = loaded.named_files()
+    zenoh_file = next((p for key, p, _ in named if key == "hmi.zenoh_config"), None)
+    if zenoh_file is not None and zenoh_file.is_file():
+        from cellctl.hmi.zconfig import files_named
+
+        named += files_named(zenoh_file)
+    missing = [f"{key}: {what} {path} does not exist" for key, path, what in named if not path.exists()]
+    if missing:
+        raise CellError(f"{loaded.path}: " + "; ".join(missing) + " (--no-files checks the config alone)")
 
 
 def _print_toml(data: dict, prefix: str = "") -> None:
@@ -53,6 +69,23 @@ def _load(args: argparse.Namespace):
     return load_config(args.config, args.overrides)
 
 
+def _here(path: str | Path | None) -> str | None:
+    """A path typed on the command line, as the user meant it: relative to the working directory
+    (the daemon and the config resolve relative paths against the config's folder)."""
+    return None if path is None else str(Path(path).expanduser().resolve())
+
+
+def _checked_plan(path: str, loaded):
+    """A plan file given on the command line, with every check that needs no robot (the daemon asks
+    the robot about each pose before any tile fires)."""
+    from cellctl.planning.checks import check_plan_for
+    from cellctl.planning.plan import load_plan
+
+    plan = load_plan(_here(path))
+    check_plan_for(plan, loaded.config, source=_here(path))
+    return plan
+
+
 def cmd_sim(args: argparse.Namespace) -> int:
     from rich.console import Console
     from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
@@ -65,12 +98,16 @@ def cmd_sim(args: argparse.Namespace) -> int:
     if args.faults:
         return _sim_faults(args)
     loaded = _load(args)  # a bad config stops here, before anything is written
+    if args.plan:
+        _checked_plan(args.plan, loaded)  # and a bad plan file, on the console
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     log.configure(args.log_level or "warning", loaded.config.log.format, file=out / "cellctl.log")
     console = Console(stderr=False)
     t0 = time.perf_counter()
+    started = time.time() - 1.0  # file times have coarse resolution on some filesystems
     with SimCell(loaded, out, Path(args.journal) if args.journal else None) as cell:
+        cell.supervisor.planner.start()  # warm while the cell resets and scans, as the daemon does
         with Progress(TextColumn("[bold]{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total} tiles"),
                       TimeRemainingColumn(), console=console, transient=False) as bar:
             task = bar.add_task("scanning", total=None)
@@ -79,10 +116,12 @@ def cmd_sim(args: argparse.Namespace) -> int:
                 bar.update(task, description=f"{p.get('phase', '')} ({p.get('state', '')})",
                            completed=p.get("tile", 0), total=p.get("tiles") or None)
 
-            final = run_job(cell, args.capture, args.name, args.timeout, show, plan=args.plan)
+            final = run_job(cell, [_here(c) for c in args.capture], args.name, args.timeout, show,
+                            plan=_here(args.plan))
             show(cell.supervisor.progress())
         report_path = write_report(cell, final, time.perf_counter() - t0)
         report = json.loads(report_path.read_text())
+        refused = cell.supervisor.job.rejected if cell.supervisor.job else None
     table = Table(title=f"cellctl sim: job {report.get('job')} {final.label}")
     table.add_column("item")
     table.add_column("value", justify="right")
@@ -94,15 +133,36 @@ def cmd_sim(args: argparse.Namespace) -> int:
     for phase, sec in report.get("phase_seconds", {}).items():
         table.add_row(f"time {phase}", f"{sec:.2f} s")
     m = report.get("plan_metrics") or {}
-    if m:
-        table.add_row("coverage", f"{m['coverage'] * 100:.2f} %")
-        table.add_row("ablated off part", f"{m['off_part_fraction'] * 100:.2f} %")
-        table.add_row("worst focus error", f"{m['worst_focus_error_m'] * 1000:.2f} mm")
+    for key, label, unit, factor in (("coverage", "coverage", "%", 100), ("off_part_fraction", "ablated off part", "%", 100),
+                                     ("worst_focus_error_m", "worst focus error", "mm", 1000)):
+        if isinstance(m.get(key), (int, float)):  # a plan file made elsewhere may carry fewer figures
+            table.add_row(label, f"{m[key] * factor:.2f} {unit}")
     table.add_row("faults", str(len(report.get("faults", []))))
     console.print(table)
-    for name in ("plan.json", "plan.png", "report.json"):
-        console.print(f"wrote {out / name}" if (out / name).exists() else f"[red]missing {out / name}")
+    _list_written(console, out, started)
+    if refused:
+        print(f"cellctl: error: plan refused: {refused}", file=sys.stderr)
+        return 2
     return 0 if final == State.COMPLETE else 1
+
+
+WRITTEN = {
+    "plan.json": "the plan the cell executed",
+    "plan.png": "the tiles over the part, numbered as the journal numbers them",
+    "plan_3d.png": "operation points and beam axes",
+    "plan.script": "the plan as URScript",
+    "report.json": "the job's report",
+    "cellctl.log": "the log, JSON lines",
+    "journal.sqlite": "the job journal (cellctl journal show --out DIR)",
+}
+
+
+def _list_written(console, out: Path, since: float) -> None:
+    """Every file this run wrote in ``out``, so nothing it leaves behind goes unmentioned."""
+    for path in sorted(out.iterdir()):
+        if path.is_file() and path.stat().st_mtime >= since and not path.name.endswith(("-wal", "-shm")):
+            what = WRITTEN.get(path.name)
+            console.print(f"wrote {path}" + (f"  ({what})" if what else ""))
 
 
 def _sim_faults(args: argparse.Namespace) -> int:
@@ -114,18 +174,21 @@ def _sim_faults(args: argparse.Namespace) -> int:
     from cellctl.config import load_config
     from cellctl.faults import FaultRun, load_schedule
 
-    schedule = load_schedule(args.faults)
+    schedule = load_schedule(_here(args.faults))
     overrides = [*args.overrides, *schedule.run.set]
     loaded = load_config(args.config, overrides)
     if args.capture:
         raise CellError("--faults runs scan with the simulated camera or a --plan file; --capture is not supported")
+    if args.plan:
+        plan = _checked_plan(args.plan, loaded)
+        schedule.check_tiles(len(plan.tiles), _here(args.faults))
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     log.configure(args.log_level or "warning", loaded.config.log.format, file=out / "cellctl.log")
     console = Console()
     say = console.print if args.verbose else None
     run = FaultRun(loaded, overrides, schedule, out, journal_path=Path(args.journal) if args.journal else None,
-                   plan=str(Path(args.plan).resolve()) if args.plan else None, name=args.name, say=say)
+                   plan=_here(args.plan), name=args.name, say=say)
     result = run.run()
     report = dict(result.get("job") or {})
     report.update({"final_state": result["final_state"], "wall_seconds": result["wall_seconds"],
@@ -196,41 +259,62 @@ def cmd_plan(args: argparse.Namespace) -> int:
     return 0
 
 
-def cmd_journal_show(args: argparse.Namespace) -> int:
+def _journal_path(args: argparse.Namespace) -> Path:
+    """The journal a user means: ``--journal FILE``; else ``--out DIR``'s (where `cellctl sim` wrote
+    it); else, for the simulated cell's default config, ``out/`` if `cellctl sim` left one there;
+    else the one the config names."""
+    if args.journal:
+        return Path(args.journal).expanduser().resolve()
+    if args.out:
+        return Path(args.out).expanduser().resolve() / "journal.sqlite"
+    if args.config is None and Path("out/journal.sqlite").is_file():
+        return Path("out/journal.sqlite").resolve()
+    return _load(args).journal_path()
 
+
+def cmd_journal_show(args: argparse.Namespace) -> int:
     from rich.console import Console
     from rich.table import Table
 
     from cellctl.journal import Journal
 
-    path = Path(args.journal) if args.journal else _load(args).journal_path()
+    path = _journal_path(args)
     if not path.exists():
-        raise CellError(f"{path}: no journal here")
+        raise CellError(f"{path}: no journal here (see --journal FILE, --out DIR)")
     journal = Journal(path)
     try:
         console = Console()
         if args.job is None:
-            table = Table(title=f"jobs in {path}")
-            for col in ("job", "name", "status", "created", "tiles"):
-                table.add_column(col)
+            table = Table(title=f"jobs in {path}", title_justify="left")
+            table.add_column("job", no_wrap=True)  # whole: it is what `journal show JOB` and `resume` take
+            for col in ("name", "status", "created (UTC)", "tiles"):
+                table.add_column(col, overflow="fold")
             for j in journal.jobs(limit=args.limit):
                 counts = journal.tile_counts(j.id)
                 table.add_row(j.id, j.name, j.status, _ts(j.created), ", ".join(f"{k} {v}" for k, v in counts.items()))
             console.print(table)
             return 0
-        job = journal.job(args.job)
+        if args.job == "last":
+            jobs = journal.jobs(limit=1)
+            if not jobs:
+                raise CellError(f"{path}: the journal holds no job")
+            job = jobs[0]
+        else:
+            job = journal.job(args.job)
         counts = journal.tile_counts(job.id)
         console.print(f"[bold]job {job.id}[/] {job.name!r} on cell {job.cell_id}: {job.status}; tiles "
-                      + ", ".join(f"{k} {v}" for k, v in counts.items()))
+                      + ", ".join(f"{k} {v}" for k, v in counts.items()), soft_wrap=True)
         table = Table()
-        for col in ("time (UTC)", "kind", "what"):
-            table.add_column(col)
+        table.add_column("time (UTC)", no_wrap=True)
+        table.add_column("kind", no_wrap=True)
+        table.add_column("what", overflow="fold")
         for ev in journal.events(job.id):
             table.add_row(_ts(ev.ts), ev.kind, ev.message)
         console.print(table)
         doubt = [t for t in journal.tiles(job.id) if t.state == "in_doubt"]
         for t in doubt:
-            console.print(f"[yellow]tile #{t.seq} {t.tile_id} pass {t.pass_} is in doubt (fired {t.fired}x): decide refire or skip")
+            console.print(f"[yellow]tile #{t.seq} ({t.tile_id}, pass {t.pass_}) is in doubt (fired {t.fired}x): "
+                          f"decide with `cellctl ctl decide tile={t.seq} decision=refire|skip`", soft_wrap=True)
         return 0
     finally:
         journal.close()
@@ -383,9 +467,11 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("journal", help="read the job journal")
     jsub = p.add_subparsers(dest="journal_command", required=True)
     pj = jsub.add_parser("show", help="list jobs, or print one job's history")
-    pj.add_argument("job", nargs="?", default=None)
+    pj.add_argument("job", nargs="?", default=None, metavar="JOB", help="a job id, or 'last'")
     _add_config_args(pj)
-    pj.add_argument("--journal", default=None, help="journal file (default: the config's journal.path)")
+    pj.add_argument("--journal", default=None, help="journal file (default: --out's, else out/ for the "
+                                                    "simulated cell, else the config's journal.path)")
+    pj.add_argument("--out", "-o", default=None, metavar="DIR", help="the journal `cellctl sim --out DIR` wrote")
     pj.add_argument("--limit", type=int, default=30)
     pj.set_defaults(handler=cmd_journal_show)
 
@@ -395,6 +481,8 @@ def build_parser() -> argparse.ArgumentParser:
     pc.add_argument("file", type=Path)
     pc.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
     pc.add_argument("--json", action="store_true", help="print the resolved config as JSON")
+    pc.add_argument("--no-files", action="store_true",
+                    help="do not check that the files and devices it names exist (a config for another machine)")
     pc.set_defaults(handler=cmd_config_check)
 
     p = sub.add_parser("run", help="the cell daemon: supervisor, Zenoh HMI, systemd notify (Type=notify)")

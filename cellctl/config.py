@@ -414,12 +414,15 @@ def validate(data: dict[str, Any], source: str) -> CellConfig:
         raise ConfigError(f"{source}: {first}{more}") from None
 
 
-def read_toml(path: Path) -> dict[str, Any]:
+def read_toml(path: Path, what: str = "config file") -> dict[str, Any]:
+    """A TOML file's contents; ``what`` names the kind of file in the error (config file, fault schedule)."""
     try:
         with open(path, "rb") as f:
             return tomllib.load(f)
     except FileNotFoundError:
-        raise ConfigError(f"{path}: no such config file") from None
+        raise ConfigError(f"{path}: no such {what}") from None
+    except IsADirectoryError:
+        raise ConfigError(f"{path}: is a folder, not a {what}") from None
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: not valid TOML: {exc}") from None
 
@@ -435,6 +438,28 @@ class LoadedConfig:
     @property
     def base_dir(self) -> Path:
         return self.path.parent
+
+    def resolve(self, path: str) -> Path:
+        p = Path(os.path.expanduser(path))
+        return p if p.is_absolute() else self.base_dir / p
+
+    def named_files(self) -> list[tuple[str, Path, str]]:
+        """(key, path, what) for every file or device this config names that must exist when the
+        cell starts; the Zenoh config's own files are listed by ``cellctl.hmi.zconfig``."""
+        c = self.config
+        out: list[tuple[str, Path, str]] = []
+        if c.hmi.zenoh_config:
+            out.append(("hmi.zenoh_config", self.resolve(c.hmi.zenoh_config), "Zenoh config file"))
+        if c.perception.segmentation == "sam" and c.perception.sam_checkpoint:
+            out.append(("perception.sam_checkpoint", self.resolve(c.perception.sam_checkpoint), "SAM checkpoint"))
+        for kind, url in c.devices.model_dump().items():
+            scheme, _, rest = str(url).partition("://")
+            target = rest.split("?", 1)[0]
+            if scheme in ("realsense+file", "capture") and target:
+                out.append((f"devices.{kind}", self.resolve(target), "recording" if "file" in scheme else "capture folder"))
+            elif scheme == "serial" and target and "laser" not in c.sim.servers:  # a simulator makes its own pty
+                out.append((f"devices.{kind}", self.resolve(target), "serial port"))
+        return out
 
     def journal_path(self, state_dir: Path | None = None) -> Path:
         p = Path(os.path.expanduser(self.config.journal.path))

@@ -9,7 +9,7 @@ operator does about it::
 
     [[fault]]
     kind = "door_open"              # one of FAULT_KINDS
-    at_tile = 3                     # trigger: while tile #3 (sequence number) fires ...
+    at_tile = 3                     # trigger: while tile #3 (its number in plan.png) fires ...
     delay = 0.5                     # ... this many simulated seconds after its emission starts
     duration = 2.0                  # simulated seconds; left out: until the recovery clears it
     recovery = "unsuspend"          # auto | none | commands joined by '+', e.g. "clear+reset+start"
@@ -83,7 +83,7 @@ class FaultSpec(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
     kind: Literal[tuple(FAULT_KINDS)]  # type: ignore[valid-type]
     at: float | None = Field(None, ge=0)  # simulated seconds after Start
-    at_tile: int | None = Field(None, ge=0)  # tile sequence number
+    at_tile: int | None = Field(None, ge=1)  # tile number, from 1, as plan.png and the journal show it
     phase: Literal[PHASES] | None = None  # type: ignore[valid-type]
     delay: float | None = Field(None, ge=0)  # simulated seconds after the trigger event
     duration: float | None = Field(None, gt=0)  # simulated seconds; None: until the recovery clears it
@@ -124,11 +124,18 @@ class FaultSchedule(BaseModel):
     run: RunSection = RunSection()
     fault: tuple[FaultSpec, ...] = Field(min_length=1)
 
+    def check_tiles(self, tiles: int, source: str = "fault schedule") -> None:
+        """Refuse a fault set to trigger on a tile the plan does not have, before the job runs."""
+        for i, f in enumerate(self.fault):
+            if f.at_tile is not None and f.at_tile > tiles:
+                raise ConfigError(f"{source}: fault.{i}.at_tile: tile #{f.at_tile}, but the plan has {tiles} "
+                                  f"tile{'s' if tiles != 1 else ''} (#1..#{tiles})")
+
 
 def load_schedule(path: str | Path) -> FaultSchedule:
     """Read and validate a schedule; errors name the file, the fault and the key, on one line."""
     p = Path(path)
-    data = read_toml(p)
+    data = read_toml(p, "fault schedule")
     try:
         return FaultSchedule.model_validate(data)
     except ValidationError as exc:
@@ -254,7 +261,7 @@ class FaultRun:
         if self.poses is None or shot.pose is None:
             return None
         best, best_d = None, 0.002
-        for seq, p in enumerate(self.poses):
+        for seq, p in enumerate(self.poses, start=1):
             d = sum((a - b) ** 2 for a, b in zip(p[:3], shot.pose[:3])) ** 0.5
             if d <= best_d:
                 best, best_d = seq, d
@@ -296,6 +303,7 @@ class FaultRun:
                 self.command("approve")
             if self.poses is None and phase in ("approval", "tiles", "decisions"):
                 self.poses = self.daemon.call("poses")
+                self.schedule.check_tiles(len(self.poses))
             # triggers
             shots = self.laser.shots
             if self.poses is not None:

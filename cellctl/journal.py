@@ -24,7 +24,7 @@ from typing import Any, Iterable, Iterator
 
 from drivers.base import CellError
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # 2: tiles are numbered from 1 (the number plan.png shows), 1 counted from 0
 
 TILE_STATES = ("planned", "moving", "settled", "firing", "done", "in_doubt", "skipped")
 ACTIVE_JOB_STATUSES = ("loaded", "scanning", "planning", "awaiting_approval", "running", "held", "suspended")
@@ -122,9 +122,24 @@ class Journal:
             raise JournalError(f"{self.path}: cannot open the journal: {exc}") from None
         if row is None:
             self._db.execute("INSERT INTO meta VALUES ('schema', ?)", (str(SCHEMA_VERSION),))
+        elif int(row[0]) == 1:
+            self._renumber_from_one()
         elif int(row[0]) != SCHEMA_VERSION:
             raise JournalError(f"{self.path}: journal schema {row[0]}, this cellctl reads {SCHEMA_VERSION}")
         self._lock = threading.Lock()
+
+    def _renumber_from_one(self) -> None:
+        """A schema-1 journal counted tiles from 0: shift them to the numbers plan.png shows (through
+        negative numbers, so no two rows ever share a key)."""
+        self._db.executescript(
+            "BEGIN IMMEDIATE;"
+            "UPDATE tiles SET seq = -(seq + 1);"
+            "UPDATE tiles SET seq = -seq;"
+            f"UPDATE meta SET value = '{SCHEMA_VERSION}' WHERE key = 'schema';"
+            "INSERT INTO events (job_id, ts, kind, message) VALUES "
+            f"(NULL, {time.time()!r}, 'note', 'journal schema 1 -> 2: tiles renumbered from 1; tile numbers "
+            "in earlier history lines count from 0');"
+            "COMMIT;")
 
     def close(self) -> None:
         with self._lock:
@@ -180,7 +195,8 @@ class Journal:
         )
 
     def store_plan(self, job_id: str, plan: dict[str, Any], tiles: list[tuple[str, int]]) -> None:
-        """Keep the plan and one 'planned' row per (tile id, pass), in execution order."""
+        """Keep the plan and one 'planned' row per (tile id, pass), in execution order, numbered from 1:
+        the tile number (``seq``) the plan picture, status, events and `decide` all use."""
         now = time.time()
         statements: list[tuple[str, tuple]] = [
             ("UPDATE jobs SET plan=?, updated=? WHERE id=?", (json.dumps(plan), now, job_id)),
@@ -189,7 +205,7 @@ class Journal:
         statements += [
             ("INSERT INTO tiles (job_id, seq, tile_id, pass, state, updated) VALUES (?,?,?,?,?,?)",
              (job_id, seq, tile_id, pass_, "planned", now))
-            for seq, (tile_id, pass_) in enumerate(tiles)
+            for seq, (tile_id, pass_) in enumerate(tiles, start=1)
         ]
         statements.append(_event_sql(job_id, now, "plan", f"plan stored: {len(tiles)} tiles", None))
         self._write(statements, durable=True)

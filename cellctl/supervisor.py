@@ -516,8 +516,9 @@ class Supervisor:
         state = self.machine.state
         label = cmd.label
         if cmd == Command.START:
-            if self.job is None or self.job.phase in ("complete", "rejected"):
-                raise CommandRefused(f"{label} refused: no job loaded (load a job first)")
+            refused = self._no_job_to_start()
+            if refused:
+                raise CommandRefused(f"{label} refused: {refused}")
             if self.machine.mode == Mode.MANUAL:
                 raise CommandRefused(f"{label} refused: unit mode is Manual")
         if cmd in (Command.START, Command.UNHOLD, Command.UNSUSPEND) and state in (
@@ -536,6 +537,23 @@ class Supervisor:
         with self._cv:
             self._cv.notify_all()
         return f"{label} accepted: state is {new.label}"
+
+    def _no_job_to_start(self) -> str | None:
+        """Why Start has no job to run, in words that say what to do next; None when it has one."""
+        job = self.job
+        if job is not None and job.phase == "rejected":
+            return (f"job {job.id} ({job.spec.name!r}) was rejected ({job.rejected}); load a job again "
+                    "(`cellctl ctl load ...`)")
+        if job is not None and job.phase == "complete":
+            return f"job {job.id} ({job.spec.name!r}) is complete; load the next job (`cellctl ctl load ...`)"
+        if job is None:
+            last = self.journal.jobs(limit=1)
+            if last and last[0].status == "aborted":
+                # an aborted job goes on only by an operator's explicit choice after a restart
+                return (f"no job loaded: job {last[0].id} ({last[0].name!r}) was aborted and cellctl has restarted "
+                        f"since; `cellctl ctl resume job={last[0].id}` reopens it, or load a new job")
+            return "no job loaded (load a job first)"
+        return None
 
     def _after_fresh_reading(self, check: Callable[[], tuple[str, str] | None]) -> tuple[str, str] | None:
         """``check()``; when it refuses, once more on a reading taken after the command arrived (the
@@ -602,8 +620,8 @@ class Supervisor:
         for c in spec.captures:
             if not self.ctx.resolve(c).exists():
                 raise CommandRefused(f"Load refused: capture {c!r} does not exist")
-        if spec.plan is not None and not self.ctx.resolve(spec.plan).is_file():
-            raise CommandRefused(f"Load refused: plan {spec.plan!r} does not exist")
+        if spec.plan is not None:
+            self._check_plan_file(spec.plan, reach=False)
         if self.job is not None and self.job.phase not in ("complete", "rejected"):
             self.journal.set_status(self.job.id, "stopped", f"job replaced by a new job {spec.name!r}")
         job_id = self.journal.create_job(self.config.cell.id, spec.name, spec.to_dict())
@@ -637,7 +655,7 @@ class Supervisor:
             raise CommandRefused("decide refused: no job loaded")
         seq, decision = args.get("tile"), args.get("decision")
         if not isinstance(seq, int) or isinstance(seq, bool):
-            raise CommandRefused("decide: 'tile' must be the tile's sequence number (an integer)")
+            raise CommandRefused("decide: 'tile' must be the tile's number as plan.png and status show it (an integer)")
         if decision not in ("refire", "skip"):
             raise CommandRefused("decide: 'decision' must be 'refire' or 'skip'")
         rec = {t.seq: t for t in self.journal.tiles(self.job.id)}.get(seq)
@@ -700,11 +718,11 @@ class Supervisor:
 
     def _mirror(self, seq: int, state: str) -> None:
         job = self.job
-        if job is None or seq >= len(job.tile_states):
+        if job is None or not 1 <= seq <= len(job.tile_states):
             return
         with self._tiles_lock:
-            old = job.tile_states[seq]
-            job.tile_states[seq] = state
+            old = job.tile_states[seq - 1]
+            job.tile_states[seq - 1] = state
             job.counts[old] = job.counts.get(old, 1) - 1
             if job.counts[old] <= 0:
                 del job.counts[old]
@@ -1026,19 +1044,38 @@ class Supervisor:
             self._await_reaction(blocked[0], f"interlock check: {blocked[1]}")
         self.journal.event(self.job.id if self.job else None, "note", "interlocks OK")
 
+    def _check_plan_file(self, name: str, reach: bool) -> Plan:
+        """A plan file, checked as a fresh plan is: schema, this cell's laser, the workspace and, with
+        ``reach``, the robot's own reach check for every pose. Raises CommandRefused naming the tile."""
+        from cellctl.planning.checks import check_plan_for
+
+        path = self.ctx.resolve(name)
+        if not path.is_file():
+            raise CommandRefused(f"Load refused: plan {name!r} does not exist")
+        try:
+            plan = load_plan(path)
+            check_plan_for(plan, self.config, self.devices.robot.check_reachable if reach else None, str(path))
+        except PlanError as exc:
+            raise CommandRefused(f"Load refused: {exc}") from None
+        return plan
+
     def _load_plan_file(self) -> None:
-        """A plan made earlier (``cellctl plan``) instead of scanning: validated like any plan.json."""
+        """A plan made earlier (``cellctl plan``) instead of scanning: checked as a fresh plan is,
+        the robot's reach included, before any tile fires."""
         job = self.job
         assert job is not None and job.spec.plan is not None
         self._checkpoint()
-        path = self.ctx.resolve(job.spec.plan)
+        self._robot_ok(self.devices.robot.read_state())  # a stopped robot calls every pose unreachable
         try:
-            plan = load_plan(path)
-            if not plan.tiles:
-                raise PlanError(f"{path}: the plan has no tiles")
-        except PlanError as exc:
-            self._refuse_plan(str(exc))
-        self._store_plan(plan, {"plan.json": str(path)})
+            plan = self._check_plan_file(job.spec.plan, reach=True)
+        except CommandRefused as exc:
+            self._refuse_plan(str(exc).removeprefix("Load refused: "))
+        from cellctl.planning.outputs import write_plan_files
+
+        # the operator approves it on its picture, numbered as the journal will number its tiles
+        files = write_plan_files(plan, self.job_dir(), self.config, title=f"Plan file {Path(job.spec.plan).name} "
+                                 f"for job {job.spec.name} ({job.id})")
+        self._store_plan(plan, {"source": str(self.ctx.resolve(job.spec.plan)), **{k: str(v) for k, v in files.items()}})
 
     def _refuse_plan(self, why: str) -> None:
         job = self.job
@@ -1201,7 +1238,7 @@ class Supervisor:
                     self._await_decisions()
                     continue
                 t0 = time.perf_counter()
-                if self._execute_tile(rec.seq, tiles[rec.seq]):
+                if self._execute_tile(rec.seq, tiles[rec.seq - 1]):
                     job.tile_seconds.append(time.perf_counter() - t0)
                     self._emit("progress", self.progress())
                     break
@@ -1275,9 +1312,9 @@ class Supervisor:
 
     def _tile_state(self, seq: int) -> str | None:
         job = self.job
-        if job is None or seq >= len(job.tile_states):
+        if job is None or not 1 <= seq <= len(job.tile_states):
             return None
-        return job.tile_states[seq]
+        return job.tile_states[seq - 1]
 
     def _gate(self, pose: Sequence[float]) -> tuple[str, str] | None:
         """(cause, why) emission must not start now, from fresh device readings, or None."""

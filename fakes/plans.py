@@ -36,9 +36,10 @@ def write_grid_plan(path: str | Path, rows: int, cols: int, **kw) -> Path:
 
 
 def nearest_tile(plan: Plan, pose, tolerance: float = 0.002) -> int | None:
-    """Sequence number of the first tile whose pose is within ``tolerance`` metres of ``pose``."""
+    """Number (from 1, as the journal counts) of the first tile whose pose is within ``tolerance``
+    metres of ``pose``."""
     best, best_d = None, tolerance
-    for seq, t in enumerate(plan.tiles):
+    for seq, t in enumerate(plan.tiles, start=1):
         d = sum((a - b) ** 2 for a, b in zip(t.pose[:3], pose[:3])) ** 0.5
         if d <= best_d:
             best, best_d = seq, d

@@ -40,6 +40,25 @@ def resolve_path(loaded: LoadedConfig, path: str) -> Path:
     return p if p.is_absolute() else loaded.base_dir / p
 
 
+ZENOH_FILE_KEYS = ("transport/link/tls/root_ca_certificate", "transport/link/tls/listen_private_key",
+                   "transport/link/tls/listen_certificate", "transport/link/tls/connect_private_key",
+                   "transport/link/tls/connect_certificate", "transport/auth/usrpwd/dictionary_file")
+
+
+def files_named(path: Path) -> list[tuple[str, Path, str]]:
+    """(key, path, what) for the certificates, keys and password dictionary a Zenoh config names."""
+    conf = _load_file(path)
+    out = []
+    for key in ZENOH_FILE_KEYS:
+        try:
+            value = _get(conf, key)
+        except Exception:  # a key this zenoh does not know: nothing named there
+            continue
+        if isinstance(value, str) and value:
+            out.append((f"{path}: {key}", Path(os.path.expanduser(value)), "file"))
+    return out
+
+
 def daemon_config(loaded: LoadedConfig) -> tuple[zenoh.Config, str]:
     """The daemon's Zenoh config and a description of where it came from, for errors and logs."""
     hmi: HmiSection = loaded.config.hmi

@@ -3,6 +3,9 @@
 plan.json (schema ``cellctl.plan/1``) is what the robot executes and what an operator approves, so
 loading one validates everything a bad file could get wrong and names the key that is wrong.
 
+Tiles are numbered 1, 2, ... in execution order (every pass): that number is what plan.png labels,
+what the journal, status and events call ``#n``, and what `decide tile=n` takes.
+
 Tile convention: ``pose`` is the laser tool frame in the robot base frame as a UR pose (origin at
 the operation point, z along the beam, x and y along the tile's edges); the tile is the square of
 side ``size`` centred at ``origin + focal_length * z`` in the plane of x and y; ``clip``, where
@@ -73,9 +76,9 @@ class Plan:
 
     def to_json(self) -> dict[str, Any]:
         tiles = []
-        for t in self.tiles:
+        for number, t in enumerate(self.tiles, start=1):
             d = {
-                "id": t.id, "row": t.row, "col": t.col, "pass": t.pass_, "size": _r(t.size),
+                "number": number, "id": t.id, "row": t.row, "col": t.col, "pass": t.pass_, "size": _r(t.size),
                 "waypoint": _rl(t.waypoint), "normal": _rl(t.normal, 9), "pose": _rl(t.pose, 9),
                 "focus_offset": _r(t.focus_offset), "focus_error": _r(t.focus_error), "area": _r(t.area, 9),
             }
@@ -158,6 +161,10 @@ def plan_from_json(data: Any, source: str = "plan.json") -> Plan:
         tid = _need(t, "id", w)
         if not isinstance(tid, str) or not tid:
             raise PlanError(f"{w}.id: must be a non-empty string")
+        number = t.get("number", i + 1)
+        if number != i + 1 or isinstance(number, bool):
+            raise PlanError(f"{w}.number: tiles are numbered 1, 2, ... in execution order; expected {i + 1}, "
+                            f"got {number!r}")
         pass_ = int(_num(_need(t, "pass", w), f"{w}.pass"))
         if (tid, pass_) in seen:
             raise PlanError(f"{w}: tile {tid!r} appears twice in pass {pass_}")

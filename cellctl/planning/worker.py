@@ -116,6 +116,7 @@ class PlanWorker:
         while True:
             if not keep_going():
                 self.kill()
+                self.start()  # a fresh worker imports while the cell recovers: the next plan finds it warm
                 raise Interrupted("planning interrupted")
             if time.monotonic() > deadline:
                 self.kill()

@@ -57,7 +57,7 @@ def test_trip_cuts_emission_first_then_stops_the_robot(sim_cell, grid):
         f = cell.supervisor.faults[0]
         assert f["cause"] == "door_closed" and set(f["causes"]) == {"door_closed", "door_locked"}
         assert 0 <= f["to_emission_off_s"] <= f["to_robot_stop_s"] < 0.05
-        assert f["tile"] == 1
+        assert f["tile"] == 2, "the second tile (numbered from 1, as plan.png shows) was firing"
         faults = [e for e in cell.journal.events(cell.supervisor.job.id) if e.kind == "fault"]
         assert len(faults) == 1 and faults[0].data["reaction"] == "suspend"
 
@@ -75,13 +75,13 @@ def test_resume_only_by_operator_command_with_interlocks_ok(sim_cell, grid):
         time.sleep(0.3)
         assert sup.machine.state == State.SUSPENDED, "nothing resumes by itself"
         doubt = [t.seq for t in cell.journal.tiles(sup.job.id) if t.state == "in_doubt"]
-        assert doubt == [0]
+        assert doubt == [1]
         cell.command("unsuspend")
         assert wait_for(lambda: sup.job.phase == "decisions", 5)
         time.sleep(0.1)
         assert sup.machine.state == State.EXECUTE and len(world.devices["laser"].shots) == 1, \
             "no tile fires while one is in doubt"
-        cell.command("decide", tile=0, decision="skip")
+        cell.command("decide", tile=1, decision="skip")
         assert cell.wait(lambda s: s == State.COMPLETE, 10)
         assert cell.journal.tile_counts(sup.job.id) == {"done": 7, "skipped": 1}
 
@@ -98,7 +98,7 @@ def test_reactions_come_from_the_config(sim_cell, grid):
         assert wait_for(lambda: not world.devices["enclosure"].faults.active("fume_fail"), 5)
         cell.command("clear")
         assert cell.wait(lambda s: s == State.STOPPED, 5)
-        cell.command("decide", tile=0, decision="skip")
+        cell.command("decide", tile=1, decision="skip")
         start_job_again(cell)
         firing(cell, 2)
         world.inject("estop")
@@ -126,14 +126,14 @@ def test_estop_aborts_clear_is_refused_while_pressed_then_clear_reset_start_resu
         world.devices["enclosure"].faults.clear("estop")
         cell.command("clear")
         assert cell.wait(lambda s: s == State.STOPPED, 5)
-        cell.command("decide", tile=1, decision="refire")
+        cell.command("decide", tile=2, decision="refire")
         start_job_again(cell)
         assert cell.wait(lambda s: s == State.COMPLETE, 10)
         per_tile = {}
         for s in laser.shots:
             seq = nearest_tile(sup.job.plan, s.pose)
             per_tile[seq] = per_tile.get(seq, 0) + 1
-        assert per_tile == {0: 1, 1: 2, **{k: 1 for k in range(2, 8)}}
+        assert per_tile == {1: 1, 2: 2, **{k: 1 for k in range(3, 9)}}
         assert cell.journal.tile_counts(sup.job.id) == {"done": 8}
         assert {t.seq: t.fired for t in cell.journal.tiles(sup.job.id)} == per_tile
 
@@ -214,7 +214,7 @@ def test_hung_cellctl_leaves_the_laser_disabled_and_the_robot_stopped(sim_cell, 
 
 
 def test_watchdog_stops_a_moving_robot_when_kicks_stop(sim_cell, tmp_path):
-    far = str(write_grid_plan(tmp_path / "far.json", 1, 2, tile_size=0.3, overlap=0.0))
+    far = str(write_grid_plan(tmp_path / "far.json", 1, 2, overlap=-0.25))  # tiles 0.3 m apart
     with sim_cell("sim.time_scale=1", "limits.speed=0.1") as cell:
         sup, world = cell.supervisor, cell.world()
         robot = world.devices["robot"]
@@ -272,7 +272,7 @@ def test_no_exception_escapes_and_the_laser_goes_off(sim_cell, grid):
         assert not laser.emitting()
         assert sup._thread.is_alive() and sup.monitor.thread.is_alive()
         assert any("KeyError" in e for e in sup.internal_errors)
-        assert cell.journal.tile_state(sup.job.id, 1) == "in_doubt"
+        assert cell.journal.tile_state(sup.job.id, 2) == "in_doubt"
         # a listener that raises, and a command handler that raises, are contained too
         sup.subscribe(lambda kind, data: 1 / 0)
         sup._cmd_mode = lambda args: {}["nope"]
