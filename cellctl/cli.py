@@ -162,7 +162,7 @@ def _list_written(console, out: Path, since: float) -> None:
     for path in sorted(out.iterdir()):
         if path.is_file() and path.stat().st_mtime >= since and not path.name.endswith(("-wal", "-shm")):
             what = WRITTEN.get(path.name)
-            console.print(f"wrote {path}" + (f"  ({what})" if what else ""))
+            console.print(f"wrote {path}" + (f"  ({what})" if what else ""), soft_wrap=True, highlight=False)
 
 
 def _sim_faults(args: argparse.Namespace) -> int:

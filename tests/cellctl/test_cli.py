@@ -45,6 +45,28 @@ def test_config_check_prints_resolved_config(sim_config_path, capsys):
     assert "OK" in out and "tile_size = 0.04" in out
 
 
+def test_config_check_names_every_missing_file(repo_root, capsys):
+    """The example cell names a Zenoh config and a serial port this machine does not have."""
+    assert main(["config", "check", str(repo_root / "config" / "cell.example.toml")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1
+    assert "hmi.zenoh_config: Zenoh config file /etc/cellctl/zenoh.json5 does not exist" in err[0]
+    assert "devices.laser_source: serial port /dev/ttyUSB0 does not exist" in err[0]
+    assert main(["config", "check", "--no-files", str(repo_root / "config" / "cell.example.toml")]) == 0
+
+
+def test_config_check_looks_inside_the_zenoh_config(repo_root, tmp_path, capsys):
+    cfg = tmp_path / "cell.toml"
+    text = (repo_root / "config" / "cell.example.toml").read_text()
+    zenoh = tmp_path / "zenoh.json5"
+    zenoh.write_text((repo_root / "config" / "zenoh-cell.example.json5").read_text())
+    cfg.write_text(text.replace('zenoh_config = "/etc/cellctl/zenoh.json5"', f'zenoh_config = "{zenoh}"'))
+    assert main(["config", "check", str(cfg)]) == 2
+    err = capsys.readouterr().err
+    assert "transport/link/tls/root_ca_certificate: file /etc/cellctl/tls/plant-ca.pem does not exist" in err
+    assert "transport/auth/usrpwd/dictionary_file: file /etc/cellctl/zenoh-users.txt does not exist" in err
+
+
 def test_config_check_bad_file(tmp_path, capsys):
     p = tmp_path / "bad.toml"
     p.write_text("[cell]\nid = 'x'\n")

@@ -123,3 +123,27 @@ def test_paths_on_the_command_line_are_the_working_directory_s(tmp_path, monkeyp
     shown = capsys.readouterr().out
     job = json.loads((tmp_path / "sub" / "out" / "report.json").read_text())["job"]
     assert job in shown.replace("\n", "")
+
+
+def test_after_a_restart_an_aborted_job_waits_for_resume(sim_cell, tmp_path):
+    path = grid_plan(1, 3).save(tmp_path / "plan.json")
+    with sim_cell(SLOW) as cell:
+        sup = cell.supervisor
+        assert load(cell, path)["ok"]
+        job = sup.job.id
+        cell.command("start")
+        assert wait_for(lambda: sup.progress().get("tile", 0) >= 1, 10)
+        cell.command("abort")
+        assert cell.wait(lambda s: s == State.ABORTED, 5)
+    with sim_cell(SLOW) as cell:  # the same journal: cellctl restarted
+        sup = cell.supervisor
+        assert sup.job is None, "an aborted job is not reopened by itself"
+        assert sup.machine.state == State.STOPPED
+        cell.command("reset")
+        assert cell.wait(lambda s: s == State.IDLE, 5)
+        reply = sup.run_command("start")
+        assert not reply["ok"] and f"resume job={job}" in reply["error"] and "aborted" in reply["error"]
+        cell.command("resume", job=job)
+        cell.command("start")
+        assert cell.wait(lambda s: s == State.COMPLETE, 20)
+        assert cell.journal.tile_counts(job) == {"done": 3}
