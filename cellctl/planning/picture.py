@@ -299,11 +299,15 @@ def draw_plan_3d(plan: Plan, path: str | Path, cloud: np.ndarray | None = None) 
     def px(q: np.ndarray) -> list[tuple[float, float]]:
         return [(cx + a * scale, cy - b * scale) for a, b, _ in q]
 
-    img = Image.new("RGB", (W, H), "white")
+    canvas = np.full((H, W, 3), 255, dtype=np.uint8)
+    if sel is not None:  # the cloud as grey pixels, set all at once
+        q = p2(sel)
+        cols = np.round(cx + q[:, 0] * scale).astype(int)
+        rows = np.round(cy - q[:, 1] * scale).astype(int)
+        ok = (cols >= 0) & (cols < W) & (rows >= 0) & (rows < H)
+        canvas[rows[ok], cols[ok]] = 85
+    img = Image.fromarray(canvas)
     draw = ImageDraw.Draw(img, "RGBA")
-    if sel is not None:
-        for x, y in px(p2(sel)):
-            draw.point((x, y), fill=(85, 85, 85))
     count = max(len(tiles) - 1, 1)
     labels = tile_labels(plan)
     a2, b2 = p2(ops), p2(ops + beams)
