@@ -28,7 +28,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from fakes.protocol_cell import ProtocolCell, protocol_config, ready_for_laser  # noqa: E402
+from fakes.protocol_cell import ProtocolCell, protocol_config, ready_for_laser
 
 
 def summary(ms: list[float]) -> dict[str, float]:

@@ -17,11 +17,12 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from benches.reference import reference_perceive  # noqa: E402
-from cellctl import geometry, log  # noqa: E402
-from cellctl.config import load_config  # noqa: E402
-from cellctl.perception.pipeline import perceive  # noqa: E402
-from fakes.scenes import make_scene, scene_capture  # noqa: E402
+from benches.reference import reference_perceive
+from cellctl import log
+from cellctl.config import load_config
+from cellctl.core import geometry
+from cellctl.perception.pipeline import perceive
+from fakes.scenes import make_scene, scene_capture
 
 
 def capture(scene_name: str, w: int, h: int, noise: float = 0.0005, view: int = 0, views: int = 1, seed: int = 0):

@@ -15,14 +15,15 @@ from shapely.geometry import box
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from benches.reference import reference_plan  # noqa: E402
-from cellctl import geometry, log  # noqa: E402
-from cellctl.config import load_config  # noqa: E402
-from cellctl.perception.pipeline import perceive  # noqa: E402
-from cellctl.perception.surface import Surface  # noqa: E402
-from cellctl.planning.planner import PlanParams, plan_surface  # noqa: E402
-from fakes.plan_score import score  # noqa: E402
-from fakes.scenes import Cylinder, Scene, fixture_pose, make_scene, render  # noqa: E402
+from benches.reference import reference_plan
+from cellctl import log
+from cellctl.config import load_config
+from cellctl.core import geometry
+from cellctl.perception.pipeline import perceive
+from cellctl.perception.surface import Surface
+from cellctl.planning.planner import PlanParams, plan_surface
+from fakes.plan_score import score
+from fakes.scenes import Cylinder, Scene, fixture_pose, make_scene, render
 
 SCENES = ["bent_coupon", "rotated_coupon", "saddle_panel", "steep_bend", "holes_panel", "l_panel", "ripple_coupon"]
 

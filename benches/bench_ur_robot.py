@@ -21,9 +21,9 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from cellctl import log as cellctl_log  # noqa: E402
-from cellctl.config import load_config  # noqa: E402
-from drivers.registry import DriverContext, open_device  # noqa: E402
+from cellctl import log as cellctl_log
+from cellctl.config import load_config
+from drivers.registry import DriverContext, open_device
 
 
 def _stats(xs: list[float]) -> tuple[float, float]:

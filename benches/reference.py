@@ -16,9 +16,9 @@ from collections import deque
 import numpy as np
 from scipy.spatial import cKDTree
 
-from cellctl import geometry
+from cellctl.core import geometry
+from cellctl.core.types import Capture
 from cellctl.planning.plan import Plan, Tile
-from drivers.base import Capture
 
 
 def reference_segment(capture: Capture, prompt: tuple[int, int] | None = None, radius: float = 0.003) -> np.ndarray:

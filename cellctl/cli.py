@@ -8,10 +8,11 @@ import json
 import os
 import sys
 import time
+from collections.abc import Callable
+from datetime import UTC
 from pathlib import Path
-from typing import Callable
 
-from drivers.base import CellError
+from cellctl.core.errors import CellError
 
 Handler = Callable[[argparse.Namespace], int]
 
@@ -321,9 +322,9 @@ def cmd_journal_show(args: argparse.Namespace) -> int:
 
 
 def _ts(t: float) -> str:
-    from datetime import datetime, timezone
+    from datetime import datetime
 
-    return datetime.fromtimestamp(t, timezone.utc).strftime("%Y-%m-%d %H:%M:%S.%f")[:-3]
+    return datetime.fromtimestamp(t, UTC).strftime("%Y-%m-%d %H:%M:%S.%f")[:-3]
 
 
 def cmd_run(args: argparse.Namespace) -> int:

@@ -9,14 +9,22 @@ from __future__ import annotations
 import copy
 import os
 import tomllib
+from collections.abc import Iterable
 from pathlib import Path
-from typing import Any, Iterable, Literal
+from typing import Any, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationError,
+    field_validator,
+    model_validator,
+)
 
-from cellctl import geometry
-from drivers.base import ConfigError
+from cellctl.core import geometry
+from cellctl.core.errors import ConfigError
 
 
 class Section(BaseModel):

@@ -21,9 +21,9 @@ from typing import Any
 
 from cellctl import log
 from cellctl.config import LoadedConfig
+from cellctl.core.errors import CellError
 from cellctl.journal import Journal
 from cellctl.notify import Notifier, watchdog_interval
-from drivers.base import CellError
 
 _log = log.get(__name__)
 

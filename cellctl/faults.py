@@ -37,15 +37,16 @@ from __future__ import annotations
 import importlib
 import json
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Literal
+from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from cellctl import log
 from cellctl.config import LoadedConfig, format_error, read_toml
-from drivers.base import CellError, ConfigError
+from cellctl.core.errors import CellError, ConfigError
 
 _log = log.get(__name__)
 

@@ -17,12 +17,13 @@ from __future__ import annotations
 
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 from cellctl import log
+from cellctl.core.errors import CellError, DeviceTimeout
+from cellctl.core.types import InterlockReading
 from cellctl.machine import State
-from drivers.base import CellError, DeviceTimeout, InterlockReading
 
 _log = log.get(__name__)
 

@@ -18,11 +18,12 @@ import secrets
 import sqlite3
 import threading
 import time
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterable, Iterator
+from typing import Any
 
-from drivers.base import CellError
+from cellctl.core.errors import CellError
 
 SCHEMA_VERSION = 2  # 2: tiles are numbered from 1 (the number plan.png shows), 1 counted from 0
 

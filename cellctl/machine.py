@@ -8,13 +8,13 @@ read, tested and drawn on its own, and the ``transitions`` library enforces it a
 from __future__ import annotations
 
 import threading
+from collections.abc import Callable
 from enum import IntEnum
-from typing import Callable
 
 from transitions import MachineError
 from transitions.extensions import LockedMachine
 
-from drivers.base import CommandRefused
+from cellctl.core.errors import CommandRefused
 
 
 class State(IntEnum):

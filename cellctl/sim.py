@@ -14,10 +14,10 @@ from typing import Any
 
 from cellctl import log
 from cellctl.config import LoadedConfig
+from cellctl.core.errors import CellError
 from cellctl.journal import Journal
 from cellctl.machine import State
 from cellctl.supervisor import Supervisor
-from drivers.base import CellError
 
 _log = log.get(__name__)
 

@@ -31,7 +31,7 @@ from pathlib import Path
 from typing import Any
 
 from cellctl import log
-from drivers.base import CellError, DeviceUnavailable
+from cellctl.core.errors import CellError, DeviceUnavailable
 
 _log = log.get(__name__)
 
@@ -113,7 +113,7 @@ class WorldServer:
         while not self._stop.is_set():
             try:
                 sock, _ = self._sock.accept()
-            except socket.timeout:
+            except TimeoutError:
                 continue
             except OSError:
                 return

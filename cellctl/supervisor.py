@@ -26,19 +26,17 @@ import queue
 import threading
 import time
 import traceback
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any
 
 import numpy as np
 
-from cellctl import geometry, log
+from cellctl import log
 from cellctl.config import LoadedConfig
-from cellctl.interlocks import LINK_CAUSES, SEVERITY, InterlockMonitor, Trip
-from cellctl.journal import Journal
-from cellctl.machine import Command, Mode, PackMLMachine, State
-from cellctl.planning.plan import Plan, load_plan, plan_from_json
-from drivers.base import (
+from cellctl.core import geometry
+from cellctl.core.errors import (
     CaptureError,
     CellError,
     CommandRefused,
@@ -47,6 +45,10 @@ from drivers.base import (
     DeviceTimeout,
     PlanError,
 )
+from cellctl.interlocks import LINK_CAUSES, SEVERITY, InterlockMonitor, Trip
+from cellctl.journal import Journal
+from cellctl.machine import Command, Mode, PackMLMachine, State
+from cellctl.planning.plan import Plan, load_plan, plan_from_json
 from drivers.registry import DriverContext, open_device
 
 _log = log.get(__name__)
@@ -1151,7 +1153,7 @@ class Supervisor:
         prompts = list(job.spec.prompts) if job.spec.prompts else [self.config.camera.prompt] * len(captures)
         req = PlanRequest(captures=list(captures), config=self.config, prompts=prompts, out_dir=str(self.job_dir()),
                           title=f"Plan for job {job.spec.name} ({job.id})")
-        going = lambda: not self._shutdown.is_set() and self.machine.state not in (  # noqa: E731
+        going = lambda: not self._shutdown.is_set() and self.machine.state not in (
             State.STOPPING, State.STOPPED, State.ABORTING, State.ABORTED)
         try:
             result = self.planner.run(req, going)

@@ -13,7 +13,8 @@ from typing import Any
 
 import numpy as np
 
-from drivers.base import Capture, CaptureError, CameraIntrinsics
+from cellctl.core.errors import CaptureError
+from cellctl.core.types import CameraIntrinsics, Capture
 
 CAMERA_KEYS = ("width", "height", "fx", "fy", "ppx", "ppy", "depth_scale", "T_base_camera")
 

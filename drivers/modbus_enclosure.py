@@ -13,10 +13,11 @@ from __future__ import annotations
 import threading
 import time
 
+import structlog
 from pydantic import Field, model_validator
 
-from cellctl import log
-from drivers.base import INTERLOCK_INPUTS, DeviceError, InterlockReading
+from cellctl.core.errors import DeviceError
+from cellctl.core.types import INTERLOCK_INPUTS, InterlockReading
 from drivers.modbus_link import LinkOptions, ModbusIO, ModbusLink
 from drivers.modbus_map import (
     MapModel,
@@ -28,7 +29,7 @@ from drivers.modbus_map import (
     to_registers,
 )
 
-_log = log.get(__name__)
+_log = structlog.get_logger(__name__)
 
 
 def _di(address: int) -> Signal:

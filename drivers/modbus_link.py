@@ -21,18 +21,24 @@ import asyncio
 import concurrent.futures
 import threading
 import time
+from collections.abc import Awaitable, Callable, Sequence
 from contextlib import suppress
-from typing import Any, Awaitable, Callable, Sequence, TypeVar
+from typing import Any, TypeVar
 
+import structlog
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from cellctl import log
-from drivers.base import DeviceError, DeviceTimeout, DeviceUnavailable, ProtocolError
+from cellctl.core.errors import (
+    DeviceError,
+    DeviceTimeout,
+    DeviceUnavailable,
+    ProtocolError,
+)
 from drivers.modbus_map import BIT_TABLES, EXCEPTION_NAMES, Image, Span, WordOrder
 from drivers.registry import require
 
 T = TypeVar("T")
-_log = log.get(__name__)
+_log = structlog.get_logger(__name__)
 
 
 class LinkOptions(BaseModel):
@@ -83,7 +89,7 @@ class ModbusIO:
         where = f"{what} at {link.host}:{link.port} unit {link.unit}"
         try:
             response = await asyncio.wait_for(request(), link.options.timeout)
-        except asyncio.TimeoutError:
+        except TimeoutError:
             raise DeviceTimeout(f"no reply to {where} within {link.options.timeout * 1000:.0f} ms", device=link.device) from None
         except link.errors.ConnectionException as exc:
             raise DeviceUnavailable(f"{where}: connection lost ({exc})", device=link.device) from None
@@ -283,7 +289,7 @@ class ModbusLink:
             t0 = time.monotonic()
             try:
                 up = await asyncio.wait_for(client.connect(), self.options.connect_timeout)
-            except asyncio.TimeoutError:
+            except TimeoutError:
                 up = False
             if not up:
                 client.close()

@@ -16,16 +16,11 @@ from __future__ import annotations
 import asyncio
 import time
 
+import structlog
 from pydantic import Field, field_validator, model_validator
 
-from cellctl import log
-from drivers.base import (
-    DeviceError,
-    DeviceFault,
-    DeviceTimeout,
-    LaserState,
-    TilePattern,
-)
+from cellctl.core.errors import DeviceError, DeviceFault, DeviceTimeout
+from cellctl.core.types import LaserState, TilePattern
 from drivers.modbus_link import LinkOptions, ModbusIO, ModbusLink
 from drivers.modbus_map import (
     Image,
@@ -37,7 +32,7 @@ from drivers.modbus_map import (
     to_registers,
 )
 
-_log = log.get(__name__)
+_log = structlog.get_logger(__name__)
 
 
 def _hr(address: int, type_: str = "uint16") -> Number:
@@ -339,7 +334,7 @@ class ModbusScanHead:
         o, r, b = self.options, self.options.registers, self.options.status_bits
         word = int(image.number(r.status, o.word_order))
         code = int(image.number(r.fault_code, o.word_order))
-        bit = lambda n: bool((word >> n) & 1)  # noqa: E731
+        bit = lambda n: bool((word >> n) & 1)
         fault = None
         if code or bit(b.fault):
             fault = f"E{code} {o.fault_codes.get(code, 'unknown fault code')}"

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import time
 
-from drivers.base import SourceState
+from cellctl.core.types import SourceState
 
 
 class NoLaserSource:

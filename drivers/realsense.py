@@ -18,22 +18,21 @@ from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
+import structlog
 from pydantic import BaseModel, ConfigDict, Field
 
-from cellctl import log
-from drivers.base import (
-    CameraIntrinsics,
-    CellError,
-    Capture,
+from cellctl.core.errors import (
     CaptureError,
+    CellError,
     ConfigError,
     DeviceTimeout,
     DeviceUnavailable,
 )
+from cellctl.core.types import CameraIntrinsics, Capture
 from drivers.capture_folder import parse_T, read_json_object
 from drivers.registry import require
 
-_log = log.get(__name__)
+_log = structlog.get_logger(__name__)
 
 RECORDING_SUFFIXES = (".db3", ".bag")
 _POLL_S = 0.05  # slice of a capture's wait, so the end of a recording is noticed without the full timeout

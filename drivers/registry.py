@@ -10,15 +10,16 @@ reached the same way, through ``fake://``; nothing in the runtime imports ``fake
 from __future__ import annotations
 
 import importlib
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import ModuleType
-from typing import TYPE_CHECKING, Any, Mapping
+from typing import TYPE_CHECKING, Any
 from urllib.parse import parse_qsl, unquote, urlsplit
 
 from pydantic import BaseModel, ValidationError
 
-from drivers.base import ConfigError, DeviceUnavailable
+from cellctl.core.errors import ConfigError, DeviceUnavailable
 
 if TYPE_CHECKING:
     from cellctl.config import CellConfig

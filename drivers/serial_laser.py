@@ -21,23 +21,24 @@ import string
 import termios
 import threading
 import time
+from collections.abc import Iterator
 from contextlib import contextmanager
-from typing import Any, Iterator, Literal
+from typing import Any, Literal
 
+import structlog
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
-from cellctl import log
-from drivers.base import (
+from cellctl.core.errors import (
     DeviceError,
     DeviceFault,
     DeviceTimeout,
     DeviceUnavailable,
     ProtocolError,
-    SourceState,
 )
+from cellctl.core.types import SourceState
 from drivers.registry import require
 
-_log = log.get(__name__)
+_log = structlog.get_logger(__name__)
 
 
 class _Model(BaseModel):
@@ -311,7 +312,7 @@ class SerialLaserSource:
         if port is not None:
             try:
                 port.close()
-            except Exception:  # noqa: BLE001 - a port that fails to close is gone either way
+            except Exception:
                 pass
         if why is not None:
             if self._why_down is None:

@@ -37,24 +37,24 @@ import re
 import socket
 import threading
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any, Literal, Sequence
+from typing import Any, Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from structlog import get_logger
 
-from cellctl import geometry
-from cellctl.log import get as get_logger
-from drivers.base import (
+from cellctl.core import geometry
+from cellctl.core.errors import (
     CellError,
     ConfigError,
     DeviceFault,
     DeviceTimeout,
     DeviceUnavailable,
-    Pose,
-    RobotState,
     Unreachable,
 )
+from cellctl.core.types import Pose, RobotState
 from drivers.registry import DriverContext, DriverURL, require
 
 log = get_logger(__name__)
@@ -307,7 +307,7 @@ class _Executor:
                 continue
             try:
                 future.set_result(fn(*args))
-            except BaseException as exc:  # noqa: BLE001 - handed to the caller
+            except BaseException as exc:
                 future.set_exception(exc)
             if self.wedged_since is not None:
                 log.warning("ur_robot.stuck_call_returned", after_s=round(time.monotonic() - self.wedged_since, 1))

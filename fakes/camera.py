@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from drivers.base import Capture, CaptureError, DeviceTimeout
+from cellctl.core.errors import CaptureError, DeviceTimeout
+from cellctl.core.types import Capture
 from fakes.scenes import L515_DEPTH_SCALE, intrinsics_for, render
 from fakes.world import Faults, SimWorld
 

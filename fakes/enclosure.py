@@ -11,7 +11,8 @@ import time
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from drivers.base import INTERLOCK_INPUTS, DeviceUnavailable, InterlockReading
+from cellctl.core.errors import DeviceUnavailable
+from cellctl.core.types import INTERLOCK_INPUTS, InterlockReading
 from fakes.world import Faults, SimWorld
 
 # fault kind -> the inputs it breaks

@@ -12,7 +12,8 @@ import time
 from dataclasses import dataclass, field
 from typing import Any
 
-from drivers.base import DeviceFault, DeviceTimeout, LaserState, SourceState, TilePattern
+from cellctl.core.errors import DeviceFault, DeviceTimeout
+from cellctl.core.types import LaserState, SourceState, TilePattern
 from fakes.world import Faults, SimWorld
 
 LASER_FAULTS = ("laser_fault", "laser_no_reply")

@@ -26,14 +26,16 @@ import math
 import threading
 import time
 from collections import deque
+from collections.abc import Callable, Sequence
 from contextlib import suppress
 from dataclasses import dataclass, field
-from typing import Any, Callable, Sequence
+from typing import Any
 
 from pydantic import ValidationError
 
 from cellctl import log
-from drivers.base import INTERLOCK_INPUTS, CellError, ConfigError, TilePattern
+from cellctl.core.errors import CellError, ConfigError
+from cellctl.core.types import INTERLOCK_INPUTS, TilePattern
 from drivers.modbus_enclosure import EnclosureOutputs, ModbusEnclosureOptions
 from drivers.modbus_link import run_loop
 from drivers.modbus_map import BIT_TABLES, Number, Signal, from_registers, to_registers

@@ -15,7 +15,7 @@ import shapely
 from matplotlib.path import Path as MplPath
 from scipy.spatial import cKDTree
 
-from cellctl import geometry
+from cellctl.core import geometry
 from cellctl.planning.plan import Plan
 from fakes.scenes import Scene
 

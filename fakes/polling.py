@@ -4,7 +4,8 @@ callbacks, so a caller waits until what it looks for is true."""
 from __future__ import annotations
 
 import time
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 
 def wait_for(pred: Callable[[], Any], timeout: float = 10.0, step: float = 0.001) -> bool:

@@ -9,12 +9,13 @@ from __future__ import annotations
 
 import threading
 import time
+from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any, Callable, Iterable, Iterator
+from typing import Any
 
 from cellctl.config import CellConfig, load_config
-from drivers.base import DeviceError
+from cellctl.core.errors import DeviceError
 from drivers.registry import DriverContext, driver_options, parse_url
 from fakes.servers import start_servers, stop_servers
 from fakes.world import SimClock, SimWorld

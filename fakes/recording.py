@@ -9,12 +9,13 @@ driver (``realsense+file://``). pyrealsense2 2.55 and later record only ``.db3``
 from __future__ import annotations
 
 import importlib.metadata
+from collections.abc import Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Sequence
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from drivers.base import Capture, CameraIntrinsics
+from cellctl.core.types import CameraIntrinsics, Capture
 from drivers.capture_folder import write_capture
 from drivers.realsense import write_pose_sidecar
 from drivers.registry import require

@@ -7,14 +7,15 @@ freezes the arm where it was at that instant.
 from __future__ import annotations
 
 import threading
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from cellctl import geometry
-from drivers.base import DeviceFault, DeviceUnavailable, RobotState
+from cellctl.core import geometry
+from cellctl.core.errors import DeviceFault, DeviceUnavailable
+from cellctl.core.types import RobotState
 from fakes.world import Faults, SimWorld
 
 ROBOT_FAULTS = ("robot_protective_stop", "robot_estop", "robot_link_down", "move_stall", "not_remote")

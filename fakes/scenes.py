@@ -8,15 +8,15 @@ The same objects give the ground truth that tests and benchmarks score plans aga
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
-from typing import Callable
 
 import numpy as np
 import shapely
 from shapely.geometry import Point, Polygon, box
 
-from cellctl import geometry
-from drivers.base import Capture, CameraIntrinsics
+from cellctl.core import geometry
+from cellctl.core.types import CameraIntrinsics, Capture
 
 # --- surfaces -------------------------------------------------------------------------------------
 

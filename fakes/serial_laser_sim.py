@@ -25,7 +25,7 @@ from pathlib import Path
 from pydantic import ValidationError
 
 from cellctl import log
-from drivers.base import CellError, ConfigError
+from cellctl.core.errors import CellError, ConfigError
 from drivers.registry import parse_url
 from drivers.serial_laser import SerialCommand, SerialLaserOptions
 from fakes import standalone

@@ -6,9 +6,10 @@ from __future__ import annotations
 import argparse
 import signal
 import threading
-from typing import Any, Callable, Sequence
+from collections.abc import Callable, Sequence
+from typing import Any
 
-from drivers.base import ConfigError
+from cellctl.core.errors import ConfigError
 from fakes.world import SimClock, SimWorld
 
 

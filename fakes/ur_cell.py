@@ -8,8 +8,9 @@ as `cellctl sim` would; one call closes both again.
 from __future__ import annotations
 
 import time
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
-from typing import Any, Callable, Iterator
+from typing import Any
 
 from cellctl.config import LoadedConfig, load_config
 from drivers.registry import DriverContext, open_device

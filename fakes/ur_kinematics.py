@@ -10,13 +10,13 @@ is the tool flange in the robot base frame; a TCP offset is a UR pose in the fla
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 import numpy as np
 from scipy import optimize
 
-from cellctl import geometry
+from cellctl.core import geometry
 
 TWO_PI = 2.0 * np.pi
 

@@ -8,10 +8,11 @@ from __future__ import annotations
 
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any, Callable, Protocol
+from typing import TYPE_CHECKING, Any, Protocol
 
-from drivers.base import CellError
+from cellctl.core.errors import CellError
 
 if TYPE_CHECKING:
     from cellctl.config import SimSection

@@ -6,14 +6,15 @@ from __future__ import annotations
 import json
 import queue
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import zenoh
 
+from cellctl.core.errors import CellError
 from cellctl.hmi.keys import ALL_CELLS, CellKeys, cell_of
 from cellctl.hmi.zconfig import client_config
-from drivers.base import CellError
 
 
 class NoReply(CellError):

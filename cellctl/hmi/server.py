@@ -17,17 +17,18 @@ import json
 import queue
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import zenoh
 
 from cellctl import log
+from cellctl.core.errors import CellError
 from cellctl.hmi.keys import COMMANDS, CellKeys
 from cellctl.hmi.schema import MAX_PAYLOAD, PayloadError, json_schemas, parse_command
 from cellctl.journal import JournalError
 from cellctl.machine import State
-from drivers.base import CellError
 
 _log = log.get(__name__)
 

@@ -16,7 +16,7 @@ from typing import Any
 import zenoh
 
 from cellctl.config import HmiSection, LoadedConfig
-from drivers.base import ConfigError
+from cellctl.core.errors import ConfigError
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 ZENOH_DEFAULT_MAX_MESSAGE = 1 << 30

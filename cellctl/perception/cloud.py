@@ -5,12 +5,14 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+import structlog
 from scipy import ndimage
 
-from cellctl import geometry, log
-from drivers.base import Capture, CaptureError
+from cellctl.core import geometry
+from cellctl.core.errors import CaptureError
+from cellctl.core.types import Capture
 
-_log = log.get(__name__)
+_log = structlog.get_logger(__name__)
 
 
 def deproject(capture: Capture, mask: np.ndarray, erode: int = 1) -> np.ndarray:

@@ -3,20 +3,22 @@
 from __future__ import annotations
 
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
-from typing import Sequence
 
 import numpy as np
 import shapely
+import structlog
 
-from cellctl import geometry, log
+from cellctl.core import geometry
+from cellctl.core.errors import CaptureError, PlanError
+from cellctl.core.types import Capture
 from cellctl.perception import cloud
 from cellctl.perception.outline import outline_from_mask
-from cellctl.perception.segment import SegmentParams, Segmentation, segment
+from cellctl.perception.segment import Segmentation, SegmentParams, segment
 from cellctl.perception.surface import Surface, fit_surface
-from drivers.base import Capture, CaptureError, PlanError
 
-_log = log.get(__name__)
+_log = structlog.get_logger(__name__)
 
 
 @dataclass(frozen=True, eq=False)

@@ -10,16 +10,17 @@ Anything for the mask and keeps only the depth components it covers, so holes st
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import numpy as np
+import structlog
 from scipy import ndimage
 
-from cellctl import log
-from drivers.base import Capture, CaptureError
+from cellctl.core.errors import CaptureError
+from cellctl.core.types import Capture
 
-_log = log.get(__name__)
+_log = structlog.get_logger(__name__)
 
 
 @dataclass(frozen=True)

@@ -3,10 +3,11 @@ recordings (``.bag``, ``.db3``) with their ``NAME.pose.json`` sidecars."""
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
-from drivers.base import Capture, CaptureError
+from cellctl.core.errors import CaptureError
+from cellctl.core.types import Capture
 from drivers.capture_folder import read_capture
 
 RECORDING_SUFFIXES = (".bag", ".db3")

@@ -17,8 +17,8 @@ from scipy import sparse
 from scipy.interpolate import NdBSpline
 from scipy.sparse.linalg import spsolve
 
-from cellctl import geometry
-from drivers.base import PlanError
+from cellctl.core import geometry
+from cellctl.core.errors import PlanError
 
 
 class HeightField(Protocol):

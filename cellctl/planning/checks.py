@@ -7,12 +7,12 @@ reach. Each refusal is one line naming the tile (by the number plan.png shows) a
 
 from __future__ import annotations
 
-from typing import Callable, Sequence
+from collections.abc import Callable, Sequence
 
 import numpy as np
 
+from cellctl.core.errors import PlanError
 from cellctl.planning.plan import Plan
-from drivers.base import PlanError
 
 ReachCheck = Callable[[Sequence[float]], "str | None"]
 

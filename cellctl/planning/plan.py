@@ -22,8 +22,9 @@ from typing import Any
 
 import numpy as np
 
-from cellctl import geometry
-from drivers.base import PlanError, TilePattern
+from cellctl.core import geometry
+from cellctl.core.errors import PlanError
+from cellctl.core.types import TilePattern
 
 SCHEMA = "cellctl.plan/1"
 

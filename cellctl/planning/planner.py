@@ -12,21 +12,22 @@ area whose projection along the beam falls in the square (and in its clip polygo
 from __future__ import annotations
 
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Callable, Sequence
 
 import numpy as np
 import shapely
+import structlog
 from scipy.interpolate import RegularGridInterpolator
 from scipy.spatial import cKDTree
 from shapely.geometry import MultiPolygon, Polygon, box
 
-from cellctl import geometry, log
+from cellctl.core import geometry
+from cellctl.core.errors import PlanError
 from cellctl.perception.surface import Surface
 from cellctl.planning.plan import Plan, Rejected, Tile
-from drivers.base import PlanError
 
-_log = log.get(__name__)
+_log = structlog.get_logger(__name__)
 
 ReachCheck = Callable[[Sequence[float]], "str | None"]
 

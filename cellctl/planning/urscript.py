@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from cellctl import geometry
+from cellctl.core import geometry
 from cellctl.planning.plan import Plan
 
 

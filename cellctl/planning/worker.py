@@ -12,13 +12,16 @@ import multiprocessing as mp
 import threading
 import time
 import traceback
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import Any
+
+import structlog
 
 from cellctl import log
-from drivers.base import CellError
+from cellctl.core.errors import CellError
 
-_log = log.get(__name__)
+_log = structlog.get_logger(__name__)
 
 
 @dataclass(frozen=True)
@@ -55,7 +58,7 @@ def plan_job(req: PlanRequest) -> PlanResult:
 def _serve(conn, log_args: dict) -> None:
     from pathlib import Path as _Path
 
-    import cellctl.perception.pipeline  # noqa: F401  (import the heavy libraries before work arrives)
+    import cellctl.perception.pipeline
     import cellctl.planning.outputs  # noqa: F401
 
     log.configure(log_args["level"], "json" if log_args["fmt"] == "auto" else log_args["fmt"],

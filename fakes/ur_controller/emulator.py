@@ -18,7 +18,7 @@ import threading
 import time
 from typing import TYPE_CHECKING, Any
 
-from drivers.base import CellError
+from cellctl.core.errors import CellError
 from fakes.robot import ROBOT_FAULTS
 from fakes.ur_controller.app import settings_from_config
 from fakes.ur_controller.model import Settings

@@ -18,12 +18,13 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Any, Callable, Sequence
+from typing import Any
 
 import numpy as np
 
-from cellctl import geometry
+from cellctl.core import geometry
 from cellctl.log import get as get_logger
 from fakes import ur_kinematics as kin
 

@@ -12,7 +12,8 @@ is taken from the type table of UR's own client library (``Universal_Robots_Clie
 from __future__ import annotations
 
 import struct
-from typing import Any, Iterable
+from collections.abc import Iterable
+from typing import Any
 
 HEADER = struct.Struct(">HB")
 

@@ -13,7 +13,8 @@ import selectors
 import socket
 import struct
 import time
-from typing import Any, Callable, TextIO
+from collections.abc import Callable
+from typing import Any, TextIO
 
 from cellctl.log import get as get_logger
 from fakes.ur_controller import protocol as p

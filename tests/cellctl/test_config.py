@@ -1,7 +1,7 @@
 import pytest
 
 from cellctl.config import apply_overrides, load_config, parse_override
-from drivers.base import ConfigError
+from cellctl.core.errors import ConfigError
 
 
 def write(tmp_path, text: str):

@@ -44,7 +44,7 @@ class NotifySocket:
             self.sock.settimeout(max(0.01, deadline - time.monotonic()))
             try:
                 m = self.sock.recv(65536).decode()
-            except socket.timeout:
+            except TimeoutError:
                 break
             self.messages.append((time.monotonic(), m))
             if pred(m):
@@ -58,7 +58,7 @@ class NotifySocket:
         try:
             while True:
                 new.append(self.sock.recv(65536).decode())
-        except socket.timeout:
+        except TimeoutError:
             pass
         self.messages += [(time.monotonic(), m) for m in new]
         return new

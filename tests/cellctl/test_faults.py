@@ -8,8 +8,8 @@ import pytest
 
 from cellctl.cli import main
 from cellctl.config import load_config
+from cellctl.core.errors import ConfigError
 from cellctl.faults import FAULT_KINDS, FaultRun, FaultSchedule, load_schedule
-from drivers.base import ConfigError
 from fakes.plans import write_grid_plan
 
 FAST = ["camera.width=320", "camera.height=240", "interlocks.rate=400"]

@@ -7,9 +7,15 @@ import time
 import pytest
 
 from cellctl.config import InterlocksSection
+from cellctl.core.errors import DeviceUnavailable
+from cellctl.core.types import (
+    INTERLOCK_INPUTS,
+    InterlockReading,
+    LaserState,
+    RobotState,
+)
 from cellctl.interlocks import InterlockMonitor
 from cellctl.machine import State
-from drivers.base import INTERLOCK_INPUTS, DeviceUnavailable, InterlockReading, LaserState, RobotState
 from fakes.polling import wait_for
 
 

@@ -30,16 +30,22 @@ from pathlib import Path
 
 import pytest
 from hypothesis import HealthCheck, settings
-from hypothesis.errors import Flaky
 from hypothesis import strategies as st
-from hypothesis.stateful import RuleBasedStateMachine, initialize, invariant, rule, run_state_machine_as_test
+from hypothesis.errors import Flaky
+from hypothesis.stateful import (
+    RuleBasedStateMachine,
+    initialize,
+    invariant,
+    rule,
+    run_state_machine_as_test,
+)
 
 from cellctl.config import load_config
+from cellctl.core.errors import CellError
 from cellctl.journal import TILE_STATES
 from cellctl.machine import State
 from cellctl.sim import SimCell
 from cellctl.supervisor import Supervisor
-from drivers.base import CellError
 from fakes.plans import nearest_tile, write_grid_plan
 
 REPO = Path(__file__).resolve().parents[2]

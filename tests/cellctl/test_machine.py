@@ -1,5 +1,6 @@
 import pytest
 
+from cellctl.core.errors import CommandRefused
 from cellctl.machine import (
     ACTING_STATES,
     COMMANDS,
@@ -12,7 +13,6 @@ from cellctl.machine import (
     next_state,
     transition_table,
 )
-from drivers.base import CommandRefused
 
 LEGAL = {(state, cmd) for cmd, (sources, _) in COMMANDS.items() for state in sources}
 

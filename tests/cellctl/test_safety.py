@@ -7,8 +7,8 @@ import time
 
 import pytest
 
+from cellctl.core.errors import DeviceUnavailable
 from cellctl.machine import State
-from drivers.base import DeviceUnavailable
 from fakes.plans import nearest_tile, write_grid_plan
 from fakes.polling import wait_for
 

@@ -2,7 +2,6 @@
 
 import time
 
-
 from cellctl.machine import State
 from cellctl.sim import run_job
 from fakes.polling import wait_for

@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from cellctl import geometry
-from drivers.base import CaptureError
+from cellctl.core import geometry
+from cellctl.core.errors import CaptureError
 from drivers.capture_folder import read_capture, write_capture
 from fakes.scenes import intrinsics_for, make_scene, render
 

@@ -8,16 +8,14 @@ from types import SimpleNamespace
 import pytest
 
 from cellctl.config import load_config
-from drivers.base import (
+from cellctl.core.errors import (
     DeviceError,
     DeviceFault,
     DeviceTimeout,
     DeviceUnavailable,
-    Enclosure,
-    Laser,
-    LaserSource,
-    TilePattern,
 )
+from cellctl.core.types import TilePattern
+from drivers.base import Enclosure, Laser, LaserSource
 from drivers.registry import DriverContext, parse_url
 from fakes.enclosure import FakeEnclosure, FakeEnclosureOptions
 from fakes.laser import FakeLaser, FakeLaserSource

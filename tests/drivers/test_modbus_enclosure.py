@@ -9,7 +9,8 @@ import time
 
 import pytest
 
-from drivers.base import INTERLOCK_INPUTS, DeviceUnavailable, ProtocolError
+from cellctl.core.errors import DeviceUnavailable, ProtocolError
+from cellctl.core.types import INTERLOCK_INPUTS
 from drivers.modbus_enclosure import ModbusEnclosure, ModbusEnclosureOptions
 from drivers.registry import DriverContext, parse_url
 from fakes.enclosure import ENCLOSURE_FAULTS

@@ -8,13 +8,13 @@ import time
 import numpy as np
 import pytest
 
-from drivers.base import (
+from cellctl.core.errors import (
     DeviceError,
     DeviceFault,
     DeviceTimeout,
     DeviceUnavailable,
-    TilePattern,
 )
+from cellctl.core.types import TilePattern
 from fakes.protocol_cell import heartbeat, ready_for_laser, wait_until
 
 SQUARE = TilePattern(size=0.05)
@@ -191,7 +191,7 @@ def test_emission_off_from_another_thread_while_calls_are_in_flight(cell):
         while not stop.is_set():
             try:
                 cell.laser.read_state()
-            except Exception as exc:  # noqa: BLE001 - collected and asserted below
+            except Exception as exc:
                 errors.append(exc)
 
     with heartbeat(cell.enclosure):

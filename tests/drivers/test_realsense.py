@@ -11,10 +11,21 @@ import numpy as np
 import pytest
 
 from cellctl.config import load_config
+from cellctl.core.errors import (
+    CaptureError,
+    ConfigError,
+    DeviceTimeout,
+    DeviceUnavailable,
+)
 from drivers import registry
-from drivers.base import CaptureError, ConfigError, DeviceTimeout, DeviceUnavailable
 from drivers.capture_folder import read_capture, write_capture
-from drivers.realsense import EndOfRecording, RealSenseCamera, float32_value, read_recording, sidecar_path
+from drivers.realsense import (
+    EndOfRecording,
+    RealSenseCamera,
+    float32_value,
+    read_recording,
+    sidecar_path,
+)
 from fakes.recording import scene_capture, write_recording
 from fakes.scenes import intrinsics_for, make_scene, render
 

@@ -5,18 +5,20 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import Any
 
 import pytest
 
-from cellctl import geometry
 from cellctl.config import load_config
-from drivers.base import CellError, DeviceFault, DeviceUnavailable, Robot, RobotState, Unreachable
+from cellctl.core import geometry
+from cellctl.core.errors import CellError, DeviceFault, DeviceUnavailable, Unreachable
+from cellctl.core.types import RobotState
+from drivers.base import Robot
 from drivers.registry import DriverContext, open_device
 from fakes.ur_cell import TIME_SCALE, offset, ur_cells
 from fakes.ur_cell import wait_for as wait_until
-
 
 
 @dataclass

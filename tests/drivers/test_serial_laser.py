@@ -8,7 +8,7 @@ import time
 import pytest
 from pydantic import ValidationError
 
-from drivers.base import (
+from cellctl.core.errors import (
     DeviceError,
     DeviceFault,
     DeviceTimeout,
@@ -142,7 +142,7 @@ def test_emission_off_from_another_thread_while_reads_are_in_flight(cell):
         while not stop.is_set():
             try:
                 src.read_state()
-            except Exception as exc:  # noqa: BLE001 - asserted below
+            except Exception as exc:
                 errors.append(exc)
 
     src.emission_on()

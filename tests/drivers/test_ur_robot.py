@@ -10,14 +10,19 @@ import time
 import numpy as np
 import pytest
 
-from cellctl import geometry
 from cellctl.config import load_config
+from cellctl.core import geometry
+from cellctl.core.errors import (
+    ConfigError,
+    DeviceFault,
+    DeviceTimeout,
+    DeviceUnavailable,
+    Unreachable,
+)
 from drivers import ur_robot
-from drivers.base import ConfigError, DeviceFault, DeviceTimeout, DeviceUnavailable, Unreachable
 from drivers.registry import DriverContext, open_device, parse_url
 from fakes.ur_cell import TIME_SCALE, link_held, offset, ur_cells
 from fakes.ur_cell import wait_for as wait_until
-
 
 
 @pytest.fixture
@@ -376,7 +381,7 @@ def test_stop_from_another_thread_ends_a_blocking_move(ur_cell):
     def job():
         try:
             robot.move_to(offset(start, dy=0.4), speed=0.1)
-        except BaseException as exc:  # noqa: BLE001 - handed to the main thread
+        except BaseException as exc:
             errors.append(exc)
 
     t = threading.Thread(target=job, name="job")

@@ -14,7 +14,7 @@ from pymodbus.client import ModbusTcpClient
 from pymodbus.exceptions import ConnectionException, ModbusIOException
 
 from cellctl.config import load_config
-from drivers.base import CellError, ConfigError
+from cellctl.core.errors import CellError, ConfigError
 from fakes.modbus_sim import ModbusCellSimulator, main
 from fakes.protocol_cell import wait_until
 from fakes.standalone import parse_fault

@@ -11,7 +11,7 @@ import tty
 import pytest
 
 from cellctl.config import load_config
-from drivers.base import CellError
+from cellctl.core.errors import CellError
 from fakes.serial_laser_sim import SerialLaserSimulator, _garble, main
 from fakes.world import SimClock, SimWorld
 

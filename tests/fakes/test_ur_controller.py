@@ -16,11 +16,19 @@ import time
 import numpy as np
 import pytest
 
-from cellctl import geometry
 from cellctl.config import load_config
+from cellctl.core import geometry
 from drivers.registry import DriverContext
 from fakes.ur_controller import URControllerEmulator
-from fakes.ur_controller.model import CMD, DONE_WITH_CMD, PLAYING, RDY_FOR_CMD, STOPPED, Controller, Settings
+from fakes.ur_controller.model import (
+    CMD,
+    DONE_WITH_CMD,
+    PLAYING,
+    RDY_FOR_CMD,
+    STOPPED,
+    Controller,
+    Settings,
+)
 from fakes.world import SimWorld
 
 CONTROL_SCRIPT = """def rtde_control():

@@ -7,7 +7,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from cellctl import geometry
+from cellctl.core import geometry
 from fakes import ur_kinematics as kin
 
 ARMS = [kin.UR10E, kin.UR5E]

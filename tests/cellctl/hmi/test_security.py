@@ -11,11 +11,11 @@ import pytest
 import zenoh
 
 from cellctl.config import load_config
+from cellctl.core.errors import ConfigError
 from cellctl.hmi.client import HmiClient, NoReply
 from cellctl.hmi.keys import CellKeys
 from cellctl.hmi.zconfig import daemon_config
 from cellctl.machine import State
-from drivers.base import ConfigError
 
 K = CellKeys("sim-1")
 CONFIG = Path(__file__).resolve().parents[3] / "config"

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from cellctl import geometry
+from cellctl.core import geometry
 from fakes.scenes import make_scene, scene_capture
 
 

@@ -1,9 +1,9 @@
 import numpy as np
 import pytest
 
-from cellctl import geometry
+from cellctl.core import geometry
+from cellctl.core.errors import CaptureError
 from cellctl.perception import cloud
-from drivers.base import CaptureError
 
 
 def test_deprojection_is_the_pinhole_model(capture_of):

@@ -1,9 +1,10 @@
-import numpy as np
-import pytest
 from dataclasses import replace
 
+import numpy as np
+import pytest
+
+from cellctl.core.errors import CaptureError
 from cellctl.perception.segment import SegmentParams, segment
-from drivers.base import CaptureError
 
 from .conftest import truth_mask
 

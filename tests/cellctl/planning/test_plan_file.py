@@ -1,13 +1,13 @@
 import json
-
-import pytest
 from dataclasses import replace
 
+import pytest
+
 from cellctl.config import load_config
+from cellctl.core.errors import PlanError
 from cellctl.planning.plan import SCHEMA, load_plan, plan_from_json
 from cellctl.planning.planner import PlanParams, plan_surface
 from cellctl.planning.urscript import urscript
-from drivers.base import PlanError
 from fakes.scenes import make_scene
 
 

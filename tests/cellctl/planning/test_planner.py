@@ -1,15 +1,16 @@
 """The planner on synthetic scenes with known geometry, scored against the truth."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import shapely
-from dataclasses import replace
 
-from cellctl import geometry
 from cellctl.config import load_config
+from cellctl.core import geometry
+from cellctl.core.errors import PlanError
 from cellctl.perception.pipeline import perceive
 from cellctl.planning.planner import PlanParams, plan_surface
-from drivers.base import PlanError
 from fakes.plan_score import score
 from fakes.scenes import make_scene, rotate_scene, scene_capture
 
@@ -200,7 +201,7 @@ def test_workspace_box_rejects_tiles_by_id(params):
 
 def test_robot_reach_check_is_used(params):
     scene = make_scene("bent_coupon")
-    reach = lambda pose: "beyond the reach" if pose[1] > 0.05 else None  # noqa: E731
+    reach = lambda pose: "beyond the reach" if pose[1] > 0.05 else None
     plan = plan_surface(scene.surface_model(), params, reach=reach)
     assert plan.rejected and all("beyond the reach" in r.reason for r in plan.rejected)
     assert all(t.pose[1] <= 0.05 for t in plan.tiles)

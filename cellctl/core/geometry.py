@@ -2,11 +2,11 @@
 
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 
-from drivers.base import Pose
+from cellctl.core.types import Pose
 
 
 def rotvec_to_matrix(rotvec: Sequence[float]) -> np.ndarray:
