@@ -41,11 +41,11 @@ def median_run(argv: list[str], repeat: int) -> tuple[float, float]:
 
 def phases(capture_dir: Path, out: Path) -> dict[str, float]:
     """The steps of `cellctl plan`, timed in this process (imports already done)."""
-    from cellctl.config import load_config
     from cellctl.perception.pipeline import check_fit, perceive
     from cellctl.perception.sources import load_captures
     from cellctl.planning.outputs import write_plan_files
     from cellctl.planning.planner import PlanParams, plan_surface
+    from cellctl.runtime.config import load_config
 
     t = {"start": time.perf_counter()}
     loaded = load_config(None)
@@ -66,10 +66,10 @@ def phases(capture_dir: Path, out: Path) -> dict[str, float]:
 def daemon_latency(capture_dir: Path, out: Path, jobs: int) -> list[dict[str, float]]:
     """Capture -> plan ready for approval in the simulated cell, the worker warm (as the daemon
     keeps it): the job's plan phase, from its start to the plan stored with its pictures."""
-    from cellctl import log
-    from cellctl.config import load_config
-    from cellctl.machine import State
-    from cellctl.sim import SimCell
+    from cellctl.runtime import log
+    from cellctl.runtime.config import load_config
+    from cellctl.runtime.machine import State
+    from cellctl.sim.cell import SimCell
     from fakes.polling import wait_for
 
     log.configure("error")

@@ -127,7 +127,7 @@ def main() -> int:
     p.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
     args = p.parse_args()
 
-    from cellctl.log import configure
+    from cellctl.runtime.log import configure
 
     configure("warning")
     with tempfile.TemporaryDirectory() as tmp:

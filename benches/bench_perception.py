@@ -18,10 +18,10 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from benches.reference import reference_perceive
-from cellctl import log
-from cellctl.config import load_config
 from cellctl.core import geometry
 from cellctl.perception.pipeline import perceive
+from cellctl.runtime import log
+from cellctl.runtime.config import load_config
 from fakes.scenes import make_scene, scene_capture
 
 

@@ -16,12 +16,12 @@ from shapely.geometry import box
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from benches.reference import reference_plan
-from cellctl import log
-from cellctl.config import load_config
 from cellctl.core import geometry
 from cellctl.perception.pipeline import perceive
 from cellctl.perception.surface import Surface
 from cellctl.planning.planner import PlanParams, plan_surface
+from cellctl.runtime import log
+from cellctl.runtime.config import load_config
 from fakes.plan_score import score
 from fakes.scenes import Cylinder, Scene, fixture_pose, make_scene, render
 

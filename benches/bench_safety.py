@@ -38,10 +38,10 @@ import numpy as np
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
-from cellctl.config import load_config  # noqa: E402
-from cellctl.journal import Journal  # noqa: E402
-from cellctl.machine import State  # noqa: E402
-from cellctl.sim import SimCell  # noqa: E402
+from cellctl.runtime.config import load_config  # noqa: E402
+from cellctl.runtime.journal import Journal  # noqa: E402
+from cellctl.runtime.machine import State  # noqa: E402
+from cellctl.sim.cell import SimCell  # noqa: E402
 from fakes.plans import grid_plan, write_grid_plan  # noqa: E402
 
 
@@ -200,7 +200,7 @@ def bench_overhead(n_tiles: int, rate: float, out: Path) -> dict:
     j.close()
 
     # baseline b: the fake device calls of one tile alone
-    from cellctl.supervisor import Devices
+    from cellctl.runtime.supervisor import Devices
     from drivers.registry import DriverContext
 
     ctx = DriverContext(loaded.config, loaded.base_dir, {})
@@ -259,7 +259,7 @@ def main(argv=None) -> int:
     ap.add_argument("--no-ram", dest="ram", action="store_false",
                     help="skip the second overhead run with the journal in /dev/shm")
     args = ap.parse_args(argv)
-    from cellctl import log
+    from cellctl.runtime import log
 
     log.configure("error", "console")
     out = Path(args.dir or tempfile.mkdtemp(prefix="cellctl-bench-"))

@@ -21,8 +21,8 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from cellctl import log as cellctl_log
-from cellctl.config import load_config
+from cellctl.runtime import log as cellctl_log
+from cellctl.runtime.config import load_config
 from drivers.registry import DriverContext, open_device
 
 

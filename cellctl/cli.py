@@ -25,7 +25,7 @@ def _add_config_args(p: argparse.ArgumentParser, default_sim: bool = True) -> No
 
 
 def cmd_config_check(args: argparse.Namespace) -> int:
-    from cellctl.config import load_config
+    from cellctl.runtime.config import load_config
 
     loaded = load_config(args.file, args.overrides)
     if not args.no_files:
@@ -45,7 +45,7 @@ def _check_named_files(loaded) -> None:
     named = loaded.named_files()
     zenoh_file = next((p for key, p, _ in named if key == "hmi.zenoh_config"), None)
     if zenoh_file is not None and zenoh_file.is_file():
-        from cellctl.hmi.zconfig import files_named
+        from cellctl.runtime.hmi.zconfig import files_named
 
         named += files_named(zenoh_file)
     missing = [f"{key}: {what} {path} does not exist" for key, path, what in named if not path.exists()]
@@ -65,7 +65,7 @@ def _print_toml(data: dict, prefix: str = "") -> None:
 
 
 def _load(args: argparse.Namespace):
-    from cellctl.config import load_config
+    from cellctl.runtime.config import load_config
 
     return load_config(args.config, args.overrides)
 
@@ -92,9 +92,9 @@ def cmd_sim(args: argparse.Namespace) -> int:
     from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
     from rich.table import Table
 
-    from cellctl import log
-    from cellctl.machine import State
-    from cellctl.sim import SimCell, run_job, write_report
+    from cellctl.runtime import log
+    from cellctl.runtime.machine import State
+    from cellctl.sim.cell import SimCell, run_job, write_report
 
     if args.faults:
         return _sim_faults(args)
@@ -171,9 +171,9 @@ def _sim_faults(args: argparse.Namespace) -> int:
     from rich.console import Console
     from rich.table import Table
 
-    from cellctl import log
-    from cellctl.config import load_config
-    from cellctl.faults import FaultRun, load_schedule
+    from cellctl.runtime import log
+    from cellctl.runtime.config import load_config
+    from cellctl.sim.faults import FaultRun, load_schedule
 
     schedule = load_schedule(_here(args.faults))
     overrides = [*args.overrides, *schedule.run.set]
@@ -228,11 +228,11 @@ def cmd_plan(args: argparse.Namespace) -> int:
     from rich.console import Console
     from rich.table import Table
 
-    from cellctl import log
     from cellctl.perception.pipeline import check_fit, perceive
     from cellctl.perception.sources import load_captures
     from cellctl.planning.outputs import write_plan_files
     from cellctl.planning.planner import PlanParams, plan_surface
+    from cellctl.runtime import log
 
     loaded = _load(args)
     log.configure(args.log_level or "warning", loaded.config.log.format)
@@ -277,7 +277,7 @@ def cmd_journal_show(args: argparse.Namespace) -> int:
     from rich.console import Console
     from rich.table import Table
 
-    from cellctl.journal import Journal
+    from cellctl.runtime.journal import Journal
 
     path = _journal_path(args)
     if not path.exists():
@@ -328,8 +328,8 @@ def _ts(t: float) -> str:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    from cellctl import log
-    from cellctl.daemon import Daemon
+    from cellctl.runtime import log
+    from cellctl.runtime.daemon import Daemon
 
     loaded = _load(args)
     log.configure(args.log_level or loaded.config.log.level, loaded.config.log.format)
@@ -348,7 +348,7 @@ def _add_client_args(p: argparse.ArgumentParser) -> None:
 
 
 def _client(args: argparse.Namespace):
-    from cellctl.hmi.client import HmiClient
+    from cellctl.runtime.hmi.client import HmiClient
 
     return HmiClient.connect(args.connect or None, mode=args.mode, zenoh_config=args.zenoh_config, timeout=args.timeout)
 
@@ -373,7 +373,7 @@ def _pick_cell(client, wanted: str | None) -> str:
 
 def _command_args(command: str, pairs: list[str], body: str | None) -> dict:
     """KEY=VALUE pairs (values in TOML, dotted keys nest) or one JSON object, as the command's arguments."""
-    from cellctl.config import apply_overrides
+    from cellctl.runtime.config import apply_overrides
 
     if body is not None:
         try:
@@ -490,7 +490,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_config_args(p)
     p.set_defaults(handler=cmd_run)
 
-    from cellctl.hmi.keys import COMMANDS
+    from cellctl.runtime.hmi.keys import COMMANDS
 
     p = sub.add_parser("ctl", help="send one operator command to a running cell over Zenoh",
                        description="Send one command; prints the reply, exits 1 when the cell refuses it.",

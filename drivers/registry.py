@@ -22,7 +22,7 @@ from pydantic import BaseModel, ValidationError
 from cellctl.core.errors import ConfigError, DeviceUnavailable
 
 if TYPE_CHECKING:
-    from cellctl.config import CellConfig
+    from cellctl.runtime.config import CellConfig
 
 DRIVERS: dict[str, dict[str, str]] = {
     "robot": {
@@ -158,7 +158,7 @@ def driver_options(kind: str, cls: type, config: "CellConfig", source: str = "co
     try:
         return model.model_validate(raw)
     except ValidationError as exc:
-        from cellctl.config import format_error
+        from cellctl.runtime.config import format_error
 
         err = exc.errors()[0]
         err = {**err, "loc": ("driver", kind, *err["loc"])}

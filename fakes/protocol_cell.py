@@ -14,8 +14,8 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
-from cellctl.config import CellConfig, load_config
 from cellctl.core.errors import DeviceError
+from cellctl.runtime.config import CellConfig, load_config
 from drivers.registry import DriverContext, driver_options, parse_url
 from fakes.servers import start_servers, stop_servers
 from fakes.world import SimClock, SimWorld

@@ -24,8 +24,8 @@ from pathlib import Path
 
 from pydantic import ValidationError
 
-from cellctl import log
 from cellctl.core.errors import CellError, ConfigError
+from cellctl.runtime import log
 from drivers.registry import parse_url
 from drivers.serial_laser import SerialCommand, SerialLaserOptions
 from fakes import standalone

@@ -13,7 +13,7 @@ import importlib
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
-    from cellctl.config import CellConfig
+    from cellctl.runtime.config import CellConfig
     from fakes.world import SimWorld
 
 SIM_SERVERS: dict[str, str] = {

@@ -26,8 +26,8 @@ def parser(prog: str, description: str, fault_kinds: Sequence[str]) -> argparse.
 
 def cell(args: argparse.Namespace) -> tuple[Any, SimWorld]:
     """The config the options name and a simulated world at its (or the given) time scale."""
-    from cellctl.config import load_config
-    from cellctl.log import configure
+    from cellctl.runtime.config import load_config
+    from cellctl.runtime.log import configure
 
     configure("info")
     config = load_config(args.config, args.overrides).config

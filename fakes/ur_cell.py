@@ -12,7 +12,7 @@ from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from typing import Any
 
-from cellctl.config import LoadedConfig, load_config
+from cellctl.runtime.config import LoadedConfig, load_config
 from drivers.registry import DriverContext, open_device
 from fakes.world import SimWorld
 

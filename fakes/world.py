@@ -15,7 +15,7 @@ from typing import TYPE_CHECKING, Any, Protocol
 from cellctl.core.errors import CellError
 
 if TYPE_CHECKING:
-    from cellctl.config import SimSection
+    from cellctl.runtime.config import SimSection
     from drivers.registry import DriverContext
     from fakes.scenes import Scene
 

@@ -91,8 +91,8 @@ def fast_overrides() -> list[str]:
 @pytest.fixture
 def sim_cell(tmp_path, sim_config_path):
     """Factory: ``with sim_cell(*overrides) as cell`` gives a started simulated cell."""
-    from cellctl.config import load_config
-    from cellctl.sim import SimCell
+    from cellctl.runtime.config import load_config
+    from cellctl.sim.cell import SimCell
 
     def make(*overrides: str, config: Path | None = None):
         loaded = load_config(config or sim_config_path, [*FAST, *overrides])

@@ -10,12 +10,12 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from cellctl import log as cellctl_log
+from cellctl.runtime import log as cellctl_log
 from fakes.ur_controller.model import Controller, Settings
 from fakes.ur_controller.servers import Loop
 
 if TYPE_CHECKING:
-    from cellctl.config import CellConfig
+    from cellctl.runtime.config import CellConfig
 
 
 def settings_from_config(config: "CellConfig", **overrides: Any) -> Settings:
@@ -71,7 +71,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.child:
         return serve_child(Settings.from_json(json.loads(args.settings)))
 
-    from cellctl.config import load_config
+    from cellctl.runtime.config import load_config
 
     loaded = load_config(args.config)
     overrides = {k: v for k, v in {

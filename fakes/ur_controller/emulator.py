@@ -25,7 +25,7 @@ from fakes.ur_controller.model import Settings
 from fakes.world import Faults, SimClock
 
 if TYPE_CHECKING:
-    from cellctl.config import CellConfig
+    from cellctl.runtime.config import CellConfig
     from fakes.world import SimWorld
 
 

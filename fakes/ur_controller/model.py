@@ -23,9 +23,9 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+from structlog import get_logger
 
 from cellctl.core import geometry
-from cellctl.log import get as get_logger
 from fakes import ur_kinematics as kin
 
 log = get_logger(__name__)

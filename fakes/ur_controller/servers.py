@@ -16,7 +16,8 @@ import time
 from collections.abc import Callable
 from typing import Any, TextIO
 
-from cellctl.log import get as get_logger
+from structlog import get_logger
+
 from fakes.ur_controller import protocol as p
 from fakes.ur_controller.model import Controller, Settings
 

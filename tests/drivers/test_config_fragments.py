@@ -9,7 +9,7 @@ from typing import Any
 
 import pytest
 
-from cellctl.config import apply_overrides, read_toml, validate
+from cellctl.runtime.config import apply_overrides, read_toml, validate
 from drivers.modbus_enclosure import ModbusEnclosureOptions
 from drivers.modbus_scanhead import ModbusScanHeadOptions
 from drivers.registry import validate_driver_options

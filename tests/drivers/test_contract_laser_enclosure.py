@@ -7,7 +7,6 @@ from types import SimpleNamespace
 
 import pytest
 
-from cellctl.config import load_config
 from cellctl.core.errors import (
     DeviceError,
     DeviceFault,
@@ -15,6 +14,7 @@ from cellctl.core.errors import (
     DeviceUnavailable,
 )
 from cellctl.core.types import TilePattern
+from cellctl.runtime.config import load_config
 from drivers.base import Enclosure, Laser, LaserSource
 from drivers.registry import DriverContext, parse_url
 from fakes.enclosure import FakeEnclosure, FakeEnclosureOptions

@@ -10,13 +10,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cellctl.config import load_config
 from cellctl.core.errors import (
     CaptureError,
     ConfigError,
     DeviceTimeout,
     DeviceUnavailable,
 )
+from cellctl.runtime.config import load_config
 from drivers import registry
 from drivers.capture_folder import read_capture, write_capture
 from drivers.realsense import (

@@ -11,10 +11,10 @@ from typing import Any
 
 import pytest
 
-from cellctl.config import load_config
 from cellctl.core import geometry
 from cellctl.core.errors import CellError, DeviceFault, DeviceUnavailable, Unreachable
 from cellctl.core.types import RobotState
+from cellctl.runtime.config import load_config
 from drivers.base import Robot
 from drivers.registry import DriverContext, open_device
 from fakes.ur_cell import TIME_SCALE, offset, ur_cells

@@ -10,7 +10,6 @@ import time
 import numpy as np
 import pytest
 
-from cellctl.config import load_config
 from cellctl.core import geometry
 from cellctl.core.errors import (
     ConfigError,
@@ -19,6 +18,7 @@ from cellctl.core.errors import (
     DeviceUnavailable,
     Unreachable,
 )
+from cellctl.runtime.config import load_config
 from drivers import ur_robot
 from drivers.registry import DriverContext, open_device, parse_url
 from fakes.ur_cell import TIME_SCALE, link_held, offset, ur_cells

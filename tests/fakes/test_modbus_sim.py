@@ -13,8 +13,8 @@ import pytest
 from pymodbus.client import ModbusTcpClient
 from pymodbus.exceptions import ConnectionException, ModbusIOException
 
-from cellctl.config import load_config
 from cellctl.core.errors import CellError, ConfigError
+from cellctl.runtime.config import load_config
 from fakes.modbus_sim import ModbusCellSimulator, main
 from fakes.protocol_cell import wait_until
 from fakes.standalone import parse_fault

@@ -10,8 +10,8 @@ import tty
 
 import pytest
 
-from cellctl.config import load_config
 from cellctl.core.errors import CellError
+from cellctl.runtime.config import load_config
 from fakes.serial_laser_sim import SerialLaserSimulator, _garble, main
 from fakes.world import SimClock, SimWorld
 

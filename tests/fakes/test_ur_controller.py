@@ -16,8 +16,8 @@ import time
 import numpy as np
 import pytest
 
-from cellctl.config import load_config
 from cellctl.core import geometry
+from cellctl.runtime.config import load_config
 from drivers.registry import DriverContext
 from fakes.ur_controller import URControllerEmulator
 from fakes.ur_controller.model import (

@@ -1,10 +1,10 @@
 import numpy as np
 import pytest
 
-from cellctl.config import load_config
 from cellctl.core.errors import PlanError
 from cellctl.perception.pipeline import check_fit, perceive
 from cellctl.perception.surface import fit_poly3, fit_surface
+from cellctl.runtime.config import load_config
 
 
 @pytest.fixture(scope="module")

@@ -3,11 +3,11 @@ from dataclasses import replace
 
 import pytest
 
-from cellctl.config import load_config
 from cellctl.core.errors import PlanError
 from cellctl.planning.plan import SCHEMA, load_plan, plan_from_json
 from cellctl.planning.planner import PlanParams, plan_surface
 from cellctl.planning.urscript import urscript
+from cellctl.runtime.config import load_config
 from fakes.scenes import make_scene
 
 

@@ -6,11 +6,11 @@ import numpy as np
 import pytest
 import shapely
 
-from cellctl.config import load_config
 from cellctl.core import geometry
 from cellctl.core.errors import PlanError
 from cellctl.perception.pipeline import perceive
 from cellctl.planning.planner import PlanParams, plan_surface
+from cellctl.runtime.config import load_config
 from fakes.plan_score import score
 from fakes.scenes import make_scene, rotate_scene, scene_capture
 

@@ -1,0 +1,495 @@
+"""Cell configuration: one TOML file per cell, validated by pydantic, with --set overrides.
+
+Errors name the file, the dotted key path and what was expected, on one line, because the person
+reading them is commissioning a cell, not debugging Python.
+"""
+
+from __future__ import annotations
+
+import copy
+import os
+import tomllib
+from collections.abc import Iterable
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationError,
+    field_validator,
+    model_validator,
+)
+
+from cellctl.core import geometry
+from cellctl.core.errors import ConfigError
+
+
+class Section(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+Transform = tuple[
+    tuple[float, float, float, float],
+    tuple[float, float, float, float],
+    tuple[float, float, float, float],
+    tuple[float, float, float, float],
+]
+Vec3 = tuple[float, float, float]
+IDENTITY: Transform = tuple(tuple(float(v) for v in row) for row in np.eye(4))  # type: ignore[assignment]
+
+
+def _transform(value: Any) -> Any:
+    """Accept a 4x4 row-major matrix or a UR pose [x, y, z, rx, ry, rz]; keep a rigid 4x4."""
+    if isinstance(value, (list, tuple)) and len(value) == 6 and all(
+        isinstance(v, (int, float)) for v in value
+    ):
+        value = geometry.pose_to_matrix([float(v) for v in value]).tolist()
+    try:
+        T = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        raise ValueError("must be a 4x4 matrix (nested lists) or a UR pose [x, y, z, rx, ry, rz]")
+    if T.shape != (4, 4):
+        raise ValueError(f"must be a 4x4 matrix or a 6-element UR pose, got shape {T.shape}")
+    if not geometry.is_rigid(T):
+        raise ValueError("must be a rigid transform (orthonormal rotation, last row 0 0 0 1)")
+    return T.tolist()
+
+
+class CellSection(Section):
+    id: str = Field(pattern=r"^[A-Za-z0-9_-]{1,64}$", description="used in Zenoh keys")
+    name: str = ""
+
+
+class DevicesSection(Section):
+    robot: str
+    laser: str
+    laser_source: str = "none://"
+    enclosure: str
+    camera: str
+
+    @field_validator("*")
+    @classmethod
+    def _has_scheme(cls, v: str) -> str:
+        if "://" not in v:
+            raise ValueError(f"must be a driver URL like 'fake://' or 'ur-rtde://10.0.0.2', got {v!r}")
+        return v
+
+
+class ScanView(Section):
+    eye: Vec3  # camera position in the base frame
+    target: Vec3  # the point it looks at
+
+
+class CameraSection(Section):
+    width: int = Field(1024, gt=0)
+    height: int = Field(768, gt=0)
+    capture_timeout: float = Field(5.0, gt=0)
+    settle_time: float = Field(0.2, ge=0)
+    prompt: tuple[int, int] | None = None  # pixel (u, v); default the image centre
+    views: tuple[ScanView, ...] = Field(min_length=1)
+
+
+class LaserSection(Section):
+    focal_length: float = Field(gt=0)
+    depth_of_field: float = Field(gt=0)
+    tile_size: float = Field(gt=0)
+    power: float = Field(1.0, gt=0, le=1.0)
+    tile_time: float = Field(2.0, gt=0)  # seconds one full tile takes, for estimates and the fakes
+    fire_timeout: float = Field(30.0, gt=0)  # a tile not reported complete by then is a laser timeout
+
+    @model_validator(mode="after")
+    def _timeout_covers_tile(self) -> "LaserSection":
+        if self.fire_timeout <= self.tile_time:
+            raise ValueError(f"fire_timeout ({self.fire_timeout:g} s) must exceed tile_time ({self.tile_time:g} s), "
+                             "or every tile ends as a laser timeout")
+        return self
+
+
+class PerceptionSection(Section):
+    segmentation: Literal["depth", "kdtree", "sam"] = "depth"
+    depth_jump: float = Field(0.004, gt=0)  # metres between neighbouring pixels that make an edge
+    normal_angle: float = Field(25.0, gt=0, le=90)  # degrees between neighbouring normals
+    background_plane: bool = True  # drop the dominant plane seen at the image border
+    kdtree_radius: float = Field(0.003, gt=0)
+    sam_checkpoint: str | None = None
+    sam_model: str = "vit_h"
+    outlier_std_ratio: float = Field(2.0, gt=0)
+    voxel_size: float = Field(0.002, ge=0)
+    surface_model: Literal["spline", "poly3"] = "spline"
+    knot_spacing: float = Field(0.025, gt=0)
+    smoothing: float = Field(1e-4, ge=0)
+    fit_tolerance: float = Field(0.0005, gt=0)  # systematic misfit (RMS, metres) above which planning refuses
+    max_residual: float = Field(0.01, gt=0)
+    icp_max_distance: float = Field(0.01, gt=0)
+    icp_min_fitness: float = Field(0.5, gt=0, le=1)
+
+
+class PlanSection(Section):
+    overlap: float = Field(ge=0)
+    order: Literal["serpentine", "raster"] = "serpentine"
+    passes: int = Field(1, ge=1)
+    clip: bool = True  # per-tile clip polygons; false for heads with one fixed pattern
+    max_split_depth: int = Field(3, ge=0, le=6)
+    edge_margin: float = Field(0.0005, ge=0, le=0.005)  # metres ablated past the outline
+    approval: Literal["operator", "auto"] = "operator"
+
+
+class ExportSection(Section):
+    fire_output: int = Field(0, ge=0, le=7)  # robot standard digital output that fires a tile
+    done_input: int | None = Field(None, ge=0, le=7)  # input the laser raises when the tile is done
+
+
+class FramesSection(Section):
+    T_flange_camera: Transform
+    T_flange_laser: Transform
+    up: Vec3 = (0.0, 0.0, 1.0)
+
+    _t = field_validator("T_flange_camera", "T_flange_laser", mode="before")(_transform)
+
+    @field_validator("up")
+    @classmethod
+    def _unit(cls, v: Vec3) -> Vec3:
+        n = float(np.linalg.norm(v))
+        if n < 1e-9:
+            raise ValueError("must be a non-zero direction")
+        return tuple(float(x) / n for x in v)  # type: ignore[return-value]
+
+
+class LimitsSection(Section):
+    workspace_min: Vec3
+    workspace_max: Vec3
+    speed: float = Field(0.25, gt=0)
+    acceleration: float = Field(1.2, gt=0)
+    max_speed: float = Field(1.0, gt=0)
+    max_acceleration: float = Field(3.0, gt=0)
+    settle_tolerance: float = Field(0.0005, gt=0)  # metres
+    settle_angle: float = Field(0.5, gt=0)  # degrees
+    move_timeout: float = Field(30.0, gt=0)
+    payload: float = Field(2.0, ge=0)  # kg of the end effector
+
+    @model_validator(mode="after")
+    def _consistent(self) -> "LimitsSection":
+        if any(a >= b for a, b in zip(self.workspace_min, self.workspace_max)):
+            raise ValueError("workspace_min must be below workspace_max on every axis")
+        if self.speed > self.max_speed:
+            raise ValueError(f"speed {self.speed} exceeds max_speed {self.max_speed}")
+        if self.acceleration > self.max_acceleration:
+            raise ValueError(f"acceleration {self.acceleration} exceeds max_acceleration {self.max_acceleration}")
+        return self
+
+
+Reaction = Literal["suspend", "hold", "abort"]
+
+DEFAULT_REACTIONS: dict[str, str] = {
+    "door_closed": "suspend",
+    "door_locked": "suspend",
+    "light_curtain_ok": "suspend",
+    "fume_extraction_ok": "suspend",
+    "air_pressure_ok": "suspend",
+    "estop_ok": "abort",
+    "laser_key_on": "abort",
+    "laser_enable": "abort",
+    "laser_fault": "abort",
+    "robot_protective_stop": "hold",
+    "robot_emergency_stop": "abort",
+    "device_link": "abort",
+    "stale_reading": "abort",
+    "laser_timeout": "abort",
+    "move_timeout": "abort",
+    "camera_timeout": "hold",
+}
+
+
+class InterlocksSection(Section):
+    rate: float = Field(100.0, gt=0, le=2000)  # readings per second
+    stale_after: float = Field(0.1, gt=0)  # seconds before a reading no longer counts as OK
+    heartbeat_rate: float = Field(10.0, gt=0)
+    reactions: dict[str, Reaction] = Field(default_factory=lambda: dict(DEFAULT_REACTIONS))
+
+    @field_validator("reactions", mode="before")
+    @classmethod
+    def _merge(cls, v: Any) -> Any:
+        if not isinstance(v, dict):
+            return v
+        unknown = sorted(set(v) - set(DEFAULT_REACTIONS))
+        if unknown:
+            raise ValueError(f"unknown trip {unknown[0]!r}; known: {', '.join(sorted(DEFAULT_REACTIONS))}")
+        return {**DEFAULT_REACTIONS, **v}
+
+
+class JournalSection(Section):
+    path: str = "journal.sqlite"  # relative paths live in the state directory
+
+
+class SimSection(Section):
+    time_scale: float = Field(1.0, ge=0)  # 0 = no waiting at all, 0.1 = ten times faster
+    scene: str = "bent_coupon"
+    depth_noise: float = Field(0.0005, ge=0)  # metres, standard deviation
+    seed: int = 0
+    servers: tuple[Literal["plc", "laser", "robot"], ...] = ()  # protocol simulators `cellctl sim` starts
+
+
+class LogSection(Section):
+    level: Literal["debug", "info", "warning", "error"] = "info"
+    format: Literal["auto", "console", "json"] = "auto"
+
+
+class HmiSection(Section):
+    enabled: bool = True
+    mode: Literal["peer", "client"] = "peer"
+    listen: tuple[str, ...] = ("tcp/127.0.0.1:7447",)
+    connect: tuple[str, ...] = ()
+    multicast_scouting: bool = False
+    # a Zenoh JSON5 file for auth, TLS and ACL (absolute paths inside it); the keys above that this
+    # table sets explicitly override the file's, the others are left as the file has them
+    zenoh_config: str | None = None
+    progress_rate: float = Field(4.0, gt=0, le=50)  # Hz, progress publications while a job runs
+    max_payload: int = Field(65536, ge=1024, le=16 * 1024 * 1024)  # bytes a command may carry
+    # refuse to start unless zenoh_config authenticates every peer and denies by default
+    require_access_control: bool = False
+
+    @field_validator("listen", "connect")
+    @classmethod
+    def _endpoints(cls, v: tuple[str, ...]) -> tuple[str, ...]:
+        for e in v:
+            if not isinstance(e, str) or "/" not in e or not e.split("/", 1)[0].replace("-", "").isalpha():
+                raise ValueError(f"must be Zenoh endpoints like 'tcp/127.0.0.1:7447' or 'tls/10.0.0.5:7447', got {e!r}")
+        return v
+
+    @model_validator(mode="after")
+    def _locked_needs_file(self) -> "HmiSection":
+        if self.require_access_control and not self.zenoh_config:
+            raise ValueError("require_access_control needs zenoh_config: a Zenoh JSON5 file with "
+                             "transport/auth and access_control (see config/zenoh-cell.example.json5)")
+        return self
+
+
+class CellConfig(Section):
+    cell: CellSection
+    devices: DevicesSection
+    driver: dict[str, dict[str, Any]] = Field(default_factory=dict)
+    camera: CameraSection
+    laser: LaserSection
+    perception: PerceptionSection = PerceptionSection()
+    plan: PlanSection
+    export: ExportSection = ExportSection()
+    frames: FramesSection
+    limits: LimitsSection
+    interlocks: InterlocksSection = InterlocksSection()
+    journal: JournalSection = JournalSection()
+    sim: SimSection = SimSection()
+    log: LogSection = LogSection()
+    hmi: HmiSection = HmiSection()
+
+    @field_validator("driver")
+    @classmethod
+    def _driver_kinds(cls, v: dict[str, Any]) -> dict[str, Any]:
+        unknown = sorted(set(v) - set(DevicesSection.model_fields))
+        if unknown:
+            raise ValueError(f"unknown device {unknown[0]!r}; known: {', '.join(DevicesSection.model_fields)}")
+        return v
+
+    @model_validator(mode="after")
+    def _tile_fits(self) -> "CellConfig":
+        if self.plan.overlap >= self.laser.tile_size:
+            raise ValueError(
+                f"plan.overlap ({self.plan.overlap}) must be smaller than laser.tile_size ({self.laser.tile_size})"
+            )
+        return self
+
+    @model_validator(mode="after")
+    def _one_fire_output(self) -> "CellConfig":
+        """A cell that fires the laser from the robot has one output for it: the URScript export
+        must not pulse another one."""
+        robot_output = self.driver.get("robot", {}).get("laser_output")
+        # a value that is no output number is the driver's options to refuse, by name
+        if isinstance(robot_output, int) and robot_output != self.export.fire_output:
+            raise ValueError(
+                f"export.fire_output ({self.export.fire_output}) and driver.robot.laser_output ({robot_output}) "
+                "name different outputs for the same laser: set them equal"
+            )
+        return self
+
+    # conveniences with frames named as the code uses them
+    @property
+    def T_flange_camera(self) -> np.ndarray:
+        return np.asarray(self.frames.T_flange_camera, dtype=float)
+
+    @property
+    def T_flange_laser(self) -> np.ndarray:
+        return np.asarray(self.frames.T_flange_laser, dtype=float)
+
+    @property
+    def up(self) -> np.ndarray:
+        return np.asarray(self.frames.up, dtype=float)
+
+
+# --- loading --------------------------------------------------------------------------------------
+
+REPO_CONFIG_DIR = Path(__file__).resolve().parents[2] / "config"
+
+
+def default_config_path() -> Path:
+    """The embedded simulated-cell config: config/sim.toml in a checkout, else the packaged copy."""
+    repo = REPO_CONFIG_DIR / "sim.toml"
+    if repo.is_file():
+        return repo
+    return Path(__file__).resolve().parents[1] / "data" / "sim.toml"
+
+
+def parse_override(text: str, what: str = "--set", example: str = "laser.tile_size=0.04") -> tuple[list[str], Any]:
+    """``laser.tile_size=0.04`` -> (["laser", "tile_size"], 0.04); values are TOML, else strings."""
+    key, sep, raw = text.partition("=")
+    key = key.strip()
+    if not sep or not key:
+        raise ConfigError(f"{what} {text!r}: expected KEY=VALUE, e.g. {example}")
+    try:
+        value = tomllib.loads(f"v = {raw.strip()}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw.strip()
+    return key.split("."), value
+
+
+def apply_overrides(data: dict[str, Any], overrides: Iterable[str], what: str = "--set",
+                    example: str = "laser.tile_size=0.04") -> dict[str, Any]:
+    """``data`` with each KEY=VALUE set (dotted keys nest); ``what`` and ``example`` word the errors."""
+    data = copy.deepcopy(data)
+    for text in overrides:
+        path, value = parse_override(text, what, example)
+        node = data
+        for part in path[:-1]:
+            child = node.setdefault(part, {})
+            if not isinstance(child, dict):
+                raise ConfigError(f"{what} {text!r}: {'.'.join(path[:-1])} is not a table")
+            node = child
+        node[path[-1]] = value
+    return data
+
+
+def _describe(value: Any) -> str:
+    text = repr(value)
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
+def format_error(err: dict[str, Any]) -> str:
+    """One pydantic error as 'key.path: what was expected, got X'."""
+    loc = ".".join(str(p) for p in err["loc"] if not str(p).startswith("function-")) or "(top level)"
+    kind, ctx, got = err["type"], err.get("ctx") or {}, err.get("input")
+    if kind == "missing":
+        return f"{loc}: required key is missing"
+    if kind == "extra_forbidden":
+        return f"{loc}: unknown key"
+    ops = {"greater_than": ">", "greater_than_equal": ">=", "less_than": "<", "less_than_equal": "<="}
+    if kind in ops:
+        bound = next(iter(ctx.values()))
+        bound = f"{bound:g}" if isinstance(bound, float) else bound
+        return f"{loc}: must be {ops[kind]} {bound}, got {_describe(got)}"
+    if kind in {"float_parsing", "float_type"}:
+        return f"{loc}: must be a number, got {_describe(got)}"
+    if kind in {"int_parsing", "int_type", "int_from_float"}:
+        return f"{loc}: must be an integer, got {_describe(got)}"
+    if kind in {"bool_parsing", "bool_type"}:
+        return f"{loc}: must be true or false, got {_describe(got)}"
+    if kind in {"string_type"}:
+        return f"{loc}: must be a string, got {_describe(got)}"
+    if kind == "literal_error":
+        return f"{loc}: must be one of {ctx.get('expected')}, got {_describe(got)}"
+    if kind == "string_pattern_mismatch":
+        return f"{loc}: must match {ctx.get('pattern')}, got {_describe(got)}"
+    if kind in {"string_too_short", "string_too_long"}:
+        n = ctx.get("min_length", ctx.get("max_length"))
+        bound = "at least" if kind == "string_too_short" else "at most"
+        return f"{loc}: must be {bound} {n} character{'s' if n != 1 else ''} long, got {_describe(got)}"
+    if kind == "list_type":
+        return f"{loc}: must be a list, got {_describe(got)}"
+    if kind in {"too_short", "too_long"}:
+        return f"{loc}: {err['msg'].lower()}"
+    if kind == "value_error":
+        return f"{loc}: {str(ctx.get('error', err['msg']))}"
+    return f"{loc}: {err['msg']}, got {_describe(got)}"
+
+
+def validate(data: dict[str, Any], source: str) -> CellConfig:
+    try:
+        return CellConfig.model_validate(data)
+    except ValidationError as exc:
+        errors = exc.errors()
+        first = format_error(errors[0])
+        more = f" (and {len(errors) - 1} more)" if len(errors) > 1 else ""
+        raise ConfigError(f"{source}: {first}{more}") from None
+
+
+def read_toml(path: Path, what: str = "config file") -> dict[str, Any]:
+    """A TOML file's contents; ``what`` names the kind of file in the error (config file, fault schedule)."""
+    try:
+        with open(path, "rb") as f:
+            return tomllib.load(f)
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: no such {what}") from None
+    except IsADirectoryError:
+        raise ConfigError(f"{path}: is a folder, not a {what}") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: not valid TOML: {exc}") from None
+
+
+class LoadedConfig:
+    """A validated config and where it came from (relative paths resolve against ``base_dir``)."""
+
+    def __init__(self, config: CellConfig, path: Path, raw: dict[str, Any]):
+        self.config = config
+        self.path = path
+        self.raw = raw
+
+    @property
+    def base_dir(self) -> Path:
+        return self.path.parent
+
+    def resolve(self, path: str) -> Path:
+        p = Path(os.path.expanduser(path))
+        return p if p.is_absolute() else self.base_dir / p
+
+    def named_files(self) -> list[tuple[str, Path, str]]:
+        """(key, path, what) for every file or device this config names that must exist when the
+        cell starts; the Zenoh config's own files are listed by ``cellctl.runtime.hmi.zconfig``."""
+        c = self.config
+        out: list[tuple[str, Path, str]] = []
+        if c.hmi.zenoh_config:
+            out.append(("hmi.zenoh_config", self.resolve(c.hmi.zenoh_config), "Zenoh config file"))
+        if c.perception.segmentation == "sam" and c.perception.sam_checkpoint:
+            out.append(("perception.sam_checkpoint", self.resolve(c.perception.sam_checkpoint), "SAM checkpoint"))
+        for kind, url in c.devices.model_dump().items():
+            scheme, _, rest = str(url).partition("://")
+            target = rest.split("?", 1)[0]
+            if scheme in ("realsense+file", "capture") and target:
+                out.append((f"devices.{kind}", self.resolve(target), "recording" if "file" in scheme else "capture folder"))
+            elif scheme == "serial" and target and "laser" not in c.sim.servers:  # a simulator makes its own pty
+                out.append((f"devices.{kind}", self.resolve(target), "serial port"))
+        return out
+
+    def journal_path(self, state_dir: Path | None = None) -> Path:
+        p = Path(os.path.expanduser(self.config.journal.path))
+        if p.is_absolute():
+            return p
+        if state_dir is None:
+            env = os.environ.get("STATE_DIRECTORY")
+            if env:
+                state_dir = Path(env.split(":")[0])
+            else:
+                xdg = os.environ.get("XDG_STATE_HOME", os.path.expanduser("~/.local/state"))
+                state_dir = Path(xdg) / "cellctl"
+        return state_dir / p
+
+
+def load_config(path: str | Path | None = None, overrides: Iterable[str] = ()) -> LoadedConfig:
+    """Read, override and validate a cell config, including the chosen drivers' own options."""
+    p = Path(path) if path is not None else default_config_path()
+    raw = apply_overrides(read_toml(p), overrides)
+    config = validate(raw, str(p))
+    from drivers import registry  # late: the registry imports this module's types
+
+    registry.validate_driver_options(config, str(p))
+    return LoadedConfig(config, p.resolve(), raw)
+
