@@ -66,9 +66,9 @@ def phases(capture_dir: Path, out: Path) -> dict[str, float]:
 def daemon_latency(capture_dir: Path, out: Path, jobs: int) -> list[dict[str, float]]:
     """Capture -> plan ready for approval in the simulated cell, the worker warm (as the daemon
     keeps it): the job's plan phase, from its start to the plan stored with its pictures."""
+    from cellctl.core.vocab import State
     from cellctl.runtime import log
     from cellctl.runtime.config import load_config
-    from cellctl.runtime.machine import State
     from cellctl.sim.cell import SimCell
     from fakes.polling import wait_for
 

@@ -92,8 +92,8 @@ def cmd_sim(args: argparse.Namespace) -> int:
     from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
     from rich.table import Table
 
+    from cellctl.core.vocab import State
     from cellctl.runtime import log
-    from cellctl.runtime.machine import State
     from cellctl.sim.cell import SimCell, run_job, write_report
 
     if args.faults:
@@ -330,10 +330,11 @@ def _ts(t: float) -> str:
 def cmd_run(args: argparse.Namespace) -> int:
     from cellctl.runtime import log
     from cellctl.runtime.daemon import Daemon
+    from cellctl.sim.parts import parts_for
 
     loaded = _load(args)
     log.configure(args.log_level or loaded.config.log.level, loaded.config.log.format)
-    return Daemon(loaded).run()
+    return Daemon(loaded, parts=parts_for(loaded)).run()
 
 
 def _add_client_args(p: argparse.ArgumentParser) -> None:

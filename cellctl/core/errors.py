@@ -52,4 +52,9 @@ class PlanError(CellError):
 
 
 class CommandRefused(CellError):
-    """An operator command that is not allowed now; the message says why."""
+    """An operator command that is not allowed now; the message says why in words, ``code`` (a
+    :class:`cellctl.core.vocab.Refusal`) says it to a client that must act on it."""
+
+    def __init__(self, message: str, code: str = "state"):
+        super().__init__(message)
+        self.code = code

@@ -25,6 +25,7 @@ from pydantic import (
 
 from cellctl.core import geometry
 from cellctl.core.errors import ConfigError
+from cellctl.core.vocab import DEFAULT_REACTIONS, Cause, Reaction
 
 
 class Section(BaseModel):
@@ -181,33 +182,11 @@ class LimitsSection(Section):
         return self
 
 
-Reaction = Literal["suspend", "hold", "abort"]
-
-DEFAULT_REACTIONS: dict[str, str] = {
-    "door_closed": "suspend",
-    "door_locked": "suspend",
-    "light_curtain_ok": "suspend",
-    "fume_extraction_ok": "suspend",
-    "air_pressure_ok": "suspend",
-    "estop_ok": "abort",
-    "laser_key_on": "abort",
-    "laser_enable": "abort",
-    "laser_fault": "abort",
-    "robot_protective_stop": "hold",
-    "robot_emergency_stop": "abort",
-    "device_link": "abort",
-    "stale_reading": "abort",
-    "laser_timeout": "abort",
-    "move_timeout": "abort",
-    "camera_timeout": "hold",
-}
-
-
 class InterlocksSection(Section):
     rate: float = Field(100.0, gt=0, le=2000)  # readings per second
     stale_after: float = Field(0.1, gt=0)  # seconds before a reading no longer counts as OK
     heartbeat_rate: float = Field(10.0, gt=0)
-    reactions: dict[str, Reaction] = Field(default_factory=lambda: dict(DEFAULT_REACTIONS))
+    reactions: dict[Cause, Reaction] = Field(default_factory=lambda: dict(DEFAULT_REACTIONS))
 
     @field_validator("reactions", mode="before")
     @classmethod
@@ -217,7 +196,10 @@ class InterlocksSection(Section):
         unknown = sorted(set(v) - set(DEFAULT_REACTIONS))
         if unknown:
             raise ValueError(f"unknown trip {unknown[0]!r}; known: {', '.join(sorted(DEFAULT_REACTIONS))}")
-        return {**DEFAULT_REACTIONS, **v}
+        bad = sorted(k for k, r in v.items() if r not in set(Reaction))
+        if bad:
+            raise ValueError(f"{bad[0]}: reaction must be one of {', '.join(Reaction)}, got {v[bad[0]]!r}")
+        return {**DEFAULT_REACTIONS, **{Cause(k): Reaction(r) for k, r in v.items()}}
 
 
 class JournalSection(Section):
@@ -403,7 +385,7 @@ def format_error(err: dict[str, Any]) -> str:
         n = ctx.get("min_length", ctx.get("max_length"))
         bound = "at least" if kind == "string_too_short" else "at most"
         return f"{loc}: must be {bound} {n} character{'s' if n != 1 else ''} long, got {_describe(got)}"
-    if kind == "list_type":
+    if kind in ("list_type", "tuple_type"):
         return f"{loc}: must be a list, got {_describe(got)}"
     if kind in {"too_short", "too_long"}:
         return f"{loc}: {err['msg'].lower()}"

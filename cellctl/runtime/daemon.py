@@ -17,8 +17,9 @@ import faulthandler
 import signal
 import threading
 import time
-from typing import Any
+from typing import Any, Protocol
 
+from cellctl.core.clock import REAL_CLOCK, Clock
 from cellctl.core.errors import CellError
 from cellctl.runtime import log
 from cellctl.runtime.config import LoadedConfig
@@ -30,10 +31,38 @@ _log = log.get(__name__)
 EXIT_OK, EXIT_START_FAILED, EXIT_UNHEALTHY = 0, 1, 3
 
 
+class CellParts(Protocol):
+    """What the composer of a cell hands the daemon besides the config: what the devices' drivers
+    share, the cell's clock, and anything to start before the devices connect and stop after they
+    close (a simulated cell's protocol simulators, say). A real cell has none of that to add."""
+
+    shared: dict
+    clock: Clock
+
+    def start(self, supervisor) -> None: ...
+
+    def stop(self) -> None: ...
+
+
+class RealParts:
+    shared: dict
+    clock: Clock = REAL_CLOCK
+
+    def __init__(self) -> None:
+        self.shared = {}
+
+    def start(self, supervisor) -> None:
+        pass
+
+    def stop(self) -> None:
+        pass
+
+
 class Daemon:
-    def __init__(self, loaded: LoadedConfig, *, notifier: Notifier | None = None,
+    def __init__(self, loaded: LoadedConfig, *, parts: CellParts | None = None, notifier: Notifier | None = None,
                  environ: dict[str, str] | None = None):
         self.loaded = loaded
+        self.parts = parts or RealParts()
         self.config = loaded.config
         self.notifier = notifier or Notifier.from_env(environ)
         self.watchdog = watchdog_interval(environ)
@@ -43,7 +72,7 @@ class Daemon:
         self.supervisor = None
         self.hmi = None
         self.journal: Journal | None = None
-        self.servers: list[Any] = []
+        self._parts_started = False
         self._devices_up = False
 
     def request_stop(self, reason: str) -> None:
@@ -83,14 +112,13 @@ class Daemon:
 
     def _start(self) -> None:
         from cellctl.runtime.supervisor import Supervisor
-        from cellctl.sim.cell import is_simulated, start_servers
 
         path = self.loaded.journal_path()
         self.journal = Journal(path)
-        time_scale = self.config.sim.time_scale if is_simulated(self.loaded) else 1.0
-        self.supervisor = Supervisor(self.loaded, self.journal, time_scale=time_scale, shared={})
+        self.supervisor = Supervisor(self.loaded, self.journal, clock=self.parts.clock, shared=self.parts.shared)
         self.supervisor.subscribe(self._on_supervisor)
-        self.servers = start_servers(self.supervisor)
+        self._parts_started = True
+        self.parts.start(self.supervisor)
         self.supervisor.start()
         self.supervisor.planner.start()  # warm the planner worker while the cell waits for a job
         self._devices_up = True
@@ -167,11 +195,9 @@ class Daemon:
         if hmi is not None:
             _step("HMI close", hmi.close)  # after the supervisor: its last state and events still go out
             self.hmi = None
-        if self.servers:
-            from cellctl.sim.cell import stop_servers
-
-            _step("simulators stop", stop_servers, self.servers)
-            self.servers = []
+        if self._parts_started:
+            _step("cell parts stop", self.parts.stop)
+            self._parts_started = False
         if self.journal is not None:
             _step("journal close", self.journal.close)
         _log.info("cellctl stopped", reason=reason)

@@ -19,11 +19,12 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Protocol
 
 from cellctl.core.errors import CellError, DeviceTimeout
 from cellctl.core.types import InterlockReading
+from cellctl.core.vocab import Cause, Reaction, State
 from cellctl.runtime import log
-from cellctl.runtime.machine import State
 
 _log = log.get(__name__)
 
@@ -32,23 +33,29 @@ _log = log.get(__name__)
 ACTIVE_STATES = frozenset({State.STARTING, State.EXECUTE, State.HOLDING, State.UNHOLDING, State.SUSPENDING,
                            State.UNSUSPENDING, State.COMPLETING, State.STOPPING})
 
-SEVERITY = {"hold": 1, "suspend": 2, "abort": 3}
+class SafetyView(Protocol):
+    """What the monitor needs to know of the supervisor's safety state (it owns none of it)."""
 
-# causes that are not an input of the enclosure
-LINK_CAUSES = frozenset({"device_link", "stale_reading", "laser_timeout"})
+    @property
+    def permit_since(self) -> float | None:
+        """When cellctl last granted the PLC its laser permit (None: not granted)."""
 
+    @property
+    def door_lock_expected(self) -> bool:
+        """Whether cellctl has asked for the door lock (a released lock is not a trip)."""
 
-def strongest(reactions) -> str:
-    return max(reactions, key=lambda r: SEVERITY.get(r, 3))
+    @property
+    def hazard(self) -> bool:
+        """Whether there is anything to stop: the permit on or a move under way."""
 
 
 @dataclass(frozen=True)
 class Trip:
-    cause: str  # the reactions key: door_closed, estop_ok, laser_fault, device_link, ...
+    cause: Cause
     detail: str
-    reaction: str  # suspend | hold | abort
+    reaction: Reaction
     detected: float  # time.monotonic() when the reading that showed it arrived
-    causes: tuple[str, ...] = ()  # every new cause of this reading, strongest first
+    causes: tuple[Cause, ...] = ()  # every new cause of this reading, strongest first
 
 
 def _reading_time(received: float, device_ts: float) -> float:
@@ -60,18 +67,14 @@ def _reading_time(received: float, device_ts: float) -> float:
 
 
 class InterlockMonitor:
-    def __init__(self, devices, settings, state: Callable[[], State], permit_on: Callable[[], float | bool | None],
-                 on_trip: Callable[[Trip], None], door_lock_expected: Callable[[], bool] = lambda: True,
-                 on_error: Callable[[str, BaseException], None] | None = None,
-                 hazard: Callable[[], bool] = lambda: True):
+    def __init__(self, devices, settings, machine, safety: SafetyView, on_trip: Callable[[Trip], None],
+                 on_error: Callable[[str, BaseException], None] | None = None):
         self.devices = devices
         self.settings = settings
-        self._state = state
-        self._permit_on = permit_on
+        self._machine = machine
+        self._safety = safety
         self._on_trip = on_trip
-        self._door_lock_expected = door_lock_expected
         self._on_error = on_error
-        self._hazard = hazard
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._reported: set[str] = set()
@@ -120,7 +123,7 @@ class InterlockMonitor:
             return float("inf")
         return (time.monotonic() if now is None else now) - self.loop_at
 
-    def check(self) -> tuple[str, str] | None:
+    def check(self) -> tuple[Cause, str] | None:
         """(cause, why) for the first thing that forbids emission now, or None when every reading is
         fresh and OK: the monitor's own loop, the interlocks, the laser and the robot."""
         now = time.monotonic()
@@ -128,29 +131,25 @@ class InterlockMonitor:
         stalled = self.stalled_for(now)
         if stalled > limit:
             if stalled == float("inf"):
-                return "stale_reading", "the interlock monitor has not completed a reading yet"
-            return "stale_reading", f"the interlock monitor last completed a reading {stalled * 1000:.0f} ms ago"
+                return Cause.STALE_READING, "the interlock monitor has not completed a reading yet"
+            return Cause.STALE_READING, f"the interlock monitor last completed a reading {stalled * 1000:.0f} ms ago"
         reading = self.latest
         if reading is None:
-            return "stale_reading", "no interlock reading yet"
+            return Cause.STALE_READING, "no interlock reading yet"
         for what, at in (("interlock", self.latest_at), ("laser", self.laser_at), ("robot", self.robot_at)):
             if now - at > limit:
-                return "stale_reading", f"{what} reading is {(now - at) * 1000:.0f} ms old"
+                return Cause.STALE_READING, f"{what} reading is {(now - at) * 1000:.0f} ms old"
         failed = reading.failed()
         if failed:
-            return failed[0], f"interlock not OK: {', '.join(failed)}"
+            return Cause(failed[0]), f"interlock not OK: {', '.join(failed)}"
         if self.laser_fault:
-            return "laser_fault", f"laser fault: {self.laser_fault}"
+            return Cause.LASER_FAULT, f"laser fault: {self.laser_fault}"
         rs = self.robot_state
         if rs is not None and rs.emergency_stop:
-            return "robot_emergency_stop", "robot emergency stop"
+            return Cause.ROBOT_EMERGENCY_STOP, "robot emergency stop"
         if rs is not None and rs.protective_stop:
-            return "robot_protective_stop", "robot protective stop"
+            return Cause.ROBOT_PROTECTIVE_STOP, "robot protective stop"
         return None
-
-    def fresh_ok(self) -> tuple[bool, str]:
-        blocked = self.check()
-        return (True, "") if blocked is None else (False, blocked[1])
 
     # --- the loop ------------------------------------------------------------------------------
     def _run(self) -> None:
@@ -167,7 +166,7 @@ class InterlockMonitor:
                 self._loop(conditions, beat)
             except Exception as exc:  # the monitor must outlive any bug: report it as a trip
                 self._error("interlock monitor", exc)
-                conditions["device_link"] = f"interlock monitor error: {type(exc).__name__}: {exc}"
+                conditions[Cause.DEVICE_LINK] = f"interlock monitor error: {type(exc).__name__}: {exc}"
                 self._evaluate(conditions, time.monotonic())
             with self._lock:
                 self._reported &= set(conditions)  # a cleared condition may trip again later
@@ -188,22 +187,20 @@ class InterlockMonitor:
             reading = d.enclosure.read_interlocks()
             received = time.monotonic()
             self.latest, self.latest_at = reading, _reading_time(received, reading.timestamp)
-            lock_expected = self._door_lock_expected()
+            lock_expected = self._safety.door_lock_expected
             for name in reading.failed():
-                if name == "door_locked" and not lock_expected:
+                if name == Cause.DOOR_LOCKED and not lock_expected:
                     continue  # cellctl has not asked for the lock (or is releasing it)
                 conditions[name] = f"{name} not OK"
-            # permit_on: the instant cellctl's permit was granted (True: long ago), None/False: not asked
-            since = self._permit_on()
-            if since is not None and since is not False and reading.all_ok() and not reading.laser_enable:
-                since = 0.0 if since is True else float(since)
+            since = self._safety.permit_since  # None: cellctl has not asked for laser enable
+            if since is not None and reading.all_ok() and not reading.laser_enable:
                 if self.latest_at - since > limit:  # a reading from before the PLC could act on the permit is not it
-                    conditions["laser_enable"] = "the PLC dropped laser enable with every input OK"
+                    conditions[Cause.LASER_ENABLE] = "the PLC dropped laser enable with every input OK"
         except CellError as exc:
             received = time.monotonic()
-            conditions["device_link"] = f"enclosure: {exc}"
+            conditions[Cause.DEVICE_LINK] = f"enclosure: {exc}"
         if self.latest is not None and received - self.latest_at > limit:
-            conditions["stale_reading"] = f"interlock reading is {(received - self.latest_at) * 1000:.0f} ms old"
+            conditions[Cause.STALE_READING] = f"interlock reading is {(received - self.latest_at) * 1000:.0f} ms old"
         self._evaluate(conditions, received)
         # 2. the laser
         try:
@@ -212,15 +209,15 @@ class InterlockMonitor:
             self.laser_state, self.laser_at = ls, _reading_time(received, ls.timestamp)
             self.laser_fault = ls.fault
             if ls.fault:
-                conditions["laser_fault"] = f"laser fault: {ls.fault}"
+                conditions[Cause.LASER_FAULT] = f"laser fault: {ls.fault}"
         except DeviceTimeout as exc:
             received = time.monotonic()
             self.laser_fault = str(exc)
-            conditions["laser_timeout"] = f"laser: {exc}"
+            conditions[Cause.LASER_TIMEOUT] = f"laser: {exc}"
         except CellError as exc:
             received = time.monotonic()
             self.laser_fault = str(exc)
-            conditions.setdefault("device_link", f"laser: {exc}")
+            conditions.setdefault(Cause.DEVICE_LINK, f"laser: {exc}")
         self._evaluate(conditions, received)
         # 3. the robot
         try:
@@ -228,19 +225,19 @@ class InterlockMonitor:
             received = time.monotonic()
             self.robot_state, self.robot_at = rs, _reading_time(received, rs.timestamp)
             if rs.emergency_stop:
-                conditions["robot_emergency_stop"] = "robot emergency stop"
+                conditions[Cause.ROBOT_EMERGENCY_STOP] = "robot emergency stop"
             elif rs.protective_stop:
-                conditions["robot_protective_stop"] = "robot protective stop"
+                conditions[Cause.ROBOT_PROTECTIVE_STOP] = "robot protective stop"
         except CellError as exc:
             received = time.monotonic()
-            conditions.setdefault("device_link", f"robot: {exc}")
+            conditions.setdefault(Cause.DEVICE_LINK, f"robot: {exc}")
         # 4. heartbeat and watchdog
         if beat:
             self._heartbeat(conditions)
         now = time.monotonic()
         for what, at in (("laser", self.laser_at), ("robot", self.robot_at)):
             if at and now - at > limit:
-                conditions.setdefault("stale_reading", f"{what} reading is {(now - at) * 1000:.0f} ms old")
+                conditions.setdefault(Cause.STALE_READING, f"{what} reading is {(now - at) * 1000:.0f} ms old")
         self._evaluate(conditions, received)
 
     def _heartbeat(self, conditions: dict[str, str]) -> None:
@@ -248,38 +245,38 @@ class InterlockMonitor:
             self.devices.enclosure.write_heartbeat()
         except CellError as exc:
             self.heartbeat_errors += 1
-            conditions.setdefault("device_link", f"enclosure heartbeat: {exc}")
+            conditions.setdefault(Cause.DEVICE_LINK, f"enclosure heartbeat: {exc}")
         try:
             self.devices.robot.kick_watchdog()
         except CellError as exc:
-            conditions.setdefault("device_link", f"robot watchdog: {exc}")
+            conditions.setdefault(Cause.DEVICE_LINK, f"robot watchdog: {exc}")
 
     def _evaluate(self, conditions: dict[str, str], detected: float) -> None:
         """Trip once for every cause that is new since the last evaluation and applies in this state.
         A stale reading trips only while there is something to stop (the permit on, the robot moving):
         otherwise it only keeps the gate shut, which asks for fresh readings before anything moves."""
-        state = self._state()
+        state = self._machine.state
         reactions = self.settings.reactions
         fresh: list[tuple[str, str]] = []
         with self._lock:
             for cause in conditions:
                 if cause in self._reported:
                     continue
-                if cause == "stale_reading" and not self._hazard():
+                if cause == Cause.STALE_READING and not self._safety.hazard:
                     continue
-                reaction = reactions.get(cause, "abort")
-                applies = (reaction == "abort" and state not in (State.ABORTING, State.ABORTED)) or (
-                    reaction in ("suspend", "hold") and state in ACTIVE_STATES)
+                reaction = Reaction(reactions.get(cause, Reaction.ABORT))
+                applies = (reaction == Reaction.ABORT and state not in (State.ABORTING, State.ABORTED)) or (
+                    reaction in (Reaction.SUSPEND, Reaction.HOLD) and state in ACTIVE_STATES)
                 if applies:
                     self._reported.add(cause)
                     fresh.append((cause, reaction))
         if not fresh:
             return
-        fresh.sort(key=lambda cr: -SEVERITY.get(cr[1], 3))
+        fresh.sort(key=lambda cr: -cr[1].severity)
         cause, reaction = fresh[0]
         detail = "; ".join(conditions[c] for c, _ in fresh)
         self.trips += 1
-        trip = Trip(cause, detail, reaction, detected, tuple(c for c, _ in fresh))
+        trip = Trip(Cause(cause), detail, reaction, detected, tuple(Cause(c) for c, _ in fresh))
         try:
             self._on_trip(trip)
         except Exception as exc:  # the handler failed: the monitor lives on, and says so

@@ -9,63 +9,12 @@ from __future__ import annotations
 
 import threading
 from collections.abc import Callable
-from enum import IntEnum
 
 from transitions import MachineError
 from transitions.extensions import LockedMachine
 
 from cellctl.core.errors import CommandRefused
-
-
-class State(IntEnum):
-    CLEARING = 1
-    STOPPED = 2
-    STARTING = 3
-    IDLE = 4
-    SUSPENDED = 5
-    EXECUTE = 6
-    STOPPING = 7
-    ABORTING = 8
-    ABORTED = 9
-    HOLDING = 10
-    HELD = 11
-    UNHOLDING = 12
-    SUSPENDING = 13
-    UNSUSPENDING = 14
-    RESETTING = 15
-    COMPLETING = 16
-    COMPLETE = 17
-
-    @property
-    def label(self) -> str:
-        return self.name.capitalize()
-
-
-class Command(IntEnum):
-    RESET = 1
-    START = 2
-    STOP = 3
-    HOLD = 4
-    UNHOLD = 5
-    SUSPEND = 6
-    UNSUSPEND = 7
-    ABORT = 8
-    CLEAR = 9
-
-    @property
-    def label(self) -> str:
-        return self.name.capitalize()
-
-
-class Mode(IntEnum):
-    PRODUCTION = 1
-    MAINTENANCE = 2
-    MANUAL = 3
-
-    @property
-    def label(self) -> str:
-        return self.name.capitalize()
-
+from cellctl.core.vocab import Command, Mode, Refusal, State
 
 S = State
 
@@ -183,7 +132,7 @@ class PackMLMachine:
     def set_mode(self, mode: Mode) -> None:
         with self._lock:
             if self.state not in MODE_CHANGE_STATES:
-                raise CommandRefused(f"mode change refused: state is {self.state.label}")
+                raise CommandRefused(f"mode change refused: state is {self.state.label}", Refusal.STATE)
             self.mode = mode
 
     def wake(self) -> None:

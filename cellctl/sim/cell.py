@@ -6,18 +6,17 @@ the config lists under ``sim.servers`` are started here first, so the real drive
 
 from __future__ import annotations
 
-import importlib
 import json
 import time
 from pathlib import Path
-from typing import Any
 
 from cellctl.core.errors import CellError
+from cellctl.core.vocab import Phase, State
 from cellctl.runtime import log
 from cellctl.runtime.config import LoadedConfig
 from cellctl.runtime.journal import Journal
-from cellctl.runtime.machine import State
 from cellctl.runtime.supervisor import Supervisor
+from cellctl.sim.parts import SimulatedParts
 
 _log = log.get(__name__)
 
@@ -25,24 +24,23 @@ FINAL = (State.COMPLETE, State.STOPPED, State.ABORTED)
 
 
 class SimCell:
-    """The simulated cell around one supervisor: protocol servers, devices, journal."""
+    """The simulated cell around one supervisor: its world and clock, protocol servers, journal."""
 
     def __init__(self, loaded: LoadedConfig, out_dir: Path, journal_path: Path | None = None):
         self.loaded = loaded
         self.out_dir = out_dir
         out_dir.mkdir(parents=True, exist_ok=True)
         self.journal = Journal(journal_path or out_dir / "journal.sqlite")
-        self.shared: dict[str, Any] = {}
-        self.supervisor = Supervisor(loaded, self.journal, out_dir=out_dir, flat_out=True,
-                                     time_scale=loaded.config.sim.time_scale, shared=self.shared)
-        self.servers: list[Any] = []
+        self.parts = SimulatedParts(loaded)
+        self.supervisor = Supervisor(loaded, self.journal, out_dir=out_dir, flat_out=True, clock=self.parts.clock,
+                                     shared=self.parts.shared)
 
     def world(self):
-        return importlib.import_module("fakes.world").SimWorld.of(self.supervisor.ctx)
+        return self.parts.world
 
-    def __enter__(self) -> "SimCell":
+    def __enter__(self) -> SimCell:
         try:
-            self.servers = start_servers(self.supervisor)
+            self.parts.start(self.supervisor)
             self.supervisor.start()
         except BaseException:
             self.close()
@@ -53,8 +51,7 @@ class SimCell:
         try:
             self.supervisor.shutdown("simulation finished")
         finally:
-            stop_servers(self.servers)
-            self.servers = []
+            self.parts.stop()
             self.journal.close()
 
     def __exit__(self, *exc) -> None:
@@ -68,26 +65,6 @@ class SimCell:
 
     def wait(self, predicate, timeout: float) -> bool:
         return self.supervisor.wait_until(predicate, timeout)
-
-
-def start_servers(supervisor: Supervisor) -> list[Any]:
-    """Start the protocol simulators the config lists under ``sim.servers``, in the supervisor's
-    simulated world, so its real drivers talk to them (`cellctl sim` and `cellctl run`)."""
-    if not supervisor.config.sim.servers:
-        return []
-    world = importlib.import_module("fakes.world").SimWorld.of(supervisor.ctx)
-    return importlib.import_module("fakes.servers").start_servers(supervisor.config, world)
-
-
-def stop_servers(servers: list[Any]) -> None:
-    if servers:
-        importlib.import_module("fakes.servers").stop_servers(servers)
-
-
-def is_simulated(loaded: LoadedConfig) -> bool:
-    """Whether any device is simulated: only then does ``sim.time_scale`` apply."""
-    c = loaded.config
-    return bool(c.sim.servers) or any(str(url).startswith("fake://") for url in c.devices.model_dump().values())
 
 
 def run_job(cell: SimCell, captures: list[str] | None = None, name: str = "sim job", timeout: float = 600.0,
@@ -109,7 +86,7 @@ def run_job(cell: SimCell, captures: list[str] | None = None, name: str = "sim j
         state = sup.machine.state
         if state in FINAL:
             return state
-        if sup.job and sup.job.phase == "approval" and not sup.job.approved:
+        if sup.job and sup.job.phase == Phase.APPROVAL and not sup.job.approved:
             cell.command("approve")
         if on_progress:
             on_progress(sup.progress())

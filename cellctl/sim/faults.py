@@ -34,7 +34,6 @@ Nothing here imports ``fakes`` statically: they are opened through the driver re
 
 from __future__ import annotations
 
-import importlib
 import json
 import time
 from collections.abc import Callable
@@ -45,6 +44,7 @@ from typing import Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from cellctl.core.errors import CellError, ConfigError
+from cellctl.core.vocab import Refusal
 from cellctl.runtime import log
 from cellctl.runtime.config import LoadedConfig, format_error, read_toml
 
@@ -193,11 +193,12 @@ class FaultRun:
         from cellctl.runtime.supervisor import Devices
         from cellctl.sim.process import DEVICE_KINDS, SimDaemon, WorldServer
         from drivers.registry import DriverContext
+        from fakes.world import SimWorld
 
         self.out.mkdir(parents=True, exist_ok=True)
         ctx = DriverContext(self.config, self.loaded.base_dir, {})
         self.devices = Devices(ctx)
-        self.world = importlib.import_module("fakes.world").SimWorld.of(ctx)
+        self.world = SimWorld.of(ctx)
         self.laser = self.devices.laser
         server = WorldServer({k: getattr(self.devices, k) for k in DEVICE_KINDS})
         server.start()
@@ -236,7 +237,7 @@ class FaultRun:
         while True:
             reply = self.daemon.call("command", name=name, args=args)
             # a refusal for the state will not change by waiting; one for a reading may
-            if reply["ok"] or "state is" in reply.get("error", "") or time.monotonic() > deadline:
+            if reply["ok"] or reply.get("code") != Refusal.INTERLOCK or time.monotonic() > deadline:
                 self.say(f"  {name} {json.dumps(args) if args else ''}-> {'ok' if reply['ok'] else reply['error']}")
                 return reply
             time.sleep(0.02)
@@ -435,7 +436,7 @@ class FaultRun:
         if f.spec.kind == "move_stall":
             return REACTION_STATE[self._reaction("move_timeout")]
         reactions = [self._reaction(c) for c in kind.causes]
-        from cellctl.runtime.interlocks import strongest
+        from cellctl.core.vocab import strongest
 
         return REACTION_STATE[strongest(reactions)]
 

@@ -426,7 +426,10 @@ def main(argv: list[str] | None = None) -> int:
     log.configure("warning", "json", file=out / "cellctl-daemon.log")
     journal = Journal(args.journal)
     devices = RemoteDevices(args.socket)
-    sup = Supervisor(loaded, journal, out_dir=out, flat_out=True, time_scale=loaded.config.sim.time_scale,
+    from fakes.world import SimClock
+
+    # the devices are the parent's fakes: their world runs at sim.time_scale, and so does this cell
+    sup = Supervisor(loaded, journal, out_dir=out, flat_out=True, clock=SimClock(loaded.config.sim.time_scale),
                      devices=devices)
     signal.signal(signal.SIGTERM, _on_sigterm)
     control = Client(args.socket, family="AF_UNIX")

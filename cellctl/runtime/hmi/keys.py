@@ -4,12 +4,14 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from cellctl.core.vocab import JOB_OPERATOR_COMMANDS, PACKML_OPERATOR_COMMANDS, Operator
+
 ROOT = "cellctl"
 
 # every operator command the supervisor answers, one queryable each under cmd/
-PACKML_COMMANDS = ("reset", "start", "stop", "hold", "unhold", "suspend", "unsuspend", "abort", "clear")
-JOB_COMMANDS = ("load", "resume", "approve", "reject", "decide", "mode")
-COMMANDS = PACKML_COMMANDS + JOB_COMMANDS
+PACKML_COMMANDS: tuple[str, ...] = tuple(o.value for o in PACKML_OPERATOR_COMMANDS)
+JOB_COMMANDS: tuple[str, ...] = tuple(o.value for o in JOB_OPERATOR_COMMANDS)
+COMMANDS: tuple[str, ...] = tuple(o.value for o in Operator)
 
 
 @dataclass(frozen=True)

@@ -16,6 +16,7 @@ from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationErr
 
 from cellctl.runtime.config import format_error
 from cellctl.runtime.hmi.keys import COMMANDS, PACKML_COMMANDS
+from cellctl.runtime.jobspec import JobSpec
 
 MAX_PAYLOAD = 64 * 1024  # bytes, unless hmi.max_payload says otherwise
 
@@ -42,18 +43,9 @@ class Plain(_Strict):
     operator: Operator
 
 
-class JobArgs(_Strict):
-    name: str = Field("job", min_length=1, max_length=200)
-    captures: list[Annotated[str, Field(min_length=1, max_length=4096)]] = Field(
-        default_factory=list, max_length=64,
-        description="capture folders or recordings on the cell PC instead of scanning; empty: scan")
-    prompts: list[Annotated[list[Pixel], Field(min_length=2, max_length=2)]] | None = Field(
-        None, max_length=64, description="one [u, v] prompt pixel per capture; default the image centre")
-
-
 class Load(_Strict):
     operator: Operator
-    job: JobArgs
+    job: JobSpec
 
 
 class Resume(_Strict):
@@ -68,7 +60,7 @@ class Reject(_Strict):
 
 class Decide(_Strict):
     operator: Operator
-    tile: int = Field(ge=0, description="the in-doubt tile's sequence number")
+    tile: int = Field(ge=1, description="the in-doubt tile's number, from 1, as plan.png and status show it")
     decision: Literal["refire", "skip"]
 
 
@@ -105,7 +97,7 @@ def parse_command(name: str, payload: bytes | None, max_bytes: int = MAX_PAYLOAD
         errors = exc.errors()
         more = f" (and {len(errors) - 1} more)" if len(errors) > 1 else ""
         raise PayloadError(f"{name}: {format_error(errors[0])}{more}") from None
-    args = body.model_dump(exclude={"operator"})
+    args = body.model_dump(mode="json", exclude={"operator"}, exclude_none=True)
     return body.operator, args
 
 

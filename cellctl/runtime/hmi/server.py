@@ -24,11 +24,11 @@ from typing import Any
 import zenoh
 
 from cellctl.core.errors import CellError
+from cellctl.core.vocab import Refusal, State
 from cellctl.runtime import log
 from cellctl.runtime.hmi.keys import COMMANDS, CellKeys
 from cellctl.runtime.hmi.schema import MAX_PAYLOAD, PayloadError, json_schemas, parse_command
 from cellctl.runtime.journal import JournalError
-from cellctl.runtime.machine import State
 
 _log = log.get(__name__)
 
@@ -187,17 +187,17 @@ class HmiServer:
                 return  # a wildcard reaches every command: _other_command answers it, none runs
             payload = query.payload
             if payload is not None and len(payload) > self.max_payload:
-                reply = {"ok": False, "error": f"{name}: payload of {len(payload)} bytes is over the limit of "
-                                               f"{self.max_payload} bytes"}
+                reply = {"ok": False, "code": Refusal.INVALID,
+                         "error": f"{name}: payload of {len(payload)} bytes is over the limit of {self.max_payload} bytes"}
             elif not self._accepting:
-                reply = {"ok": False, "error": f"{name} refused: cellctl is shutting down"}
+                reply = {"ok": False, "code": Refusal.BUSY, "error": f"{name} refused: cellctl is shutting down"}
             else:
                 try:
                     operator, args = parse_command(name, payload.to_bytes() if payload is not None else None,
                                                    self.max_payload)
                 except PayloadError as exc:
                     _log.warning("HMI command rejected", command=name, error=str(exc))
-                    reply = {"ok": False, "error": str(exc)}
+                    reply = {"ok": False, "code": Refusal.INVALID, "error": str(exc)}
                 else:
                     reply = self.sup.run_command(name, args, operator)
             reply.setdefault("state", self.sup.machine.state.label)
@@ -214,7 +214,8 @@ class HmiServer:
         if _is_wildcard(key):
             self._reply_err(query, f"{key}: commands go to one exact key, e.g. {self.keys.cmd('start')}; nothing was done")
             return
-        self._reply(query, key, {"ok": False, "error": f"unknown command {name!r}; known: {', '.join(sorted(COMMANDS))}",
+        self._reply(query, key, {"ok": False, "code": Refusal.UNKNOWN,
+                                 "error": f"unknown command {name!r}; known: {', '.join(sorted(COMMANDS))}",
                                  "state": self.sup.machine.state.label})
 
     def _status(self, query: zenoh.Query) -> None:

@@ -302,12 +302,13 @@ def test_watchdog_pings_stop_when_a_supervisor_thread_dies(sim_config_path, fast
     from cellctl.runtime.config import load_config
     from cellctl.runtime.daemon import EXIT_UNHEALTHY, Daemon
     from cellctl.runtime.notify import Notifier
+    from cellctl.sim.parts import parts_for
 
     monkeypatch.setenv("STATE_DIRECTORY", str(tmp_path / "state"))
     notify = NotifySocket()
     try:
         loaded = load_config(sim_config_path, [*fast_overrides, "hmi.enabled=false"])
-        daemon = Daemon(loaded, notifier=Notifier(notify.path), environ={"WATCHDOG_USEC": "200000"})
+        daemon = Daemon(loaded, parts=parts_for(loaded), notifier=Notifier(notify.path), environ={"WATCHDOG_USEC": "200000"})
         result = {}
         t = threading.Thread(target=lambda: result.update(code=daemon.run(install_signals=False)), name="daemon-under-test")
         t.start()
@@ -336,6 +337,7 @@ def test_a_daemon_that_cannot_open_its_hmi_port_exits_and_says_why(sim_config_pa
     from cellctl.runtime.config import load_config
     from cellctl.runtime.daemon import EXIT_START_FAILED, Daemon
     from cellctl.runtime.notify import Notifier
+    from cellctl.sim.parts import parts_for
 
     monkeypatch.setenv("STATE_DIRECTORY", str(tmp_path / "state"))
     notify = NotifySocket()
@@ -345,7 +347,7 @@ def test_a_daemon_that_cannot_open_its_hmi_port_exits_and_says_why(sim_config_pa
             taken.bind(("127.0.0.1", port))
             taken.listen()
             loaded = load_config(sim_config_path, [*fast_overrides, f"hmi.listen=['tcp/127.0.0.1:{port}']"])
-            daemon = Daemon(loaded, notifier=Notifier(notify.path), environ={})
+            daemon = Daemon(loaded, parts=parts_for(loaded), notifier=Notifier(notify.path), environ={})
             assert daemon.run(install_signals=False) == EXIT_START_FAILED
         msgs = notify.drain()
         assert not any(m.startswith("READY=1") for m in msgs)

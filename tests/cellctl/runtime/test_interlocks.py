@@ -3,6 +3,7 @@ heartbeats, and that nothing kills its thread."""
 
 import threading
 import time
+from types import SimpleNamespace
 
 import pytest
 
@@ -13,9 +14,9 @@ from cellctl.core.types import (
     LaserState,
     RobotState,
 )
+from cellctl.core.vocab import State
 from cellctl.runtime.config import InterlocksSection
 from cellctl.runtime.interlocks import InterlockMonitor
-from cellctl.runtime.machine import State
 from fakes.polling import wait_for
 
 
@@ -89,9 +90,9 @@ def rig():
                 on_trip(trip)
 
         s = InterlocksSection(**{"rate": 500.0, "stale_after": 0.05, "heartbeat_rate": 50.0, **settings})
-        m = InterlockMonitor(d, s, lambda: box["state"], lambda: True, record,
-                             door_lock_expected=lambda: lock_expected, on_error=lambda w, e: errors.append((w, e)),
-                             hazard=lambda: hazard)
+        machine = type("Machine", (), {"state": property(lambda self: box["state"])})()
+        safety = SimpleNamespace(permit_since=0.0, door_lock_expected=lock_expected, hazard=hazard)  # permit long on
+        m = InterlockMonitor(d, s, machine, safety, record, on_error=lambda w, e: errors.append((w, e)))
         made.append(m)
         m.start()
         assert wait_for(lambda: m.loops > 2)

@@ -41,9 +41,9 @@ from hypothesis.stateful import (
 )
 
 from cellctl.core.errors import CellError
+from cellctl.core.vocab import State
 from cellctl.runtime.config import load_config
 from cellctl.runtime.journal import TILE_STATES
-from cellctl.runtime.machine import State
 from cellctl.runtime.supervisor import Supervisor
 from cellctl.sim.cell import SimCell
 from fakes.plans import nearest_tile, write_grid_plan
@@ -248,7 +248,7 @@ class CellMachine(RuleBasedStateMachine):
         old.shutdown("restart (test)")
         for attempt in range(2):
             sup = Supervisor(self.loaded, self.cell.journal, out_dir=self.cell.out_dir, flat_out=True,
-                             time_scale=self.loaded.config.sim.time_scale, shared=self.cell.shared,
+                             clock=self.cell.parts.clock, shared=self.cell.parts.shared,
                              devices=old.devices)
             self.cell.supervisor = sup
             try:

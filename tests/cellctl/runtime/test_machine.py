@@ -1,18 +1,8 @@
 import pytest
 
 from cellctl.core.errors import CommandRefused
-from cellctl.runtime.machine import (
-    ACTING_STATES,
-    COMMANDS,
-    STATE_COMPLETE,
-    Command,
-    Mode,
-    PackMLMachine,
-    State,
-    mermaid,
-    next_state,
-    transition_table,
-)
+from cellctl.core.vocab import Command, Mode, State
+from cellctl.runtime.machine import ACTING_STATES, COMMANDS, STATE_COMPLETE, PackMLMachine, mermaid, next_state, transition_table
 
 LEGAL = {(state, cmd) for cmd, (sources, _) in COMMANDS.items() for state in sources}
 

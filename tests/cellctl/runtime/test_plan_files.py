@@ -9,8 +9,8 @@ from dataclasses import replace
 import pytest
 
 from cellctl.cli import main
+from cellctl.core.vocab import State
 from cellctl.planning.picture import tile_labels
-from cellctl.runtime.machine import State
 from fakes.plans import grid_plan
 from fakes.polling import wait_for
 

@@ -8,7 +8,7 @@ import time
 import pytest
 
 from cellctl.core.errors import DeviceUnavailable
-from cellctl.runtime.machine import State
+from cellctl.core.vocab import Operator, State
 from fakes.plans import nearest_tile, write_grid_plan
 from fakes.polling import wait_for
 
@@ -98,7 +98,9 @@ def test_reactions_come_from_the_config(sim_cell, grid):
         assert wait_for(lambda: not world.devices["enclosure"].faults.active("fume_fail"), 5)
         cell.command("clear")
         assert cell.wait(lambda s: s == State.STOPPED, 5)
-        cell.command("decide", tile=1, decision="skip")
+        for t in cell.journal.tiles(cell.supervisor.job.id):  # the tile the fault cut short
+            if t.state == "in_doubt":
+                cell.command("decide", tile=t.seq, decision="skip")
         start_job_again(cell)
         firing(cell, 2)
         world.inject("estop")
@@ -261,7 +263,7 @@ def test_no_exception_escapes_and_the_laser_goes_off(sim_cell, grid):
         calls = {"n": 0}
 
         def buggy():
-            if threading.current_thread() is sup._thread:  # only the job thread's reads
+            if threading.current_thread() is sup.sequencer_thread:  # only the job thread's reads
                 calls["n"] += 1
                 raise KeyError("a bug in a driver")
             return original()
@@ -270,12 +272,12 @@ def test_no_exception_escapes_and_the_laser_goes_off(sim_cell, grid):
         assert cell.wait(lambda s: s == State.ABORTED, 5)
         sup.devices.laser.read_state = original
         assert not laser.emitting()
-        assert sup._thread.is_alive() and sup.monitor.thread.is_alive()
+        assert sup.sequencer_thread.is_alive() and sup.monitor.thread.is_alive()
         assert any("KeyError" in e for e in sup.internal_errors)
         assert cell.journal.tile_state(sup.job.id, 2) == "in_doubt"
         # a listener that raises, and a command handler that raises, are contained too
         sup.subscribe(lambda kind, data: 1 / 0)
-        sup._cmd_mode = lambda args: {}["nope"]
+        sup.commands._handlers[Operator.MODE] = lambda args: {}["nope"]
         reply = sup.run_command("mode", {"mode": "Manual"})
         assert not reply["ok"] and "internal error" in reply["error"]
         assert sup.run_command("clear")["ok"]
@@ -286,17 +288,17 @@ def test_a_firing_record_the_last_check_refused_is_taken_back(sim_cell, grid):
     with sim_cell(SLOW) as cell:
         sup, world = cell.supervisor, cell.world()
         laser = world.devices["laser"]
-        original = sup._last_check
+        original = sup.tiles.last_check
         refused = {"n": 0}
 
         def once(pose, since):
-            if since is not None and threading.current_thread() is sup._thread and refused["n"] == 0 \
+            if since is not None and threading.current_thread() is sup.sequencer_thread and refused["n"] == 0 \
                     and sup.machine.lock._is_owned():
                 refused["n"] += 1
                 return "state", "test: refused at the last moment"
             return original(pose, since)
 
-        sup._last_check = once
+        sup.tiles.last_check = once
         start_job(cell, grid)
         assert cell.wait(lambda s: s == State.COMPLETE, 10)
         assert refused["n"] == 1
@@ -309,16 +311,16 @@ def test_a_firing_record_the_last_check_refused_is_taken_back(sim_cell, grid):
 def test_a_link_lost_at_the_gate_leaves_the_tile_planned_not_settled(sim_cell, grid):
     with sim_cell(SLOW) as cell:
         sup = cell.supervisor
-        original = sup._gate
+        original = sup.tiles.gate
         lost = {"seq": None}
 
         def link_lost(pose):
-            if threading.current_thread() is sup._thread and lost["seq"] is None and sup._current_seq == 2:
-                lost["seq"] = sup._current_seq
+            if threading.current_thread() is sup.sequencer_thread and lost["seq"] is None and sup.tiles.current == 2:
+                lost["seq"] = sup.tiles.current
                 raise DeviceUnavailable("robot: no RTDE link to the robot controller (test)")
             return original(pose)
 
-        sup._gate = link_lost
+        sup.tiles.gate = link_lost
         start_job(cell, grid)
         assert cell.wait(lambda s: s == State.ABORTED, 10)
         sup.flush()

@@ -2,7 +2,7 @@
 
 import time
 
-from cellctl.runtime.machine import State
+from cellctl.core.vocab import State
 from cellctl.sim.cell import run_job
 from fakes.polling import wait_for
 

@@ -3,7 +3,7 @@
 import socket
 import time
 
-from cellctl.runtime.machine import State
+from cellctl.core.vocab import State
 from cellctl.sim.cell import run_job
 
 

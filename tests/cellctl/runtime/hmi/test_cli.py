@@ -4,7 +4,7 @@ import json
 import threading
 
 from cellctl.cli import main
-from cellctl.runtime.machine import State
+from cellctl.core.vocab import State
 
 
 def printed(capsys):

@@ -22,7 +22,9 @@ def test_valid_payloads_give_operator_and_supervisor_args():
     assert ok("start", {"operator": "anna"}) == ("anna", {})
     assert ok("load", {"operator": "anna", "job": {"name": "door", "captures": ["caps/a"], "prompts": [[10, 20]]}}) == (
         "anna", {"job": {"name": "door", "captures": ["caps/a"], "prompts": [[10, 20]]}})
-    assert ok("load", {"operator": "anna", "job": {}}) == ("anna", {"job": {"name": "job", "captures": [], "prompts": None}})
+    assert ok("load", {"operator": "anna", "job": {}}) == ("anna", {"job": {"name": "job", "captures": []}})
+    assert ok("load", {"operator": "anna", "job": {"plan": "plan.json"}}) == (
+        "anna", {"job": {"name": "job", "captures": [], "plan": "plan.json"}}), "the HMI takes a plan file as the CLI does"
     assert ok("decide", {"operator": "bo", "tile": 3, "decision": "skip"}) == ("bo", {"tile": 3, "decision": "skip"})
     assert ok("mode", {"operator": "bo", "mode": "maintenance"}) == ("bo", {"mode": "maintenance"})
     assert ok("reject", {"operator": "bo"})[1] == {"reason": "rejected by the operator"}

@@ -11,11 +11,11 @@ import pytest
 import zenoh
 
 from cellctl.core.errors import ConfigError
+from cellctl.core.vocab import State
 from cellctl.runtime.config import load_config
 from cellctl.runtime.hmi.client import HmiClient, NoReply
 from cellctl.runtime.hmi.keys import CellKeys
 from cellctl.runtime.hmi.zconfig import daemon_config
-from cellctl.runtime.machine import State
 
 K = CellKeys("sim-1")
 CONFIG = Path(__file__).resolve().parents[4] / "config"

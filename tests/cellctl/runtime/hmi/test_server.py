@@ -8,9 +8,9 @@ import time
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from cellctl.core.vocab import State
 from cellctl.runtime.hmi.client import Publications
 from cellctl.runtime.hmi.keys import COMMANDS, CellKeys
-from cellctl.runtime.machine import State
 
 K = CellKeys("sim-1")
 
@@ -28,7 +28,7 @@ def test_status_and_commands_carry_the_operator_into_the_journal(hmi_cell, clien
         assert reply["ok"] and reply["cell"] == "sim-1" and reply["command"] == "reset"
         assert cell.wait(lambda s: s == State.IDLE, 5)
         refused = c.command("sim-1", "hold", operator="bo")
-        assert refused == {"cell": "sim-1", "command": "hold", "ok": False, "error": "Hold refused: state is Idle",
+        assert refused == {"cell": "sim-1", "command": "hold", "ok": False, "error": "Hold refused: state is Idle", "code": "state",
                            "state": "Idle"}
         logged = commands_in_journal(cell)
         assert [(d["operator"], d["command"], d["ok"]) for d in logged] == [("anna", "reset", True), ("bo", "hold", False)]

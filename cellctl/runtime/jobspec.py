@@ -1,0 +1,64 @@
+"""What a job is asked to do: one model for the HMI's payloads, `cellctl ctl load`, `cellctl sim` and
+the supervisor, so a job validated in one place is valid in all (and its JSON Schema is the HMI's).
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Any
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from cellctl.core.errors import CommandRefused
+from cellctl.core.vocab import Refusal
+
+Pixel = Annotated[int, Field(ge=0, le=100_000)]
+Path = Annotated[str, Field(min_length=1, max_length=4096)]
+
+
+class JobSpec(BaseModel):
+    """A job: scan with the cell's views (no captures, no plan), plan from captures taken earlier,
+    or execute a plan file made earlier."""
+
+    model_config = ConfigDict(extra="forbid", strict=True, frozen=True)
+
+    name: str = Field("job", min_length=1, max_length=200)
+    captures: tuple[Path, ...] = Field(
+        (), max_length=64, description="capture folders or recordings on the cell PC instead of scanning; empty: scan")
+    prompts: tuple[Annotated[list[Pixel], Field(min_length=2, max_length=2)], ...] | None = Field(
+        None, max_length=64, description="one [u, v] prompt pixel per capture; default the config's prompt")
+    plan: Path | None = Field(None, description="a plan.json to execute instead of scanning and planning")
+
+    @model_validator(mode="before")
+    @classmethod
+    def _lists(cls, data: Any) -> Any:
+        """JSON has lists where the model keeps tuples (strict mode takes no list for a tuple)."""
+        if isinstance(data, dict):
+            data = dict(data)
+            if isinstance(data.get("captures"), list):
+                data["captures"] = tuple(data["captures"])
+            if isinstance(data.get("prompts"), list):
+                data["prompts"] = tuple(list(p) if isinstance(p, tuple) else p for p in data["prompts"])
+        return data
+
+    @model_validator(mode="after")
+    def _one_source(self) -> JobSpec:
+        if self.plan is not None and self.captures:
+            raise ValueError("give either captures or a plan, not both")
+        return self
+
+    def to_dict(self) -> dict[str, Any]:
+        return self.model_dump(mode="json", exclude_none=True)
+
+    @classmethod
+    def parse(cls, data: Any) -> JobSpec:
+        """A job from a command's arguments; CommandRefused (invalid) naming the field otherwise."""
+        from cellctl.runtime.config import format_error
+
+        if data is None:
+            return cls()
+        try:
+            return cls.model_validate(data)
+        except ValidationError as exc:
+            errors = exc.errors()
+            err = {**errors[0], "loc": ("job", *errors[0]["loc"])}
+            raise CommandRefused(format_error(err), Refusal.INVALID) from None

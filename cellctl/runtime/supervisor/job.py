@@ -1,0 +1,360 @@
+"""The job: load and reopen, then inside Execute its phases in order: interlock check, scan (or a
+plan file), plan, operator approval, tiles; and what progress, status and the report say of it."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import structlog
+
+from cellctl.core import geometry
+from cellctl.core.errors import CaptureError, CommandRefused, DeviceTimeout, PlanError
+from cellctl.core.vocab import Cause, Command, Event, JobStatus, Phase, Refusal, State, TileState
+from cellctl.planning.plan import Plan, load_plan, plan_from_json
+from cellctl.runtime.jobspec import JobSpec
+from cellctl.runtime.ledger import TileLedger
+from cellctl.runtime.supervisor.context import CellContext
+from cellctl.runtime.supervisor.devices import quiet
+from cellctl.runtime.supervisor.reporting import Fault, Interrupted
+
+_log = structlog.get_logger(__name__)
+
+ENDED_PHASES = frozenset({Phase.COMPLETE, Phase.REJECTED})
+
+
+@dataclass
+class JobRun:
+    """The job the cell holds: its spec, its plan once there is one, and where it stands. Tile states
+    are not here: they live in the journal (``ledger``)."""
+
+    id: str
+    spec: JobSpec
+    ledger: TileLedger
+    plan: Plan | None = None
+    plan_files: dict[str, str] = field(default_factory=dict)
+    approved: bool = False
+    rejected: str | None = None
+    phase: Phase = Phase.LOADED
+    phase_times: dict[str, float] = field(default_factory=dict)
+    started: float | None = None
+    tile_seconds: list[float] = field(default_factory=list)
+
+
+class JobRunner:
+    def __init__(self, ctx: CellContext, loaded, out_dir: Path, flat_out: bool, checkpoint: Callable[[], None],
+                 tiles, planner, resolve: Callable[[str], Path]):
+        self.ctx = ctx
+        self.loaded = loaded
+        self.out_dir = out_dir
+        self.flat_out = flat_out
+        self._checkpoint = checkpoint
+        self.tiles = tiles  # TileExecutor
+        self.planner = planner  # PlanWorker
+        self._resolve = resolve
+        self.job: JobRun | None = None
+
+    # --- what the acting states tell the job ------------------------------------------------------------
+    def started(self) -> None:
+        if self.job and self.job.started is None:
+            self.job.started = time.monotonic()
+
+    def set_status(self, status: JobStatus, message: str | None = None) -> None:
+        if self.job:
+            self.ctx.journal.set_status(self.job.id, status, message)
+
+    def completed(self) -> None:
+        if self.job:
+            self.set_status(JobStatus.COMPLETE)
+            self.job.phase = Phase.COMPLETE
+            self.ctx.journal.store_report(self.job.id, self.report())
+
+    def ended(self, status: JobStatus) -> None:
+        """Stopped or aborted: the journal says so, unless the job had already ended."""
+        if self.job and self.job.phase not in ENDED_PHASES:
+            self.set_status(status)
+
+    def firing_phase(self) -> bool:
+        return self.job is not None and self.job.phase == Phase.TILES
+
+    # --- load and reopen ---------------------------------------------------------------------------------
+    def load(self, spec: JobSpec) -> str:
+        for c in spec.captures:
+            if not self._resolve(c).exists():
+                raise CommandRefused(f"Load refused: capture {c!r} does not exist", Refusal.NOT_FOUND)
+        if spec.plan is not None:
+            self.check_plan_file(spec.plan, reach=False)
+        journal = self.ctx.journal
+        if self.job is not None and self.job.phase not in ENDED_PHASES:
+            journal.set_status(self.job.id, JobStatus.STOPPED, f"job replaced by a new job {spec.name!r}")
+        job_id = journal.create_job(self.ctx.config.cell.id, spec.name, spec.to_dict())
+        self.job = JobRun(job_id, spec, TileLedger(journal, job_id))
+        self.ctx.emit("event", {"kind": Event.JOB, "job": job_id, "message": f"job {spec.name!r} loaded"})
+        return f"job {job_id} loaded"
+
+    def recover(self) -> None:
+        unfinished = self.ctx.journal.unfinished_jobs()
+        if unfinished:
+            self.reopen(unfinished[0].id)
+
+    def reopen(self, job_id: str) -> None:
+        journal = self.ctx.journal
+        rec = journal.job(job_id)
+        doubt = journal.recover(job_id)
+        run = JobRun(rec.id, JobSpec.parse(rec.spec), TileLedger(journal, job_id))
+        if rec.plan:
+            run.plan = plan_from_json(rec.plan, f"journal {job_id}")
+            run.approved = rec.status in (JobStatus.RUNNING, JobStatus.HELD, JobStatus.SUSPENDED) or any(
+                t.state != TileState.PLANNED for t in run.ledger.tiles())
+            run.phase = Phase.TILES if run.approved else Phase.APPROVAL
+        self.job = run
+        journal.event(job_id, Event.JOB, f"job reopened ({len(doubt)} tile(s) in doubt)", {"in_doubt": doubt},
+                      durable=True)
+        _log.info("job reopened", job=job_id, in_doubt=doubt, phase=run.phase)
+        self.ctx.emit("event", {"kind": Event.JOB, "job": job_id, "message": "job reopened", "in_doubt": doubt})
+
+    def why_no_start(self) -> str | None:
+        """Why Start has no job to run, in words that say what to do next; None when it has one."""
+        job = self.job
+        if job is not None and job.phase == Phase.REJECTED:
+            return (f"job {job.id} ({job.spec.name!r}) was rejected ({job.rejected}); load a job again "
+                    "(`cellctl ctl load ...`)")
+        if job is not None and job.phase == Phase.COMPLETE:
+            return f"job {job.id} ({job.spec.name!r}) is complete; load the next job (`cellctl ctl load ...`)"
+        if job is None:
+            last = self.ctx.journal.jobs(limit=1)
+            if last and last[0].status == JobStatus.ABORTED:
+                # an aborted job goes on only by an operator's explicit choice after a restart
+                return (f"no job loaded: job {last[0].id} ({last[0].name!r}) was aborted and cellctl has restarted "
+                        f"since; `cellctl ctl resume job={last[0].id}` reopens it, or load a new job")
+            return "no job loaded (load a job first)"
+        return None
+
+    # --- Execute --------------------------------------------------------------------------------------------
+    def phase(self, name: Phase) -> None:
+        assert self.job is not None
+        self.job.phase = name
+        self.job.phase_times.setdefault(name, 0.0)
+        self.ctx.journal.event(self.job.id, Event.PHASE, f"phase {name}")
+        self.ctx.emit("progress", self.progress())
+
+    def _timed(self, name: Phase, fn: Callable[[], Any]) -> Any:
+        self.phase(name)
+        t0 = time.perf_counter()
+        try:
+            return fn()
+        finally:
+            assert self.job is not None
+            self.job.phase_times[name] = self.job.phase_times.get(name, 0.0) + time.perf_counter() - t0
+
+    def execute(self) -> None:
+        """The job's phases, in Execute; returns when every tile is done or skipped."""
+        job = self.job
+        if job is None:
+            raise Fault(Cause.INTERNAL_ERROR, "Execute without a job")
+        self._checkpoint()
+        self.set_status(JobStatus.RUNNING if job.approved else JobStatus.SCANNING)
+        if job.plan is None:
+            self._timed(Phase.INTERLOCKS, self._check_interlocks)
+            if job.spec.plan is not None:
+                self._timed(Phase.PLAN, self._load_plan_file)
+            else:
+                captures = self._timed(Phase.SCAN, self._scan)
+                self._timed(Phase.PLAN, lambda: self._plan(captures))
+        if not job.approved:
+            self._timed(Phase.APPROVAL, self._await_approval)
+        self._timed(Phase.TILES, lambda: self.tiles.run(job, job.ledger, self._tile_done))
+        self._checkpoint()
+        self.ctx.machine.state_complete(State.EXECUTE)
+
+    def _tile_done(self, seconds: float) -> None:
+        assert self.job is not None
+        self.job.tile_seconds.append(seconds)
+        self.ctx.emit("progress", self.progress())
+
+    def _check_interlocks(self) -> None:
+        self._checkpoint()
+        blocked = self.ctx.monitor.check()
+        if blocked is not None:
+            self.ctx.await_reaction(blocked[0], f"interlock check: {blocked[1]}")
+        self.ctx.journal.event(self.job.id if self.job else None, Event.NOTE, "interlocks OK")
+
+    def check_plan_file(self, name: str, reach: bool) -> Plan:
+        """A plan file, checked as a fresh plan is: schema, this cell's laser, the workspace and, with
+        ``reach``, the robot's own reach check for every pose. Raises CommandRefused naming the tile."""
+        from cellctl.planning.checks import check_plan_for
+
+        path = self._resolve(name)
+        if not path.is_file():
+            raise CommandRefused(f"Load refused: plan {name!r} does not exist", Refusal.NOT_FOUND)
+        try:
+            plan = load_plan(path)
+            check_plan_for(plan, self.ctx.config, self.ctx.devices.robot.check_reachable if reach else None, str(path))
+        except PlanError as exc:
+            raise CommandRefused(f"Load refused: {exc}", Refusal.PLAN) from None
+        return plan
+
+    def _load_plan_file(self) -> None:
+        """A plan made earlier (``cellctl plan``) instead of scanning: checked as a fresh plan is,
+        the robot's reach included, before any tile fires."""
+        from cellctl.planning.outputs import write_plan_files
+
+        job = self.job
+        assert job is not None and job.spec.plan is not None
+        self._checkpoint()
+        self.tiles.robot_ok(self.ctx.devices.robot.read_state())  # a stopped robot calls every pose unreachable
+        try:
+            plan = self.check_plan_file(job.spec.plan, reach=True)
+        except CommandRefused as exc:
+            self._refuse_plan(str(exc).removeprefix("Load refused: "))
+        # the operator approves it on its picture, numbered as the journal will number its tiles
+        files = write_plan_files(plan, self.job_dir(), self.ctx.config,
+                                 title=f"Plan file {Path(job.spec.plan).name} for job {job.spec.name} ({job.id})")
+        self._store_plan(plan, {"source": str(self._resolve(job.spec.plan)), **{k: str(v) for k, v in files.items()}})
+
+    def _refuse_plan(self, why: str) -> None:
+        job = self.job
+        assert job is not None
+        job.rejected = why
+        job.phase = Phase.REJECTED
+        self.set_status(JobStatus.REJECTED, f"plan refused: {why}")
+        self.ctx.emit("event", {"kind": Event.PLAN_REFUSED, "job": job.id, "message": why})
+        _log.error("plan refused", job=job.id, reason=why)
+        self.ctx.safety.laser_off()
+        quiet(self.ctx.machine.command, Command.STOP)
+        raise Interrupted("plan refused")
+
+    def _store_plan(self, plan: Plan, files: dict[str, str]) -> None:
+        job = self.job
+        assert job is not None
+        job.plan = plan
+        job.plan_files = files
+        self.ctx.journal.store_plan(job.id, plan.to_json(), [(t.id, t.pass_) for t in plan.tiles])
+        self.set_status(JobStatus.AWAITING_APPROVAL)
+        self.ctx.emit("plan", {"job": job.id, "plan": plan.to_json(), "files": job.plan_files})
+
+    def _camera_pose_for(self, eye, target) -> np.ndarray:
+        up = self.ctx.config.up
+        T = geometry.look_at(eye, target, up)
+        if abs(np.dot(T[:3, 2], up)) > 0.99:  # looking straight along up: any roll will do
+            T = geometry.look_at(eye, target, [1.0, 0.0, 0.0])
+        return T
+
+    def _scan(self) -> list:
+        job = self.job
+        assert job is not None
+        if job.spec.captures:
+            from cellctl.perception.sources import load_captures
+
+            return load_captures([str(self._resolve(c)) for c in job.spec.captures])
+        config = self.ctx.config
+        cam = config.camera
+        T_flange_camera, T_flange_laser = config.T_flange_camera, config.T_flange_laser
+        captures = []
+        for k, view in enumerate(cam.views):
+            self._checkpoint()
+            T_base_camera = self._camera_pose_for(view.eye, view.target)
+            T_base_tcp = T_base_camera @ geometry.invert(T_flange_camera) @ T_flange_laser
+            self.tiles.move_and_settle(geometry.matrix_to_pose(T_base_tcp))
+            self.ctx.dwell(cam.settle_time)
+            actual = self.ctx.devices.robot.read_state().tcp_pose
+            T_actual = geometry.pose_to_matrix(actual) @ geometry.invert(T_flange_laser) @ T_flange_camera
+            capture = None
+            last: Exception | None = None
+            for attempt in range(3):
+                try:
+                    capture = self.ctx.devices.camera.capture(T_actual, cam.capture_timeout)
+                    break
+                except DeviceTimeout as exc:
+                    _log.warning("capture timed out", view=k, attempt=attempt + 1, error=str(exc))
+                    last = exc
+            if capture is None:
+                raise Fault(Cause.CAMERA_TIMEOUT, f"camera: no frame for view {k} after 3 tries ({last})")
+            captures.append(capture)
+            self.ctx.journal.event(job.id, Event.SCAN, f"view {k} captured", {"view": k, "pose": list(actual)})
+        return captures
+
+    def _plan(self, captures) -> None:
+        from cellctl.planning.planner import PlanParams, apply_reach
+        from cellctl.runtime.plan_worker import Interrupted as PlanningInterrupted
+        from cellctl.runtime.plan_worker import PlanRequest
+
+        job = self.job
+        assert job is not None
+        self._checkpoint()
+        self.set_status(JobStatus.PLANNING)
+        config = self.ctx.config
+        prompts = list(job.spec.prompts) if job.spec.prompts else [config.camera.prompt] * len(captures)
+        req = PlanRequest(captures=list(captures), config=config, prompts=prompts, out_dir=str(self.job_dir()),
+                          title=f"Plan for job {job.spec.name} ({job.id})")
+        machine, shutdown = self.ctx.machine, self.ctx.shutdown
+        going = lambda: not shutdown.is_set() and machine.state not in (
+            State.STOPPING, State.STOPPED, State.ABORTING, State.ABORTED)
+        try:
+            result = self.planner.run(req, going)
+            plan = apply_reach(result.plan, result.surface, PlanParams.from_config(config),
+                               self.ctx.devices.robot.check_reachable)
+            if plan is not result.plan:
+                plan.save(Path(result.files["plan"]))
+        except PlanningInterrupted:
+            raise Interrupted("planning interrupted") from None
+        except (PlanError, CaptureError) as exc:
+            self._refuse_plan(str(exc))
+        self._store_plan(plan, result.files)
+        _log.info("plan stored", job=job.id, tiles=len(plan.tiles), seconds=round(result.seconds, 2))
+
+    def job_dir(self) -> Path:
+        assert self.job is not None
+        return self.out_dir if self.flat_out else self.out_dir / self.job.id
+
+    def _await_approval(self) -> None:
+        job = self.job
+        assert job is not None
+        if self.ctx.config.plan.approval == "auto":
+            job.approved = True
+            self.ctx.journal.event(job.id, Event.PLAN, "plan approved automatically (plan.approval = auto)",
+                                   durable=True)
+        while not job.approved:
+            self._checkpoint()
+            if job.rejected:
+                self.set_status(JobStatus.REJECTED, f"plan rejected: {job.rejected}")
+                job.phase = Phase.REJECTED
+                quiet(self.ctx.machine.command, Command.STOP)
+                raise Interrupted("rejected")
+            self.ctx.wait_change(0.2)
+        self.set_status(JobStatus.RUNNING)
+
+    # --- what is said of it ---------------------------------------------------------------------------------
+    def progress(self) -> dict:
+        job, state = self.job, self.ctx.machine.state
+        if job is None:
+            return {"job": None, "phase": Phase.IDLE, "state": state.label}
+        counts = job.ledger.counts()
+        total = sum(counts.values())
+        done = counts.get(TileState.DONE, 0) + counts.get(TileState.SKIPPED, 0)
+        recent = job.tile_seconds[-50:]
+        laser = self.ctx.config.laser
+        per_tile = float(np.median(recent)) if recent else self.ctx.clock.real(laser.tile_time + 0.5)
+        return {
+            "job": job.id, "name": job.spec.name, "phase": job.phase, "state": state.label,
+            "tile": done, "tiles": total, "in_doubt": counts.get(TileState.IN_DOUBT, 0), "counts": counts,
+            "eta_s": round((total - done) * per_tile, 1),
+        }
+
+    def report(self, faults: list[dict] | None = None) -> dict:
+        job = self.job
+        if job is None:
+            return {}
+        counts = job.ledger.counts()
+        return {
+            "job": job.id, "name": job.spec.name, "cell": self.ctx.config.cell.id, "state": self.ctx.machine.state.label,
+            "tiles": counts, "tiles_planned": sum(counts.values()),
+            "phase_seconds": {k: round(v, 3) for k, v in job.phase_times.items()},
+            "faults": [r.public() for r in self.ctx.safety.records] if faults is None else faults,
+            "plan_metrics": job.plan.metrics if job.plan else None,
+            "plan_files": job.plan_files,
+        }
