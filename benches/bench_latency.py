@@ -70,7 +70,7 @@ def daemon_latency(capture_dir: Path, out: Path, jobs: int) -> list[dict[str, fl
     from cellctl.runtime import log
     from cellctl.runtime.config import load_config
     from cellctl.sim.cell import SimCell
-    from fakes.polling import wait_for
+    from fakes.testing import wait_for
 
     log.configure("error")
     loaded = load_config(None, ["sim.time_scale=0", "plan.approval=operator"])

@@ -17,7 +17,7 @@ from cellctl.core.types import (
 from cellctl.core.vocab import State
 from cellctl.runtime.config import InterlocksSection
 from cellctl.runtime.interlocks import InterlockMonitor
-from fakes.polling import wait_for
+from fakes.testing import wait_for
 
 
 class Enclosure:

@@ -12,7 +12,7 @@ from cellctl.cli import main
 from cellctl.core.vocab import State
 from cellctl.planning.picture import tile_labels
 from fakes.plans import grid_plan
-from fakes.polling import wait_for
+from fakes.testing import wait_for
 
 SLOW = "sim.time_scale=0.01"
 

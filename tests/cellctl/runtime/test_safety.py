@@ -10,7 +10,7 @@ import pytest
 from cellctl.core.errors import DeviceUnavailable
 from cellctl.core.vocab import Operator, State
 from fakes.plans import nearest_tile, write_grid_plan
-from fakes.polling import wait_for
+from fakes.testing import monitor_turns, wait_for
 
 
 @pytest.fixture
@@ -72,13 +72,13 @@ def test_resume_only_by_operator_command_with_interlocks_ok(sim_cell, grid):
         reply = sup.run_command("unsuspend")
         assert not reply["ok"] and "fume_extraction_ok" in reply["error"]
         world.devices["enclosure"].faults.clear("fume_fail")
-        time.sleep(0.3)
+        monitor_turns(sup.monitor, 120)
         assert sup.machine.state == State.SUSPENDED, "nothing resumes by itself"
         doubt = [t.seq for t in cell.journal.tiles(sup.job.id) if t.state == "in_doubt"]
         assert doubt == [1]
         cell.command("unsuspend")
         assert wait_for(lambda: sup.job.phase == "decisions", 5)
-        time.sleep(0.1)
+        monitor_turns(sup.monitor, 40)
         assert sup.machine.state == State.EXECUTE and len(world.devices["laser"].shots) == 1, \
             "no tile fires while one is in doubt"
         cell.command("decide", tile=1, decision="skip")
@@ -360,10 +360,10 @@ def test_door_opened_while_unsuspending_ends_suspended_again(sim_cell, grid):
                 world.inject("door_open")
 
         sup.subscribe(open_door)
-        time.sleep(0.05)
+        monitor_turns(sup.monitor, 20)
         cell.command("unsuspend")
         assert cell.wait(lambda s: s == State.SUSPENDED, 5)
-        time.sleep(0.1)
+        monitor_turns(sup.monitor, 40)
         assert sup.machine.state == State.SUSPENDED
         assert not world.devices["laser"].emitting()
 

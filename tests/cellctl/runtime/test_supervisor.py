@@ -1,10 +1,9 @@
 """The supervisor on the all-fake cell: whole jobs, hold/unhold, trips, refusals."""
 
-import time
 
 from cellctl.core.vocab import State
 from cellctl.sim.cell import run_job
-from fakes.polling import wait_for
+from fakes.testing import monitor_turns, wait_for
 
 
 def test_whole_job_on_fakes(sim_cell):
@@ -37,7 +36,7 @@ def test_job_held_and_unheld(sim_cell):
         held_at = sup.progress()["tile"]
         laser = cell.world().devices["laser"]
         assert not laser.emitting()
-        time.sleep(0.2)
+        monitor_turns(sup.monitor, 80)
         assert sup.progress()["tile"] == held_at, "no tile may be fired while held"
         assert cell.journal.tile_counts(sup.job.id).get("in_doubt", 0) == 0, "hold finishes the tile in progress"
         reply = sup.run_command("start")
@@ -64,7 +63,7 @@ def test_door_opened_mid_job_suspends_then_resumes(sim_cell):
         refused = sup.run_command("unsuspend")
         assert not refused["ok"] and "door_closed" in refused["error"]
         world.devices["enclosure"].faults.clear("door_open")
-        time.sleep(0.05)
+        monitor_turns(sup.monitor, 20)
         for t in cell.journal.tiles(sup.job.id):
             if t.state == "in_doubt":
                 cell.command("decide", tile=t.seq, decision="skip")
@@ -116,7 +115,7 @@ def test_start_refused_without_job_and_with_door_open(sim_cell):
         assert sup.run_command("start")["error"] == "Start refused: no job loaded (load a job first)"
         cell.command("load", job={"name": "x"})
         cell.world().inject("door_open")
-        time.sleep(0.05)
+        monitor_turns(sup.monitor, 20)
         reply = sup.run_command("start")
         assert not reply["ok"] and "door_closed" in reply["error"]
         assert sup.machine.state == State.IDLE
