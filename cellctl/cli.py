@@ -1,4 +1,4 @@
-"""`cellctl` command line: sim | plan | run | ctl | status | config | journal | fake."""
+"""`cellctl` command line: sim | plan | run | ctl | status | config | journal | calibrate | fake."""
 
 from __future__ import annotations
 
@@ -420,6 +420,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--watch", action="store_true", help="then print state, progress, events, plans as JSON lines")
     p.add_argument("--count", type=int, default=None, help="with --watch: stop after this many messages")
     p.set_defaults(handler=cmd_status)
+
+    from cellctl.calibration import cli as calibration_cli
+
+    calibration_cli.register(sub)
 
     p = sub.add_parser("fake", help="run a protocol simulator standalone, or write synthetic captures")
     p.add_argument("name", choices=sorted({*SIM_SERVERS, *FAKE_TOOLS}))

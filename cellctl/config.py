@@ -61,6 +61,7 @@ class DevicesSection(Section):
     laser_source: str = "none://"
     enclosure: str
     camera: str
+    distance_sensors: str = "none://"  # the end effector's standoff sensors (docs/calibration.md)
 
     @field_validator("*")
     @classmethod
@@ -138,8 +139,16 @@ class FramesSection(Section):
     T_flange_camera: Transform
     T_flange_laser: Transform
     up: Vec3 = (0.0, 0.0, 1.0)
+    # calibration files (cellctl calibrate ...) whose results replace T_flange_camera, T_flange_laser
+    # and laser.focal_length above; relative to the config file, later files win (docs/calibration.md)
+    calibration: tuple[str, ...] = ()
 
     _t = field_validator("T_flange_camera", "T_flange_laser", mode="before")(_transform)
+
+    @field_validator("calibration", mode="before")
+    @classmethod
+    def _one_or_more(cls, v: Any) -> Any:
+        return (v,) if isinstance(v, str) else v
 
     @field_validator("up")
     @classmethod
@@ -148,6 +157,13 @@ class FramesSection(Section):
         if n < 1e-9:
             raise ValueError("must be a non-zero direction")
         return tuple(float(x) / n for x in v)  # type: ignore[return-value]
+
+
+class TouchUpLimits(Section):
+    """How far the distance sensors may correct a tile's pose before it fires; beyond, it does not fire."""
+
+    standoff: float = Field(0.0015, gt=0)  # metres along the beam
+    angle: float = Field(1.5, gt=0, le=10)  # degrees of tilt
 
 
 class LimitsSection(Section):
@@ -161,6 +177,7 @@ class LimitsSection(Section):
     settle_angle: float = Field(0.5, gt=0)  # degrees
     move_timeout: float = Field(30.0, gt=0)
     payload: float = Field(2.0, ge=0)  # kg of the end effector
+    touch_up: TouchUpLimits = TouchUpLimits()
 
     @model_validator(mode="after")
     def _consistent(self) -> "LimitsSection":
@@ -216,12 +233,127 @@ class JournalSection(Section):
     path: str = "journal.sqlite"  # relative paths live in the state directory
 
 
+Pose6 = tuple[float, float, float, float, float, float]
+
+
+class SimTruthSection(Section):
+    """What is physically so in the simulated cell where it differs from the config's nominal values:
+    the fakes render and fire from these, so calibration and standoff checks can be proven."""
+
+    # true = nominal @ error, each a UR pose [x, y, z, rx, ry, rz] (metres, rotation vector in radians)
+    camera_error: Pose6 = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+    laser_error: Pose6 = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+    focal_length_error: float = Field(0.0, ge=-0.02, le=0.02)  # true focal length - laser.focal_length
+    board: bool = False  # the ChArUco board stands at calibration.board.pose
+    spot_width: float = Field(0.00015, gt=0)  # beam diameter on the part at focus (mark line width added)
+    rayleigh_length: float = Field(0.002, gt=0)  # defocus at which the spot is sqrt(2) wider
+    mark_contrast: float = Field(0.55, gt=0, le=1)  # brightness lost where the beam took the paint off
+    record_marks: bool = False  # keep every shot's footprint on the part and render it
+    distance_noise: float = Field(0.00002, ge=0)  # distance sensors, metres, standard deviation
+    part_shift: Pose6 = (0.0, 0.0, -0.003, 0.0, 0.0, 0.0)  # what part_shifted does, in the part frame
+
+
 class SimSection(Section):
     time_scale: float = Field(1.0, ge=0)  # 0 = no waiting at all, 0.1 = ten times faster
     scene: str = "bent_coupon"
     depth_noise: float = Field(0.0005, ge=0)  # metres, standard deviation
     seed: int = 0
-    servers: tuple[Literal["plc", "laser", "robot"], ...] = ()  # protocol simulators `cellctl sim` starts
+    # protocol simulators `cellctl sim` starts
+    servers: tuple[Literal["plc", "laser", "robot", "distance"], ...] = ()
+    truth: SimTruthSection = SimTruthSection()
+
+
+class BoardSection(Section):
+    """The ChArUco board of the hand-eye calibration, as OpenCV's CharucoBoard takes it."""
+
+    squares: tuple[int, int] = (7, 5)  # chessboard squares as [columns, rows]
+    square_size: float = Field(0.03, gt=0)  # metres
+    marker_size: float = Field(0.022, gt=0)  # metres, the ArUco marker inside a white square
+    dictionary: str = Field("DICT_5X5_100", pattern=r"^DICT_(\d+X\d+_\d+|ARUCO_ORIGINAL|APRILTAG_\w+)$")
+    pose: Transform | None = None  # where it stands in the cell (base frame, within a centimetre or so)
+
+    _t = field_validator("pose", mode="before")(lambda v: None if v is None else _transform(v))
+
+    @model_validator(mode="after")
+    def _fits(self) -> "BoardSection":
+        cols, rows = self.squares
+        if cols < 3 or rows < 3:
+            raise ValueError(f"squares must be at least [3, 3], got {list(self.squares)}")
+        if self.marker_size >= self.square_size:
+            raise ValueError(f"marker_size ({self.marker_size}) must be smaller than square_size ({self.square_size})")
+        size = self.dictionary.rsplit("_", 1)[-1]
+        if size.isdigit() and cols * rows // 2 > int(size):
+            raise ValueError(f"a {cols}x{rows} board needs {cols * rows // 2} markers, {self.dictionary} has {size}")
+        return self
+
+
+class CameraCalibrationSection(Section):
+    poses: int = Field(15, ge=6, le=40)  # robot poses generated around the board
+    distance: tuple[float, float] = (0.30, 0.50)  # metres from the camera to the board's centre
+    cone: float = Field(35.0, gt=0, le=70)  # degrees: most a view may lean from the board's normal
+    roll: float = Field(40.0, ge=0, le=180)  # degrees: spread of turns about the optical axis
+    min_poses: int = Field(10, ge=3)  # poses with the board found, or the run is refused
+    min_corners: int = Field(10, ge=4)  # ChArUco corners a view must show to count
+    refine_with_depth: bool = True  # the board's plane from the aligned depth, not from PnP alone
+    max_residual: float = Field(0.001, gt=0)  # metres: worst pose's board-in-base position, or refused
+    max_residual_angle: float = Field(0.2, gt=0)  # degrees: worst pose's board-in-base rotation
+
+
+class LaserCalibrationSection(Section):
+    marks: int = Field(11, ge=5, le=41)  # crosses, one per standoff, centred on laser.focal_length
+    standoff_step: float = Field(0.001, gt=0)  # metres between consecutive marks' standoffs
+    mark_size: float = Field(0.008, gt=0)  # metres, each arm of the cross end to end
+    line_width: float = Field(0.0002, gt=0)  # metres, the arms' programmed width (the spot adds to it)
+    spacing: float = Field(0.016, gt=0)  # metres between crosses on the coupon
+    power: float = Field(0.1, gt=0, le=1)  # fraction of nominal: a mark, not an ablation
+    coupon: Transform | None = None  # the flat test coupon (base frame, z out of its face)
+    view_distance: float = Field(0.28, gt=0)  # metres from the camera to the coupon for the rescans
+    max_focus_change: float = Field(0.004, gt=0)  # refuse a focal length further than this from nominal
+    max_tcp_change: float = Field(0.003, gt=0)  # refuse a TCP correction larger than this (metres)
+
+    _t = field_validator("coupon", mode="before")(lambda v: None if v is None else _transform(v))
+
+
+class CalibrationSection(Section):
+    out_dir: str = "calib"  # where calibrate writes, relative to the config file
+    board: BoardSection = BoardSection()
+    camera: CameraCalibrationSection = CameraCalibrationSection()
+    laser: LaserCalibrationSection = LaserCalibrationSection()
+
+
+class DistanceSensor(Section):
+    name: str = Field(pattern=r"^[A-Za-z0-9_-]{1,32}$")
+    position: Vec3  # where the beam leaves the sensor, flange frame, metres
+    direction: Vec3  # the beam, flange frame (normalised here)
+
+    @field_validator("direction")
+    @classmethod
+    def _unit(cls, v: Vec3) -> Vec3:
+        n = float(np.linalg.norm(v))
+        if n < 1e-9:
+            raise ValueError("must be a non-zero direction")
+        return tuple(float(x) / n for x in v)  # type: ignore[return-value]
+
+
+class DistanceSensorsSection(Section):
+    """The end effector's distance sensors (standoff checks before each tile fires)."""
+
+    sensors: tuple[DistanceSensor, ...] = ()
+    min_range: float = Field(0.05, gt=0)  # metres: the sensors' measuring range
+    max_range: float = Field(0.40, gt=0)
+    read_timeout: float = Field(0.5, gt=0)
+    stuck_readings: int = Field(4, ge=2)  # settled readings with one sensor unchanged while the arm moved
+
+    @model_validator(mode="after")
+    def _three(self) -> "DistanceSensorsSection":
+        if self.sensors and len(self.sensors) != 3:
+            raise ValueError(f"sensors: the standoff check needs exactly 3 sensors, got {len(self.sensors)}")
+        names = [s.name for s in self.sensors]
+        if len(set(names)) != len(names):
+            raise ValueError("sensors: names must be distinct")
+        if self.min_range >= self.max_range:
+            raise ValueError("min_range must be below max_range")
+        return self
 
 
 class LogSection(Section):
@@ -275,6 +407,8 @@ class CellConfig(Section):
     sim: SimSection = SimSection()
     log: LogSection = LogSection()
     hmi: HmiSection = HmiSection()
+    calibration: CalibrationSection = CalibrationSection()
+    distance_sensors: DistanceSensorsSection = DistanceSensorsSection()
 
     @field_validator("driver")
     @classmethod
@@ -454,6 +588,9 @@ def load_config(path: str | Path | None = None, overrides: Iterable[str] = ()) -
     """Read, override and validate a cell config, including the chosen drivers' own options."""
     p = Path(path) if path is not None else default_config_path()
     raw = apply_overrides(read_toml(p), overrides)
+    from cellctl.calibration.store import apply_calibration_files  # late: it imports nothing of the runtime
+
+    raw = apply_calibration_files(raw, p.resolve().parent, str(p))
     config = validate(raw, str(p))
     from drivers import registry  # late: the registry imports this module's types
 

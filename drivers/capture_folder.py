@@ -42,6 +42,9 @@ def _read_png(path: Path, what: str) -> np.ndarray:
         raise CaptureError(f"{path}: not a readable PNG ({exc})") from None
 
 
+read_png = _read_png  # public: calibration capture folders share the image format
+
+
 def read_json_object(path: Path, what: str) -> dict[str, Any]:
     """A JSON object from ``path``; ``what`` says what the file is for in the missing-file error."""
     if not path.is_file():

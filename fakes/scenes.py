@@ -327,8 +327,11 @@ def render(
     depth_noise: float = 0.0005,
     seed: int = 0,
     max_range: float = 3.0,
+    paint: Callable[[np.ndarray, np.ndarray, np.ndarray, np.ndarray], np.ndarray] | None = None,
 ) -> Capture:
-    """Ray-cast the part and its fixture plate: depth along the optical axis, shaded colour."""
+    """Ray-cast the part and its fixture plate: depth along the optical axis, shaded colour.
+    ``paint(p_part, on_part, rgb, pixel_size)`` may change the part's colour before shading (marks
+    the laser left, fakes/marks.py): points in the part frame, the pixels' footprint in metres."""
     rng = np.random.default_rng(seed)
     W, H = intrinsics.width, intrinsics.height
     u, v = np.meshgrid(np.arange(W, dtype=float), np.arange(H, dtype=float))
@@ -377,6 +380,8 @@ def render(
     shade = 0.3 + 0.7 * np.clip(np.sum(n * view, axis=1), 0.0, 1.0)
     checker = ((np.floor(p[:, 0] / 0.05) + np.floor(p[:, 1] / 0.05)) % 2) * 10.0
     base = np.where(on_part[:, None], np.array(scene.paint_rgb, float), np.array(scene.plate_rgb, float) + checker[:, None])
+    if paint is not None:
+        base = paint(p, on_part, base, np.nan_to_num(t) / intrinsics.fx)
     color = np.clip(base * shade[:, None] + rng.normal(0, 2.0, base.shape), 0, 255)
     color = np.where(valid[:, None], color, 0).astype(np.uint8)
 
@@ -472,3 +477,21 @@ def _cast_part(scene: Scene, o: np.ndarray, d: np.ndarray, zmin: float, zmax: fl
         cross[sel, kk] = False
         cross[sel[inside]] = False
     return t_hit
+
+
+def cast_rays(scene: Scene, origin_base: np.ndarray, directions_base: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Distance (metres) along each unit direction from one origin to the part or, past its outline,
+    the fixture plate (nan: nothing), and whether it was the part: what a distance sensor sees."""
+    T = geometry.invert(scene.T_base_part)
+    o = T[:3, :3] @ np.asarray(origin_base, dtype=float) + T[:3, 3]
+    d = np.atleast_2d(np.asarray(directions_base, dtype=float)) @ T[:3, :3].T
+    zmin, zmax = scene.z_range()
+    t_part = _cast_part(scene, o, d, zmin - 0.01, zmax + 0.01)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t_plate = (scene.plate_z() - o[2]) / d[:, 2]
+    p_plate = o + d * np.nan_to_num(t_plate)[:, None]
+    hit_plate = (np.isfinite(t_plate) & (t_plate > 0) & (np.abs(p_plate[:, 0]) <= scene.plate_half_size)
+                 & (np.abs(p_plate[:, 1]) <= scene.plate_half_size))
+    on_part = np.isfinite(t_part)
+    t = np.where(on_part, t_part, np.where(hit_plate, t_plate, np.nan))
+    return t, on_part

@@ -26,6 +26,8 @@ SIM_SERVERS: dict[str, str] = {
 # tools that are not servers but belong with the simulated cell
 FAKE_TOOLS: dict[str, str] = {
     "capture": "fakes.capture_tool",  # synthetic captures of a scene
+    "calibration-captures": "fakes.calibration_tool",  # a hand-eye session from the true camera pose
+    "laser-marks": "fakes.laser_marks_tool",  # a laser focus/TCP session: coupon before, marks, after
 }
 
 

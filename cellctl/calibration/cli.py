@@ -1,0 +1,92 @@
+"""`cellctl calibrate camera | laser`: solve a recorded calibration session offline and write the
+calibration file the config points to (docs/calibration.md)."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+
+def _config_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--config", "-c", type=Path, default=None, help="cell config TOML (default: the simulated cell)")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override one config key (repeatable)")
+
+
+def _out_dir(loaded, out: str | None) -> Path:
+    return Path(out) if out else loaded.base_dir / loaded.config.calibration.out_dir
+
+
+def cmd_camera(args: argparse.Namespace) -> int:
+    from rich.console import Console
+    from rich.table import Table
+
+    from cellctl.calibration import store
+    from cellctl.calibration.board import Board
+    from cellctl.calibration.camera import calibrate
+    from cellctl.calibration.captures import read_session
+    from cellctl.config import load_config
+
+    loaded = load_config(args.config, args.overrides)
+    config = loaded.config
+    stations = read_session(args.source)
+    cal = calibrate(Board.from_config(config.calibration.board), stations, config.calibration.camera,
+                    config.T_flange_camera)
+    path = store.write(_out_dir(loaded, args.out), "camera", cal.body(), cell=config.cell.id)
+    console = Console()
+    r = cal.result
+    table = Table(title=f"hand-eye from {len(r.residuals)} of {len(stations)} captures: {r.method}"
+                        + (" refined" if r.refined else ""), title_justify="left")
+    for col in ("station", "board offset", "board turn", "corner RMS"):
+        table.add_column(col, justify="right" if col != "station" else "left")
+    for p in r.residuals:
+        table.add_row(p.station, f"{p.position * 1000:.3f} mm", f"{p.angle:.4f} deg", f"{p.corners_rms * 1000:.3f} mm")
+    console.print(table)
+    for s in cal.stations:
+        if not s.used:
+            console.print(f"[yellow]left out {s.name}: {s.why}")
+    console.print("methods (RMS corner residual): "
+                  + ", ".join(f"{k} {v * 1000:.4f} mm" for k, v in sorted(r.scores.items(), key=lambda kv: kv[1])))
+    change = cal.change()
+    if change:
+        console.print(f"T_flange_camera moves {change[0] * 1000:.2f} mm / {change[1]:.3f} deg from the config's")
+    console.print(f"wrote {path} (id {store.read(path)['id']}); point frames.calibration at it to use it")
+    return 0
+
+
+def cmd_laser(args: argparse.Namespace) -> int:
+    from rich.console import Console
+
+    from cellctl.calibration import store
+    from cellctl.calibration.laser import read_laser_session, solve_laser
+    from cellctl.config import load_config
+
+    loaded = load_config(args.config, args.overrides)
+    config = loaded.config
+    session = read_laser_session(args.source)
+    cal = solve_laser(session, config)
+    path = store.write(_out_dir(loaded, args.out), "laser", cal.body(), cell=config.cell.id)
+    console = Console()
+    for line in cal.summary():
+        console.print(line)
+    console.print(f"wrote {path} (id {store.read(path)['id']}); point frames.calibration at it to use it")
+    return 0
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser("calibrate", help="solve a recorded camera or laser calibration session")
+    sub = p.add_subparsers(dest="calibrate_command", required=True)
+    pc = sub.add_parser("camera", help="hand-eye: T_flange_camera from a folder of ChArUco board captures",
+                        description="Each subfolder of --from is a capture folder (color.png, depth.png, camera.json) "
+                                    "whose camera.json carries the robot's T_base_flange instead of T_base_camera.")
+    _config_args(pc)
+    pc.add_argument("--from", dest="source", required=True, type=Path, help="folder of calibration capture folders")
+    pc.add_argument("--out", default=None, help="where to write camera-calibration.json (default: calibration.out_dir)")
+    pc.set_defaults(handler=cmd_camera)
+    pl = sub.add_parser("laser", help="focal length and T_flange_laser from a recorded mark session",
+                        description="--from holds before/ and after/ capture folders of the coupon and marks.json "
+                                    "(the fired marks), as the laser calibration run records them.")
+    _config_args(pl)
+    pl.add_argument("--from", dest="source", required=True, type=Path, help="the recorded laser calibration session")
+    pl.add_argument("--out", default=None, help="where to write laser-calibration.json (default: calibration.out_dir)")
+    pl.set_defaults(handler=cmd_laser)
