@@ -147,6 +147,15 @@ class TilePattern:
 
 
 @dataclass(frozen=True)
+class DistanceReading:
+    """The end effector's distance sensors, in the config's order: metres along each beam, None
+    where a sensor sees nothing within its range (no return, or a fault it reports)."""
+
+    distances: tuple[float | None, ...]
+    timestamp: float
+
+
+@dataclass(frozen=True)
 class CameraIntrinsics:
     width: int
     height: int
@@ -264,3 +273,11 @@ class DepthCamera(Device, Protocol):
     def capture(self, T_base_camera: np.ndarray | None, timeout: float) -> Capture:
         """One RGBD frame. ``T_base_camera`` is where the robot holds the camera; a recording
         or capture folder that carries its own pose ignores it."""
+
+
+@runtime_checkable
+class DistanceSensors(Device, Protocol):
+    """The standoff sensors next to the scan head (positions and beams in ``[distance_sensors]``)."""
+
+    def read(self) -> DistanceReading:
+        """One reading of every sensor, taken now (the robot settled), within the driver's timeout."""

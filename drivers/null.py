@@ -1,10 +1,11 @@
-"""``none://``: no separate laser source, for scan heads that switch their own source."""
+"""``none://``: no separate laser source, for scan heads that switch their own source; no distance
+sensors, for an end effector without them."""
 
 from __future__ import annotations
 
 import time
 
-from drivers.base import SourceState
+from drivers.base import DistanceReading, SourceState
 
 
 class NoLaserSource:
@@ -43,3 +44,22 @@ class NoLaserSource:
             fault=None,
             timestamp=time.monotonic(),
         )
+
+
+class NoDistanceSensors:
+    """An end effector without distance sensors: every reading is empty, and the standoff check is
+    the supervisor's to skip (``devices.distance_sensors = "none://"``)."""
+
+    Options = None
+
+    def __init__(self, url, options, ctx) -> None:
+        pass
+
+    def connect(self) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
+
+    def read(self) -> DistanceReading:
+        return DistanceReading((), time.monotonic())

@@ -47,6 +47,12 @@ DRIVERS: dict[str, dict[str, str]] = {
         "realsense+file": "drivers.realsense:RealSenseCamera",
         "capture": "drivers.capture_folder:CaptureFolderCamera",
     },
+    "distance_sensors": {
+        "none": "drivers.null:NoDistanceSensors",
+        "fake": "fakes.distance:FakeDistanceSensors",
+        "modbus-tcp": "drivers.modbus_distance:ModbusDistanceSensors",  # an analog input module
+        "ur-rtde": "drivers.rtde_distance:RTDEDistanceSensors",  # the robot's analog inputs
+    },
 }
 
 # import name -> what to install, for errors that tell a person what to do

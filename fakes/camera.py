@@ -41,6 +41,9 @@ class FakeCamera:
                 raise CellError("sim.truth.board: the simulated board needs calibration.board.pose")
             self.board = Board.from_config(config.calibration.board)
             self.T_base_board = np.asarray(config.calibration.board.pose, dtype=float)
+        from fakes.fixture import Fixture
+
+        Fixture.of(self.world, config)  # the part where it truly is, bumped or re-clamped
         self.marks = None
         self.mark_contrast = truth.mark_contrast
         if truth.record_marks:

@@ -116,6 +116,9 @@ class SimWorld:
     # thread that called fire(); an observer's exception is kept here, never raised into the caller
     emission_observers: list[Callable[[Any], None]] = field(default_factory=list)
     observer_errors: list[str] = field(default_factory=list)
+    # what changes the part's true pose after the scan (fakes/fixture.py: a bumped or re-clamped part);
+    # each takes the scene and returns it as it is now
+    scene_hooks: list[Callable[["Scene"], "Scene"]] = field(default_factory=list)
 
     @classmethod
     def of(cls, ctx: "DriverContext") -> "SimWorld":
@@ -132,7 +135,10 @@ class SimWorld:
             from fakes.scenes import make_scene
 
             self._scene = make_scene(self.sim.scene)
-        return self._scene
+        scene = self._scene
+        for hook in list(self.scene_hooks):
+            scene = hook(scene)
+        return scene
 
     def register(self, kind: str, device: Any) -> None:
         self.devices[kind] = device
