@@ -17,6 +17,7 @@ import numpy as np
 
 from cellctl import geometry
 from cellctl.calibration.errors import CalibrationError
+from cellctl.calibration.rigid import kabsch
 from drivers.base import CameraIntrinsics, Capture
 
 
@@ -120,19 +121,6 @@ def _deproject(i: CameraIntrinsics, u: np.ndarray, v: np.ndarray) -> np.ndarray:
     return np.stack([(u - i.ppx) / i.fx, (v - i.ppy) / i.fy, np.ones_like(u)], axis=-1)
 
 
-def _kabsch(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
-    """Rigid T with T @ src ~ dst (least squares), both (N, 3)."""
-    cs, cd = src.mean(axis=0), dst.mean(axis=0)
-    H = (src - cs).T @ (dst - cd)
-    U, _, Vt = np.linalg.svd(H)
-    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
-    R = Vt.T @ D @ U.T
-    T = np.eye(4)
-    T[:3, :3] = R
-    T[:3, 3] = cd - R @ cs
-    return T
-
-
 def _fit_plane(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Robust plane through (N, 3) points: (centroid, unit normal, inlier mask); two passes of
     least squares with points past 3 sigma left out (paint specks, mixed pixels at the edges)."""
@@ -197,7 +185,7 @@ def board_pose(board: Board, detection: Detection, capture: Capture, refine_with
         raise CalibrationError(f"{where}: the board's plane from depth lies behind the camera")
     p_corners = rays * s[:, None]
     # the plane fixes distance and tilt, the rays the position across the image
-    T_refined = _kabsch(obj, p_corners)
+    T_refined = kabsch(obj, p_corners)
     # keep PnP's answer if depth disagrees grossly (a depth image not aligned to colour)
     dp, da = geometry.pose_distance(geometry.matrix_to_pose(T), geometry.matrix_to_pose(T_refined))
     if dp > 0.02 or np.degrees(da) > 5.0:

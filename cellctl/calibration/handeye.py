@@ -21,6 +21,7 @@ import numpy as np
 from cellctl import geometry
 from cellctl.calibration.board import Board, cv2_module
 from cellctl.calibration.errors import CalibrationError
+from cellctl.calibration.rigid import mean_pose
 
 METHODS = ("TSAI", "PARK", "HORAUD", "ANDREFF", "DANIILIDIS")
 
@@ -53,17 +54,6 @@ class HandEyeResult:
     @property
     def worst_angle(self) -> float:
         return max(r.angle for r in self.residuals)
-
-
-def mean_pose(Ts: Sequence[np.ndarray]) -> np.ndarray:
-    """Chordal mean of rigid transforms: mean translation, rotation nearest the mean matrix."""
-    R = np.mean([T[:3, :3] for T in Ts], axis=0)
-    U, _, Vt = np.linalg.svd(R)
-    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
-    out = np.eye(4)
-    out[:3, :3] = U @ D @ Vt
-    out[:3, 3] = np.mean([T[:3, 3] for T in Ts], axis=0)
-    return out
 
 
 def board_in_base(T_base_flange: Sequence[np.ndarray], T_camera_board: Sequence[np.ndarray],

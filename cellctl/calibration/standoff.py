@@ -53,39 +53,21 @@ class SensorGeometry:
         return d is not None and np.isfinite(d) and self.min_range <= d <= self.max_range
 
 
-def expected_on_surface(surface, geom: SensorGeometry, T_base_flange: np.ndarray, iterations: int = 12) -> Distances:
+def expected_on_surface(surface, geom: SensorGeometry, T_base_flange: np.ndarray) -> Distances:
     """Distances the job's surface model expects along each sensor beam; None where the beam meets
-    the model outside the part's outline (or not at all within range)."""
+    the model outside the part's outline (or not within the sensors' range)."""
     import shapely
 
     o, d = geom.rays(T_base_flange)
-    T = geometry.invert(surface.T_base_local)
-    ol = o @ T[:3, :3].T + T[:3, 3]
-    dl = d @ T[:3, :3].T
-    out: list[float | None] = []
-    for oi, di in zip(ol, dl):
-        if abs(di[2]) < 1e-6:
-            out.append(None)
-            continue
-        t = (0.0 - oi[2]) / di[2]  # start at the local frame's plane
-        ok = False
-        for _ in range(iterations):  # Newton on w(t) - f(u(t), v(t)) = 0
-            p = oi + t * di
-            f = float(surface.field.height(np.array(p[0]), np.array(p[1])))
-            gu, gv = surface.field.gradient(np.array(p[0]), np.array(p[1]))
-            g = p[2] - f
-            dg = di[2] - float(gu) * di[0] - float(gv) * di[1]
-            if abs(dg) < 1e-9:
-                break
-            step = g / dg
-            t -= step
-            if abs(step) < 1e-9:
-                ok = True
-                break
-        p = oi + t * di
-        inside = surface.domain is None or bool(shapely.contains_xy(surface.domain, p[0], p[1]))
-        out.append(float(t) if ok and inside and geom.min_range <= t <= geom.max_range else None)
-    return tuple(out)
+    uvt = surface.intersect(o, d)
+    p = o + uvt[:, 2:] * d
+    # converged: the point lies on the model
+    local = surface.to_local(p)
+    on = np.abs(local[:, 2] - surface.field.height(local[:, 0], local[:, 1])) < 1e-6
+    inside = np.ones(len(o), dtype=bool) if surface.domain is None else shapely.contains_xy(
+        surface.domain, uvt[:, 0], uvt[:, 1])
+    return tuple(float(t) if ok and geom.min_range <= t <= geom.max_range else None
+                 for t, ok in zip(uvt[:, 2], on & inside))
 
 
 def expected_on_plane(geom: SensorGeometry, T_base_flange: np.ndarray, point: Sequence[float],
