@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import shapely
-from shapely.geometry import Polygon, box
+from shapely.geometry import Polygon
 
 from cellctl import geometry
 from fakes.scenes import cast_rays
@@ -123,7 +123,7 @@ class MarkRecorder:
             if idx.size == 0:
                 return rgb
             x, y, s = p[idx, 0], p[idx, 1], np.maximum(pixel[idx], 1e-6)
-            cells = box(x - s / 2, y - s / 2, x + s / 2, y + s / 2)
+            cells = shapely.box(x - s / 2, y - s / 2, x + s / 2, y + s / 2)
             touch = shapely.intersects(union, cells)
             cover = np.zeros(idx.size)
             if touch.any():

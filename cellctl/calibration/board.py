@@ -17,7 +17,7 @@ import numpy as np
 
 from cellctl import geometry
 from cellctl.calibration.errors import CalibrationError
-from cellctl.calibration.rigid import kabsch
+from cellctl.calibration.rigid import fit_plane, kabsch
 from drivers.base import CameraIntrinsics, Capture
 
 
@@ -121,21 +121,6 @@ def _deproject(i: CameraIntrinsics, u: np.ndarray, v: np.ndarray) -> np.ndarray:
     return np.stack([(u - i.ppx) / i.fx, (v - i.ppy) / i.fy, np.ones_like(u)], axis=-1)
 
 
-def _fit_plane(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Robust plane through (N, 3) points: (centroid, unit normal, inlier mask); two passes of
-    least squares with points past 3 sigma left out (paint specks, mixed pixels at the edges)."""
-    keep = np.ones(len(points), dtype=bool)
-    c, n = points.mean(axis=0), np.array([0.0, 0.0, 1.0])
-    for _ in range(3):
-        c = points[keep].mean(axis=0)
-        _, _, Vt = np.linalg.svd(points[keep] - c, full_matrices=False)
-        n = Vt[2]
-        d = (points - c) @ n
-        sigma = max(float(np.std(d[keep])), 1e-6)
-        keep = np.abs(d) <= 3.0 * sigma
-    return c, n, keep
-
-
 def board_pose(board: Board, detection: Detection, capture: Capture, refine_with_depth: bool = True,
                min_corners: int = 10) -> BoardPose:
     """The board's pose in the camera frame from one detection (and the capture's aligned depth)."""
@@ -177,7 +162,7 @@ def board_pose(board: Board, detection: Detection, capture: Capture, refine_with
                                "(refine_with_depth = false calibrates from the corners alone)")
     z = depth[sel].astype(np.float64) * capture.depth_scale
     pts = _deproject(i, uu[sel].astype(float), vv[sel].astype(float)) * z[:, None]
-    c, n, keep = _fit_plane(pts)
+    c, n, keep = fit_plane(pts)
     plane_rms = float(np.std((pts[keep] - c) @ n))
     rays = _deproject(i, img[:, 0], img[:, 1])
     s = (c @ n) / (rays @ n)

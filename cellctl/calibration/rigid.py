@@ -29,3 +29,18 @@ def mean_pose(Ts: Sequence[np.ndarray]) -> np.ndarray:
     out[:3, :3] = U @ D @ Vt
     out[:3, 3] = np.mean([T[:3, 3] for T in Ts], axis=0)
     return out
+
+
+def fit_plane(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Robust plane through (N, 3) points: (centroid, unit normal, inlier mask); two passes of
+    least squares with points past 3 sigma left out (paint specks, mixed pixels at the edges)."""
+    keep = np.ones(len(points), dtype=bool)
+    c, n = points.mean(axis=0), np.array([0.0, 0.0, 1.0])
+    for _ in range(3):
+        c = points[keep].mean(axis=0)
+        _, _, Vt = np.linalg.svd(points[keep] - c, full_matrices=False)
+        n = Vt[2]
+        d = (points - c) @ n
+        sigma = max(float(np.std(d[keep])), 1e-6)
+        keep = np.abs(d) <= 3.0 * sigma
+    return c, n, keep
