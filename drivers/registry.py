@@ -51,7 +51,7 @@ DRIVERS: dict[str, dict[str, str]] = {
         "none": "drivers.null:NoDistanceSensors",
         "fake": "fakes.distance:FakeDistanceSensors",
         "modbus-tcp": "drivers.modbus_distance:ModbusDistanceSensors",  # an analog input module
-        "ur-rtde": "drivers.rtde_distance:RTDEDistanceSensors",  # the robot's analog inputs
+        "rtde": "drivers.rtde_distance:RTDEDistanceSensors",  # the robot's analog inputs, over RTDE
     },
 }
 

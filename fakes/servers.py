@@ -20,6 +20,7 @@ SIM_SERVERS: dict[str, str] = {
     "plc": "fakes.modbus_sim:ModbusCellSimulator",  # enclosure PLC and scan-head controller, Modbus TCP
     "laser": "fakes.serial_laser_sim:SerialLaserSimulator",  # laser source on a pty
     "robot": "fakes.ur_controller:URControllerEmulator",  # RTDE, dashboard and script ports
+    "distance": "fakes.modbus_distance_sim:ModbusDistanceSimulator",  # distance sensors' analog input module
 }
 
 

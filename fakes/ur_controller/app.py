@@ -26,8 +26,34 @@ def settings_from_config(config: "CellConfig", **overrides: Any) -> Settings:
         "safety_box_min": tuple(config.limits.workspace_min),
         "safety_box_max": tuple(config.limits.workspace_max),
     }
+    analog = analog_settings(config)
+    if analog is not None:
+        base["analog"] = analog
     base.update(overrides)
     return Settings(**base)
+
+
+def analog_settings(config: "CellConfig") -> dict[str, Any] | None:
+    """The distance sensors on the emulated controller's analog inputs, when the cell reads them
+    over RTDE (``devices.distance_sensors = "rtde://..."``): geometry, signal mapping, the scene."""
+    from drivers.registry import parse_url
+
+    section = config.distance_sensors
+    if not section.sensors or parse_url(config.devices.distance_sensors).scheme != "rtde":
+        return None
+    from drivers.rtde_distance import RTDEDistanceOptions
+    from fakes.scenes import make_scene
+
+    options = RTDEDistanceOptions.model_validate(config.driver.get("distance_sensors", {}))
+    sensors = []
+    for sensor, ch in zip(section.sensors, options.channels):
+        sensors.append({"input": ch.input, "position": list(sensor.position), "direction": list(sensor.direction),
+                        "signal_at_min": ch.signal_at_min, "signal_at_max": ch.signal_at_max,
+                        "no_target": ch.signal(None, section.min_range, section.max_range)})
+    scene = make_scene(config.sim.scene)
+    return {"sensors": sensors, "min_range": section.min_range, "max_range": section.max_range,
+            "scene": config.sim.scene, "T_base_part": scene.T_base_part.tolist(),
+            "noise": config.sim.truth.distance_noise, "seed": config.sim.seed}
 
 
 def serve_child(settings: Settings) -> int:

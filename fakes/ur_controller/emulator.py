@@ -113,6 +113,11 @@ class URControllerEmulator:
     def inject(self, kind: str, at: float = 0.0, duration: float | None = None) -> None:
         self.faults.inject(kind, at=at, duration=duration)
 
+    def set_analog(self, T_base_part: Any = None, override: dict[str, float | None] | None = None) -> None:
+        """Move the part the analog distance sensors see, or force inputs (None: back to the sensor)."""
+        self._request({"cmd": "analog", "T_base_part": None if T_base_part is None else [list(map(float, r)) for r in T_base_part],
+                       "override": override or {}})
+
     def state(self) -> dict[str, Any]:
         """The emulated controller's own view (joint and TCP pose, modes, program, counters)."""
         return self._request({"cmd": "state"})["result"]

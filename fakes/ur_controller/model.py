@@ -88,6 +88,8 @@ class Settings:
     safety_deceleration: float = 5.0  # m/s^2 (or rad/s^2) for protective stop, e-stop, program stop
     installation_payload: float = 0.0  # kg, what a program starts with
     log_commands: bool = False
+    # distance sensors on the analog inputs (fakes/ur_controller/analog.py): sensors, range, scene
+    analog: dict[str, Any] | None = None
 
     @property
     def polyscope_version(self) -> str:
@@ -236,6 +238,11 @@ class Controller:
         self._ticks = 0
         self._ik_every = max(1, int(round(s.rate / max(s.ik_rate, 1.0))))
         self.counters: dict[str, int] = {"scripts": 0, "commands": 0, "moves": 0, "program_stops": 0}
+        self.analog = None
+        if s.analog:
+            from fakes.ur_controller.analog import AnalogInputs
+
+            self.analog = AnalogInputs(s.analog)
         self.last_stop_reason = ""
         self.program_log: list[str] = []
 
@@ -562,6 +569,10 @@ class Controller:
             "tcp_offset": [float(v) for v in self.tcp_offset],
             "elbow_position": [float(v) for v in kin.forward(self.arm, list(self.q[:3]) + [0, 0, 0])[:3, 3]],
         }
+        if self.analog is not None:
+            from fakes.ur_controller.analog import flange
+
+            values.update(self.analog.values(flange(self.T_tcp, self.tcp_offset), self.clock()))
         for i in range(48):
             values[f"output_int_register_{i}"] = self.out_int[i]
             values[f"output_double_register_{i}"] = self.out_double[i]

@@ -344,6 +344,11 @@ class Loop:
             self.stop_requested = True
         elif cmd == "ping":
             pass
+        elif cmd == "analog" and ctl.analog is not None:
+            if msg.get("T_base_part") is not None:
+                ctl.analog.set_part(msg["T_base_part"])
+            for name, value in (msg.get("override") or {}).items():
+                ctl.analog.set_override(name, value)
         else:
             reply = {"id": msg.get("id"), "ok": False, "error": f"unknown command {cmd!r}"}
         assert self.control_out is not None
