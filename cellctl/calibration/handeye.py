@@ -13,7 +13,7 @@ shows up as one pose far off the others.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Sequence
 
 import numpy as np
@@ -42,6 +42,7 @@ class HandEyeResult:
     T_base_board: np.ndarray  # mean board-in-base pose
     residuals: tuple[PoseResidual, ...]
     scores: dict[str, float]  # RMS corner residual (metres) of each method tried, "refined" included
+    candidates: dict[str, np.ndarray] = field(default_factory=dict)  # each method's own answer, "refined" included
 
     @property
     def rms(self) -> float:
@@ -141,13 +142,14 @@ def solve(T_base_flange: Sequence[np.ndarray], T_camera_board: Sequence[np.ndarr
     refined = False
     try:
         Xr = refine(T_base_flange, T_camera_board, X, board)
+        candidates["refined"] = Xr
         scores["refined"] = _score(residuals(T_base_flange, T_camera_board, Xr, board)[1])
         if scores["refined"] < scores[best]:
             X, refined = Xr, True
     except (ValueError, np.linalg.LinAlgError):
         pass
     mean, res = residuals(T_base_flange, T_camera_board, X, board, names)
-    return HandEyeResult(X, best, refined, mean, tuple(res), scores)
+    return HandEyeResult(X, best, refined, mean, tuple(res), scores, candidates)
 
 
 def check_limits(result: HandEyeResult, max_residual: float, max_angle: float) -> None:
