@@ -1,10 +1,13 @@
-"""`cellctl calibrate camera | laser`: solve a recorded calibration session offline and write the
-calibration file the config points to (docs/calibration.md)."""
+"""`cellctl calibrate camera | laser | poses | marks`: solve a recorded calibration session offline and
+write the calibration file the config points to; list a run's poses and marks for approval
+(docs/calibration.md)."""
 
 from __future__ import annotations
 
 import argparse
 from pathlib import Path
+
+import numpy as np
 
 
 def _config_args(p: argparse.ArgumentParser) -> None:
@@ -73,6 +76,60 @@ def cmd_laser(args: argparse.Namespace) -> int:
     return 0
 
 
+def _intrinsics(config, capture: Path | None):
+    from drivers.base import CameraIntrinsics
+
+    if capture is not None:
+        from drivers.capture_folder import intrinsics_from, read_json_object
+
+        data = read_json_object(capture / "camera.json", "camera intrinsics")
+        return intrinsics_from(data, str(capture / "camera.json"))[0]
+    w, h = config.camera.width, config.camera.height
+    fx = (w / 2) / float(np.tan(np.radians(70.0) / 2))  # a 70 degree lens until a capture says otherwise
+    return CameraIntrinsics(w, h, fx, fx, (w - 1) / 2, (h - 1) / 2)
+
+
+def cmd_poses(args: argparse.Namespace) -> int:
+    from cellctl.calibration.board import Board
+    from cellctl.calibration.poses import generate
+    from cellctl.config import load_config
+    from drivers.base import CellError
+
+    config = load_config(args.config, args.overrides).config
+    cal = config.calibration
+    if cal.board.pose is None:
+        raise CellError("calibration.board.pose: where the board stands is needed to plan the poses around it")
+    lim = config.limits
+    poses = generate(Board.from_config(cal.board), np.asarray(cal.board.pose), _intrinsics(config, args.capture),
+                     config.T_flange_camera, config.T_flange_laser, lambda pose: None, count=args.count or cal.camera.poses,
+                     distance=tuple(cal.camera.distance), cone=cal.camera.cone, roll=cal.camera.roll,
+                     workspace=(lim.workspace_min, lim.workspace_max))
+    print(f"{len(poses)} calibration poses around the board (laser tool poses; the robot checks its reach when the run starts):")
+    for p in poses:
+        print(p.describe())
+    return 0
+
+
+def cmd_marks(args: argparse.Namespace) -> int:
+    import json
+
+    from cellctl.calibration.laser import sequence
+    from cellctl.config import load_config
+
+    config = load_config(args.config, args.overrides).config
+    seq = sequence(config)
+    if args.json:
+        print(json.dumps(seq, indent=1))
+        return 0
+    print(f"capture the blank coupon from tool pose {[round(x, 4) for x in seq['capture_pose']]}, measure its face;")
+    print(f"then fire {len(seq['marks'])} crosses at {config.calibration.laser.power:g} power (poses below are for the "
+          "coupon as configured; the run plans them on the measured face):")
+    for m in seq["marks"]:
+        print(f"  #{m['index']:2d} standoff {m['standoff'] * 1000:8.3f} mm  pose {[round(x, 4) for x in m['pose']]}")
+    print("then capture again from the same pose and solve (cellctl calibrate laser --from the recorded session)")
+    return 0
+
+
 def register(subparsers) -> None:
     p = subparsers.add_parser("calibrate", help="solve a recorded camera or laser calibration session")
     sub = p.add_subparsers(dest="calibrate_command", required=True)
@@ -90,3 +147,12 @@ def register(subparsers) -> None:
     pl.add_argument("--from", dest="source", required=True, type=Path, help="the recorded laser calibration session")
     pl.add_argument("--out", default=None, help="where to write laser-calibration.json (default: calibration.out_dir)")
     pl.set_defaults(handler=cmd_laser)
+    pp = sub.add_parser("poses", help="list the hand-eye calibration poses for approval")
+    _config_args(pp)
+    pp.add_argument("--count", type=int, default=None, help="how many (default: calibration.camera.poses)")
+    pp.add_argument("--capture", type=Path, default=None, help="a capture folder whose camera.json gives the intrinsics")
+    pp.set_defaults(handler=cmd_poses)
+    pm = sub.add_parser("marks", help="list the laser calibration run: capture pose, marks, power")
+    _config_args(pm)
+    pm.add_argument("--json", action="store_true", help="the run as JSON")
+    pm.set_defaults(handler=cmd_marks)

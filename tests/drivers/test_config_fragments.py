@@ -10,6 +10,7 @@ from typing import Any
 import pytest
 
 from cellctl.config import apply_overrides, read_toml, validate
+from drivers.modbus_distance import ModbusDistanceOptions
 from drivers.modbus_enclosure import ModbusEnclosureOptions
 from drivers.modbus_scanhead import ModbusScanHeadOptions
 from drivers.registry import validate_driver_options
@@ -20,7 +21,7 @@ from fakes.protocol_cell import ProtocolCell
 CONFIG = Path(__file__).resolve().parents[2] / "config"
 EXAMPLE = CONFIG / "cell.example.toml"
 MODELS = {"enclosure": ModbusEnclosureOptions, "laser": ModbusScanHeadOptions, "laser_source": SerialLaserOptions,
-          "robot": URRobotOptions}
+          "robot": URRobotOptions, "distance_sensors": ModbusDistanceOptions}
 
 
 def _keys(data: Any, prefix: str = "") -> set[str]:
