@@ -256,3 +256,74 @@ class StandoffWatch:
         stuck = stuck_sensors(self.history, self.geom.names, self.count)
         return check_tile(tile, planned_pose, planned_standoff, actual_pose, T_flange_tool, readings, expected,
                           self.geom, touch_up_standoff, touch_up_angle, stuck)
+
+
+# --- expectations from the plan alone ---------------------------------------------------------------
+
+
+@dataclass(frozen=True, eq=False)
+class LocalSurface:
+    """A tile's neighbourhood of the part as the plan has it, for when the surface model is gone (a
+    daemon restarted mid-job): ``z = a x^2 + b x y + c y^2`` in the tile's frame (origin at its
+    waypoint, z out of the part), fitted to the neighbouring tiles' waypoints; and the part's outline
+    in that frame, to tell a spot past the edge."""
+
+    T_base_local: np.ndarray
+    coef: tuple[float, float, float]
+    outline: Any = None  # shapely geometry in the local x-y, or None
+
+    def height(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        a, b, c = self.coef
+        return a * x * x + b * x * y + c * y * y
+
+
+def local_surface(plan, tile, radius: float = 0.09) -> LocalSurface:
+    """The tile's :class:`LocalSurface` from ``plan`` (its tiles' waypoints and its outline)."""
+    import shapely
+
+    n = np.asarray(tile.normal, dtype=float)
+    T = geometry.frame_from_z_x(np.asarray(tile.waypoint, dtype=float), n, geometry.pose_to_matrix(tile.pose)[:3, 0])
+    Ti = geometry.invert(T)
+    w = np.unique(np.round(np.array([t.waypoint for t in plan.tiles], dtype=float), 7), axis=0)
+    local = geometry.transform_points(Ti, w)
+    r2 = local[:, 0] ** 2 + local[:, 1] ** 2
+    near = (r2 > 1e-8) & (r2 <= radius * radius)
+    coef = (0.0, 0.0, 0.0)
+    if near.sum() >= 3:
+        x, y, z = local[near, 0], local[near, 1], local[near, 2]
+        A = np.stack([x * x, x * y, y * y], axis=1)
+        sol, *_ = np.linalg.lstsq(A, z, rcond=None)
+        coef = tuple(float(v) for v in sol)  # type: ignore[assignment]
+    outline = None
+    if plan.outline:
+        rings = [geometry.transform_points(Ti, np.asarray(r, dtype=float))[:, :2] for r in plan.outline]
+        outline = shapely.union_all([shapely.Polygon(r) for r in rings if len(r) >= 3])
+        for h in plan.holes:
+            hl = geometry.transform_points(Ti, np.asarray(h, dtype=float))[:, :2]
+            if len(hl) >= 3:
+                outline = outline.difference(shapely.Polygon(hl))
+    return LocalSurface(T, coef, outline)  # type: ignore[arg-type]
+
+
+def expected_on_local(local: LocalSurface, geom: SensorGeometry, T_base_flange: np.ndarray,
+                      iterations: int = 10) -> Distances:
+    """Distances the tile's :class:`LocalSurface` expects along each sensor beam (None past the edge)."""
+    import shapely
+
+    o, d = geom.rays(T_base_flange)
+    Ti = geometry.invert(local.T_base_local)
+    ol = o @ Ti[:3, :3].T + Ti[:3, 3]
+    dl = d @ Ti[:3, :3].T
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = -ol[:, 2] / dl[:, 2]
+    t = np.nan_to_num(t)
+    a, b, c = local.coef
+    for _ in range(iterations):
+        p = ol + t[:, None] * dl
+        g = p[:, 2] - local.height(p[:, 0], p[:, 1])
+        gx, gy = 2 * a * p[:, 0] + b * p[:, 1], b * p[:, 0] + 2 * c * p[:, 1]
+        dg = dl[:, 2] - gx * dl[:, 0] - gy * dl[:, 1]
+        t = t - g / np.where(np.abs(dg) < 1e-9, 1e-9, dg)
+    p = ol + t[:, None] * dl
+    inside = np.ones(len(o), dtype=bool) if local.outline is None else shapely.contains_xy(local.outline, p[:, 0], p[:, 1])
+    return tuple(float(x) if ok and geom.min_range <= x <= geom.max_range else None for x, ok in zip(t, inside))

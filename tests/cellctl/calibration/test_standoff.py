@@ -180,3 +180,23 @@ def test_plane_expectations_and_a_stuck_reading_need_a_change_to_be_seen():
     assert stuck_sensors([same] * 5, geom.names) == []  # the arm did not move: nothing to tell
     hist = [((0.25, 0.2 + k * 0.001, 0.25), (0.25 + k * 0.001, 0.2 + k * 0.001, 0.25)) for k in range(5)]
     assert stuck_sensors(hist, geom.names) == ["A"]
+
+
+def test_the_plan_alone_expects_what_the_surface_model_does(cell):
+    """After a restart the surface model is gone; the tiles' neighbourhood in the plan stands in."""
+    from cellctl.calibration.standoff import expected_on_local, local_surface
+
+    worst = worst_plane = 0.0
+    for tile in _tiles(cell.plan):
+        T_flange = tile.T_base_tool() @ geometry.invert(cell.config.T_flange_laser)
+        exact = expected_on_surface(cell.surface, cell.geom, T_flange)
+        local = expected_on_local(local_surface(cell.plan, tile), cell.geom, T_flange)
+        flat = expected_on_plane(cell.geom, T_flange, tile.waypoint, tile.normal)
+        for e, lo, fl in zip(exact, local, flat):
+            assert (e is None) == (lo is None)
+            if e is not None:
+                worst = max(worst, abs(e - lo))
+                worst_plane = max(worst_plane, abs(e - fl))
+    assert worst < 0.00005, worst
+    # the tangent plane alone is off by the bend's sag at the spots
+    assert worst_plane > 10 * worst and worst_plane > 0.0001
