@@ -15,6 +15,7 @@ import numpy as np
 
 from cellctl.core.types import (
     Capture,
+    DistanceReading,
     InterlockReading,
     LaserState,
     RobotState,
@@ -114,3 +115,11 @@ class DepthCamera(Device, Protocol):
     def capture(self, T_base_camera: np.ndarray | None, timeout: float) -> Capture:
         """One RGBD frame. ``T_base_camera`` is where the robot holds the camera; a recording
         or capture folder that carries its own pose ignores it."""
+
+
+@runtime_checkable
+class DistanceSensors(Device, Protocol):
+    """The standoff sensors next to the scan head (positions and beams in ``[distance_sensors]``)."""
+
+    def read(self) -> DistanceReading:
+        """One reading of every sensor, taken now (the robot settled), within the driver's timeout."""

@@ -48,6 +48,12 @@ DRIVERS: dict[str, dict[str, str]] = {
         "realsense+file": "drivers.realsense:RealSenseCamera",
         "capture": "drivers.capture_folder:CaptureFolderCamera",
     },
+    "distance_sensors": {
+        "none": "drivers.null:NoDistanceSensors",
+        "fake": "fakes.distance:FakeDistanceSensors",
+        "modbus-tcp": "drivers.modbus_distance:ModbusDistanceSensors",  # an analog input module
+        "rtde": "drivers.rtde_distance:RTDEDistanceSensors",  # the robot's analog inputs, over RTDE
+    },
 }
 
 # import name -> what to install, for errors that tell a person what to do

@@ -20,12 +20,15 @@ SIM_SERVERS: dict[str, str] = {
     "plc": "fakes.modbus_sim:ModbusCellSimulator",  # enclosure PLC and scan-head controller, Modbus TCP
     "laser": "fakes.serial_laser_sim:SerialLaserSimulator",  # laser source on a pty
     "robot": "fakes.ur_controller:URControllerEmulator",  # RTDE, dashboard and script ports
+    "distance": "fakes.modbus_distance_sim:ModbusDistanceSimulator",  # distance sensors' analog input module
 }
 
 
 # tools that are not servers but belong with the simulated cell
 FAKE_TOOLS: dict[str, str] = {
     "capture": "fakes.capture_tool",  # synthetic captures of a scene
+    "calibration-captures": "fakes.calibration_tool",  # a hand-eye session from the true camera pose
+    "laser-marks": "fakes.laser_marks_tool",  # a laser focus/TCP session: coupon before, marks, after
 }
 
 

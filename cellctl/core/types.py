@@ -93,6 +93,15 @@ class TilePattern:
 
 
 @dataclass(frozen=True)
+class DistanceReading:
+    """The end effector's distance sensors, in the config's order: metres along each beam, None
+    where a sensor sees nothing within its range (no return, or a fault it reports)."""
+
+    distances: tuple[float | None, ...]
+    timestamp: float
+
+
+@dataclass(frozen=True)
 class CameraIntrinsics:
     width: int
     height: int

@@ -32,10 +32,9 @@ from typing import Any
 
 from cellctl.core.errors import CellError, DeviceUnavailable
 from cellctl.runtime import log
+from cellctl.runtime.supervisor.devices import DEVICE_KINDS
 
 _log = log.get(__name__)
-
-DEVICE_KINDS = ("enclosure", "laser_source", "laser", "robot", "camera")
 
 
 # --- parent side: the world ----------------------------------------------------------------------------

@@ -10,7 +10,7 @@ from drivers.registry import DriverContext, open_device
 
 _log = structlog.get_logger(__name__)
 
-DEVICE_KINDS = ("enclosure", "laser_source", "laser", "robot", "camera")
+DEVICE_KINDS = ("enclosure", "laser_source", "laser", "robot", "camera", "distance_sensors")
 
 
 class Devices:
@@ -21,6 +21,7 @@ class Devices:
         self.laser = open_device("laser", ctx)
         self.robot = open_device("robot", ctx)
         self.camera = open_device("camera", ctx)
+        self.distance_sensors = open_device("distance_sensors", ctx)  # none:// where the cell has none
         self.connected = False
 
     def connect(self) -> None:

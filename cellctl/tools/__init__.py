@@ -1,0 +1,1 @@
+"""Command-line tools above the simulation harness: each registers its `cellctl` subcommands."""
