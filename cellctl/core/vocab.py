@@ -109,6 +109,8 @@ class Cause(StrEnum):
     LASER_TIMEOUT = "laser_timeout"
     MOVE_TIMEOUT = "move_timeout"
     CAMERA_TIMEOUT = "camera_timeout"
+    STANDOFF = "standoff"  # the distance sensors put the part beyond the touch-up limits of the plan
+    DISTANCE_SENSOR = "distance_sensor"  # the distance sensors could not be read, or one is stuck
     INTERNAL_ERROR = "internal_error"  # a bug caught and made safe: always an abort
 
 
@@ -154,6 +156,8 @@ DEFAULT_REACTIONS: dict[Cause, Reaction] = {
     Cause.LASER_TIMEOUT: Reaction.ABORT,
     Cause.MOVE_TIMEOUT: Reaction.ABORT,
     Cause.CAMERA_TIMEOUT: Reaction.HOLD,
+    Cause.STANDOFF: Reaction.HOLD,
+    Cause.DISTANCE_SENSOR: Reaction.HOLD,
 }
 """What a trip does unless the config says otherwise; internal errors always abort."""
 
@@ -231,6 +235,7 @@ class Event(StrEnum):
     STATE = "state"
     COMMAND = "command"
     FAULT = "fault"
+    STANDOFF = "standoff"  # a tile's measured standoff and tilt, and what was done about them
     NOTE = "note"
     ERROR = "error"
     STOP = "stop"

@@ -36,6 +36,7 @@ class JobRun:
     spec: JobSpec
     ledger: TileLedger
     plan: Plan | None = None
+    surface: Any = None  # the surface model the plan was made on, while it is in memory (standoff checks)
     plan_files: dict[str, str] = field(default_factory=dict)
     approved: bool = False
     rejected: str | None = None
@@ -304,6 +305,7 @@ class JobRunner:
             raise Interrupted("planning interrupted") from None
         except (PlanError, CaptureError) as exc:
             self._refuse_plan(str(exc))
+        job.surface = result.surface
         self._store_plan(plan, result.files)
         _log.info("plan stored", job=job.id, tiles=len(plan.tiles), seconds=round(result.seconds, 2))
 

@@ -26,6 +26,7 @@ from cellctl.runtime.ledger import TileLedger
 from cellctl.runtime.supervisor.context import CellContext
 from cellctl.runtime.supervisor.devices import quiet
 from cellctl.runtime.supervisor.reporting import Fault, Interrupted
+from cellctl.runtime.supervisor.standoff import StandoffStep
 
 Blocked = tuple[Cause | str, str]  # (cause, why): a cause, or "state" / "trip" for the machine's own
 
@@ -35,6 +36,7 @@ class TileExecutor:
         self.ctx = ctx
         self._checkpoint = checkpoint
         self._phase = phase
+        self.standoff = StandoffStep(ctx)
         self.current: int | None = None  # the tile being moved to, fired or finished, by its number
 
     # --- the tile loop ------------------------------------------------------------------------------
@@ -96,27 +98,28 @@ class TileExecutor:
         ledger.set(number, T.MOVING)
         try:
             self.move_and_settle(tile.pose)
+            pose = self._standoff(job, ledger, number, tile) if self.standoff.enabled else tile.pose
             ledger.set(number, T.SETTLED)
             d.laser.load_pattern(tile.pattern())
             d.laser_source.set_power(ctx.config.laser.power)
-            blocked = self.gate(tile.pose)  # reads devices: a lost link raises here
+            blocked = self.gate(pose)  # reads devices: a lost link raises here
         except BaseException:
             quiet(ledger.set, number, T.PLANNED)
             raise
         if blocked is not None:
             ledger.set(number, T.PLANNED)
-            return self._gate_closed(*blocked, tile.pose)
+            return self._gate_closed(*blocked, pose)
         gate_t = time.monotonic()
         ledger.set(number, T.FIRING, f"tile #{number} ({tile.id}) firing")  # durable, before arming
         fired = False
         try:
             with safety.emission_lock:
-                blocked = self.last_check(tile.pose, gate_t)
+                blocked = self.last_check(pose, gate_t)
                 if blocked is None:
                     d.laser_source.emission_on()
                     d.laser.arm()
                     with ctx.machine.lock:  # no transition between this look and the beam coming on
-                        blocked = self.last_check(tile.pose, gate_t)
+                        blocked = self.last_check(pose, gate_t)
                         if blocked is None:
                             fired = True  # from here on, whatever happens, the tile may have been fired
                             d.laser.fire()
@@ -134,13 +137,13 @@ class TileExecutor:
             raise
         if blocked is not None:
             ledger.unfire(number, f"the last check before emission refused: {blocked[1]}")
-            return self._gate_closed(*blocked, tile.pose)
+            return self._gate_closed(*blocked, pose)
         try:
             if safety.trip.is_set():
                 safety.laser_off()
                 self.in_doubt(job, ledger, number, "a trip arrived as the tile started")
                 raise Interrupted("trip at the start of the tile")
-            self._await_tile(job, ledger, number, tile)
+            self._await_tile(job, ledger, number, tile, pose)
         except BaseException as exc:  # whatever it was, the laser is off and the tile is not left firing
             safety.laser_off()
             if ledger.state(number) == T.FIRING:
@@ -150,6 +153,27 @@ class TileExecutor:
         d.laser.emission_off()
         d.laser_source.emission_off()
         return True
+
+    def _standoff(self, job, ledger: TileLedger, number: int, tile) -> Sequence[float]:
+        """The distance sensors at the settled pose: the pose the tile fires from (corrected within
+        the touch-up limits, the robot re-settled there), or a Fault that holds the job."""
+        actual = self.ctx.devices.robot.read_state().tcp_pose
+        chk = self.standoff.check(job, tile, actual)
+        fields = {"tile": number, **chk.journal()}
+        if chk.refused:
+            self.ctx.journal.event(job.id, Event.STANDOFF, f"tile #{number} ({tile.id}) not fired: {chk.refused}",
+                                   fields, durable=True)
+            raise Fault(Cause.STANDOFF, f"tile #{number}: {chk.refused}")
+        what = "corrected" if chk.corrected_pose is not None else "in focus"
+        self.ctx.journal.event(job.id, Event.STANDOFF, f"tile #{number} ({tile.id}) standoff "
+                               f"{chk.error * 1000:+.2f} mm, tilt {chk.tilt:.2f} deg: {what}", fields)
+        if chk.corrected_pose is None:
+            return tile.pose
+        dp, da = geometry.pose_distance(chk.corrected_pose, actual)
+        lim = self.ctx.config.limits
+        if dp > lim.settle_tolerance or np.degrees(da) > lim.settle_angle:
+            self.move_and_settle(chk.corrected_pose)
+        return chk.corrected_pose
 
     # --- the gate -----------------------------------------------------------------------------------
     def gate(self, pose: Sequence[float]) -> Blocked | None:
@@ -219,7 +243,7 @@ class TileExecutor:
             raise Fault(Cause.INTERNAL_ERROR, "emission refused: a trip is pending but the state is still Execute")
         raise Fault(Cause(cause), f"emission refused: {why}")
 
-    def _await_tile(self, job, ledger: TileLedger, number: int, tile) -> None:
+    def _await_tile(self, job, ledger: TileLedger, number: int, tile, pose: Sequence[float]) -> None:
         ctx, d, safety = self.ctx, self.ctx.devices, self.ctx.safety
         lim = ctx.config.limits
         fire_t0 = time.monotonic()
@@ -253,7 +277,7 @@ class TileExecutor:
                 ctx.await_reaction(blocked[0], f"while firing: {blocked[1]}", seen)
             rs = ctx.monitor.robot_state
             if rs is not None and rs.timestamp >= fire_t0:
-                dp, _ = geometry.pose_distance(rs.tcp_pose, tile.pose)
+                dp, _ = geometry.pose_distance(rs.tcp_pose, pose)
                 if dp > 4 * lim.settle_tolerance:
                     cut(f"robot moved {dp * 1000:.1f} mm while firing")
                     raise Fault(Cause.MOVE_TIMEOUT, f"robot moved {dp * 1000:.1f} mm while firing")
