@@ -82,6 +82,14 @@ class CameraSection(Section):
     settle_time: float = Field(0.2, ge=0)
     prompt: tuple[int, int] | None = None  # pixel (u, v); default the image centre
     views: tuple[ScanView, ...] = Field(min_length=1)
+    min_depth: float = Field(0.25, gt=0)  # metres: the camera's rated depth range (L515: 0.25-9 m)
+    max_depth: float = Field(9.0, gt=0)
+
+    @model_validator(mode="after")
+    def _depth_range(self) -> "CameraSection":
+        if self.min_depth >= self.max_depth:
+            raise ValueError(f"min_depth ({self.min_depth:g} m) must be below max_depth ({self.max_depth:g} m)")
+        return self
 
 
 class LaserSection(Section):
@@ -91,12 +99,24 @@ class LaserSection(Section):
     power: float = Field(1.0, gt=0, le=1.0)
     tile_time: float = Field(2.0, gt=0)  # seconds one full tile takes, for estimates and the fakes
     fire_timeout: float = Field(30.0, gt=0)  # a tile not reported complete by then is a laser timeout
+    # the scan head's largest square field at the focal plane (a hardware limit, metres); the
+    # planner sizes tiles up to it where a tile's region needs it
+    max_field: float = Field(0.1, gt=0)
+    # m^2 the head rasters per second per pass; unset: tile_size^2 / tile_time
+    raster_rate: float | None = Field(None, gt=0)
 
     @model_validator(mode="after")
     def _timeout_covers_tile(self) -> "LaserSection":
         if self.fire_timeout <= self.tile_time:
             raise ValueError(f"fire_timeout ({self.fire_timeout:g} s) must exceed tile_time ({self.tile_time:g} s), "
                              "or every tile ends as a laser timeout")
+        return self
+
+    @model_validator(mode="after")
+    def _tile_fits_field(self) -> "LaserSection":
+        if self.tile_size > self.max_field:
+            raise ValueError(f"tile_size ({self.tile_size:g} m) is larger than max_field ({self.max_field:g} m), the "
+                             "scan head's field: laser.tile_size and laser.max_field are metres (0.05 = 50 mm)")
         return self
 
 
@@ -127,6 +147,10 @@ class PlanSection(Section):
     max_split_depth: int = Field(3, ge=0, le=6)
     edge_margin: float = Field(0.0005, ge=0, le=0.005)  # metres ablated past the outline
     approval: Literal["operator", "auto"] = "operator"
+    exposure: Literal["exact", "legacy"] = "exact"  # exact: each tile rasters its share + the overlap
+    keepout_margin: float = Field(0.002, ge=0, le=0.05)  # metres kept clear around every keep-out zone
+    max_tiles: int = Field(20000, ge=1)  # refuse a part that needs more tiles (a unit slip), before planning
+    max_view_angle: float = Field(70.0, gt=0, le=90)  # degrees: a beam this far from the camera's line of sight is refused
 
 
 class ExportSection(Section):
@@ -161,6 +185,9 @@ class LimitsSection(Section):
     settle_angle: float = Field(0.5, gt=0)  # degrees
     move_timeout: float = Field(30.0, gt=0)
     payload: float = Field(2.0, ge=0)  # kg of the end effector
+    # metres: no operation point and no camera pose within this of the robot base's z axis (the
+    # column over the base, where a UR arm is singular and cannot work)
+    keep_clear_radius: float = Field(0.15, ge=0)
 
     @model_validator(mode="after")
     def _consistent(self) -> "LimitsSection":

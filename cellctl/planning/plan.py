@@ -1,13 +1,17 @@
 """The plan: tiles in execution order with their laser tool poses, as data and as plan.json.
 
-plan.json (schema ``cellctl.plan/1``) is what the robot executes and what an operator approves, so
+plan.json (schema ``cellctl.plan/2``; ``/1`` files still load) is what the robot executes and what an operator approves, so
 loading one validates everything a bad file could get wrong and names the key that is wrong.
 
 Tile convention: ``pose`` is the laser tool frame in the robot base frame as a UR pose (origin at
 the operation point, z along the beam, x and y along the tile's edges); the tile is the square of
 side ``size`` centred at ``origin + focal_length * z`` in the plane of x and y; ``clip``, where
 present, is a polygon in tile coordinates (metres along x and y from the tile's centre) and only
-its inside is rastered.
+its inside is rastered. ``raster_area`` is the area the head rasters for the tile per pass (the
+clip polygon's, or the square's), which the laser-on time follows.
+
+Schema 2 adds, compatibly: ``raster_area`` per tile and ``keepouts`` (the zones the beam must not
+enter, as given and as rings in the base frame, for pictures and HMIs).
 """
 
 from __future__ import annotations
@@ -22,7 +26,8 @@ import numpy as np
 from cellctl import geometry
 from drivers.base import PlanError, TilePattern
 
-SCHEMA = "cellctl.plan/1"
+SCHEMA = "cellctl.plan/2"
+READABLE = ("cellctl.plan/1", "cellctl.plan/2")
 
 
 @dataclass(frozen=True)
@@ -39,6 +44,7 @@ class Tile:
     focus_offset: float = 0.0  # focal plane above the waypoint along the normal, metres
     focus_error: float = 0.0  # worst distance of the tile's part area from the focal plane
     area: float = 0.0  # part area the tile ablates, m^2
+    raster_area: float = 0.0  # area the head rasters per pass, in the tile's plane, m^2 (0: not recorded)
 
     def pattern(self) -> TilePattern:
         return TilePattern(size=self.size, clip=self.clip)
@@ -55,6 +61,20 @@ class Rejected:
 
 
 @dataclass(frozen=True)
+class PlanKeepOut:
+    """A keep-out zone as the plan honours it: ``source`` as given (pixels of a capture or base-frame
+    points), ``ring`` the zone cast onto the surface and ``grown`` it grown by ``margin`` (the area
+    no tile rasters), both as rings in the base frame."""
+
+    index: int
+    source: dict[str, Any]
+    ring: tuple[tuple[float, float, float], ...]
+    grown: tuple[tuple[tuple[float, float, float], ...], ...]
+    margin: float
+    name: str = ""
+
+
+@dataclass(frozen=True)
 class Plan:
     focal_length: float
     depth_of_field: float
@@ -67,6 +87,7 @@ class Plan:
     outline: tuple[tuple[tuple[float, float, float], ...], ...] = ()  # rings in the base frame
     holes: tuple[tuple[tuple[float, float, float], ...], ...] = ()
     meta: dict[str, Any] = field(default_factory=dict)
+    keepouts: tuple[PlanKeepOut, ...] = ()
 
     def passes(self) -> int:
         return max((t.pass_ for t in self.tiles), default=0)
@@ -79,6 +100,8 @@ class Plan:
                 "waypoint": _rl(t.waypoint), "normal": _rl(t.normal, 9), "pose": _rl(t.pose, 9),
                 "focus_offset": _r(t.focus_offset), "focus_error": _r(t.focus_error), "area": _r(t.area, 9),
             }
+            if t.raster_area:
+                d["raster_area"] = _r(t.raster_area, 9)
             if t.clip is not None:
                 d["clip"] = [_rl(p) for p in t.clip]
             tiles.append(d)
@@ -96,6 +119,9 @@ class Plan:
             "outline": [[_rl(p) for p in ring] for ring in self.outline],
             "holes": [[_rl(p) for p in ring] for ring in self.holes],
             "meta": self.meta,
+            "keepouts": [{"index": k.index, "name": k.name, "source": k.source, "margin": k.margin,
+                          "ring": [_rl(p) for p in k.ring], "grown": [[_rl(p) for p in r] for r in k.grown]}
+                         for k in self.keepouts],
         }
 
     def save(self, path: str | Path) -> Path:
@@ -139,8 +165,8 @@ def plan_from_json(data: Any, source: str = "plan.json") -> Plan:
     if not isinstance(data, dict):
         raise PlanError(f"{source}: must hold a JSON object")
     schema = data.get("schema")
-    if schema != SCHEMA:
-        raise PlanError(f"{source}: schema is {schema!r}, this cellctl reads {SCHEMA!r}")
+    if schema not in READABLE:
+        raise PlanError(f"{source}: schema is {schema!r}, this cellctl reads {' and '.join(map(repr, READABLE))}")
     if data.get("units") != "m" or data.get("frame") != "base":
         raise PlanError(f"{source}: units must be 'm' and frame 'base'")
     laser = _need(data, "laser", source)
@@ -177,6 +203,7 @@ def plan_from_json(data: Any, source: str = "plan.json") -> Plan:
             waypoint=_vec(_need(t, "waypoint", w), 3, f"{w}.waypoint"), normal=normal, pose=pose,  # type: ignore[arg-type]
             clip=clip, focus_offset=_num(t.get("focus_offset", 0.0), f"{w}.focus_offset"),  # type: ignore[arg-type]
             focus_error=_num(t.get("focus_error", 0.0), f"{w}.focus_error"), area=_num(t.get("area", 0.0), f"{w}.area"),
+            raster_area=_num(t.get("raster_area", 0.0), f"{w}.raster_area"),
         ))
     rejected = tuple(
         Rejected(str(_need(r, "id", f"{source}: rejected")), str(r.get("reason", "")),
@@ -190,7 +217,33 @@ def plan_from_json(data: Any, source: str = "plan.json") -> Plan:
         outline=tuple(tuple(tuple(p) for p in ring) for ring in data.get("outline", [])),
         holes=tuple(tuple(tuple(p) for p in ring) for ring in data.get("holes", [])),
         meta=dict(data.get("meta", {})),
+        keepouts=_keepouts(data.get("keepouts", []), source),
     )
+
+
+def _ring(x: Any, where: str) -> tuple[tuple[float, float, float], ...]:
+    if not isinstance(x, list) or len(x) < 3:
+        raise PlanError(f"{where}: must be a ring of at least 3 [x, y, z] points")
+    return tuple(_vec(p, 3, f"{where}[{j}]") for j, p in enumerate(x))  # type: ignore[misc]
+
+
+def _keepouts(raw: Any, source: str) -> tuple[PlanKeepOut, ...]:
+    if not isinstance(raw, list):
+        raise PlanError(f"{source}: keepouts must be a list")
+    out = []
+    for i, k in enumerate(raw):
+        w = f"{source}: keepouts[{i}]"
+        grown = _need(k, "grown", w)
+        if not isinstance(grown, list) or not grown:
+            raise PlanError(f"{w}.grown: must be a list of rings")
+        src = k.get("source", {})
+        out.append(PlanKeepOut(
+            index=int(_num(_need(k, "index", w), f"{w}.index")), source=dict(src) if isinstance(src, dict) else {},
+            ring=_ring(_need(k, "ring", w), f"{w}.ring"),
+            grown=tuple(_ring(r, f"{w}.grown[{j}]") for j, r in enumerate(grown)),
+            margin=_num(k.get("margin", 0.0), f"{w}.margin"), name=str(k.get("name", "")),
+        ))
+    return tuple(out)
 
 
 def load_plan(path: str | Path) -> Plan:

@@ -1,7 +1,18 @@
 """Tile planning on a surface model: grid, clip polygons, focus check and splits, gap fill,
 operation points, ordering, reach checks, metrics. Pure functions over numpy and shapely.
 
-The grid is laid in the part's own axes (the outline's minimum-area rectangle), so a part clamped
+Two ways to lay the tiles (``plan.exposure``):
+
+- ``exact`` (the default, with clip polygons): the part is partitioned into one cell per tile
+  and each tile rasters its cell grown by overlap / 2 on every side, clipped to the part and the
+  keep-out zones (``partition.py``): the area rastered twice is the configured overlap band. A
+  tile's beam is the mean normal of the area it rasters, its focal plane midway across that
+  area's depth along the beam.
+- ``legacy``: the tiling below, kept as the baseline the benchmark compares against and for
+  fixed-pattern heads (``plan.clip = false`` always plans this way: a plain square cannot be cut
+  to its cell).
+
+The legacy grid is laid in the part's own axes (the outline's minimum-area rectangle), so a part clamped
 at an angle takes the tiles an aligned one takes. Rows are spaced by arc length along the surface
 and tiles within a row by arc length along the row, so steep slopes keep the pitch the tiles were
 sized for. Each row's run of tiles is spread to end flush with the part's edges. A tile is the
@@ -12,7 +23,7 @@ area whose projection along the beam falls in the square (and in its clip polygo
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Callable, Sequence
 
 import numpy as np
@@ -23,7 +34,8 @@ from shapely.geometry import MultiPolygon, Polygon, box
 
 from cellctl import geometry, log
 from cellctl.perception.surface import Surface
-from cellctl.planning.plan import Plan, Rejected, Tile
+from cellctl.planning import partition
+from cellctl.planning.plan import Plan, PlanKeepOut, Rejected, Tile
 from drivers.base import PlanError
 
 _log = log.get(__name__)
@@ -49,10 +61,18 @@ class PlanParams:
     min_tile_area: float = 0.002  # of the square: a tile covering less part than this is dropped
     gap_fill: bool = True
     edge_margin: float = 0.0005  # ablate this far past the outline, so its uncertainty leaves no paint
+    exposure: str = "exact"  # exact | legacy (see the module docstring)
+    max_field: float | None = None  # the scan head's largest square; None: no limit beyond tile_size's
+    max_tiles: int = 20_000  # refuse a plan that would need more tiles than this, before working on it
+    raster_rate: float | None = None  # m^2 the head rasters per second, for the laser-on estimate
 
     @property
     def pitch(self) -> float:
         return self.tile_size - self.overlap
+
+    @property
+    def field_limit(self) -> float:
+        return float(self.max_field) if self.max_field is not None else 1.2 * self.tile_size
 
     @classmethod
     def from_config(cls, config) -> "PlanParams":
@@ -63,6 +83,8 @@ class PlanParams:
             max_split_depth=config.plan.max_split_depth, up=tuple(config.frames.up),
             edge_margin=config.plan.edge_margin,
             workspace_min=tuple(config.limits.workspace_min), workspace_max=tuple(config.limits.workspace_max),
+            exposure=config.plan.exposure, max_field=config.laser.max_field, max_tiles=config.plan.max_tiles,
+            raster_rate=config.laser.raster_rate or config.laser.tile_size ** 2 / config.laser.tile_time,
         )
 
 
@@ -91,6 +113,8 @@ class _Tile:
     focus_ok: bool = True
     max_dev: float = 0.0
     col_index: int = 0
+    raster_area: float = 0.0  # rastered per pass, in the tile's plane
+    region: object = None  # exact exposure: the (u, v) region the tile is meant to raster
 
     @property
     def id(self) -> str:
@@ -427,12 +451,14 @@ def sample_part(surface: Surface, spacing: float) -> Samples:
     return Samples(np.stack([u, v], 1), surface.point(u, v), w)
 
 
-def coverage(samples: Samples, tiles: list[_Tile], dof: float) -> np.ndarray:
-    """How many tiles ablate each sample in focus: inside the tile's square and part region,
-    and within half the depth of field of its focal plane."""
+def coverage(samples: Samples, tiles: list[_Tile], dof: float, in_focus: bool = True,
+             pairs: bool = False):
+    """How many tiles ablate each sample: inside the tile's square and clip polygon, and within
+    half the depth of field of its focal plane (``in_focus``; else anywhere near it: what is
+    rastered at all). With ``pairs`` also the (sample, tile) index pairs."""
     count = np.zeros(len(samples.p), dtype=np.int32)
     if not tiles:
-        return count
+        return (count, np.zeros(0, np.int64), np.zeros(0, np.int64)) if pairs else count
     P = np.array([t.p for t in tiles])
     X = np.array([t.x for t in tiles])
     Y = np.array([t.y for t in tiles])
@@ -441,27 +467,27 @@ def coverage(samples: Samples, tiles: list[_Tile], dof: float) -> np.ndarray:
     focus = np.array([t.focus_offset for t in tiles])
     # each sample against its nearest tile centres: arrays all the way, no per-tile lists
     k = min(len(tiles), 8)
-    dist, ti = cKDTree(P).query(samples.p, k=k, distance_upper_bound=float(half.max() * 1.5))
+    dist, ti = cKDTree(P).query(samples.p, k=k, distance_upper_bound=float(half.max() * 1.5 + dof))
     dist, ti = dist.reshape(len(samples.p), -1), ti.reshape(len(samples.p), -1)
     hit = np.isfinite(dist)
     idx = np.repeat(np.arange(len(samples.p)), hit.sum(axis=1))
     ti = ti[hit]
-    order = np.argsort(ti, kind="stable")
-    idx, ti = idx[order], ti[order]
     d = samples.p[idx] - P[ti]
     x = np.einsum("ij,ij->i", d, X[ti])
     y = np.einsum("ij,ij->i", d, Y[ti])
-    h = np.einsum("ij,ij->i", d, N[ti])
-    inside = (np.abs(x) <= half[ti]) & (np.abs(y) <= half[ti]) & (np.abs(h - focus[ti]) <= dof / 2 + 1e-6)
-    starts = np.searchsorted(ti, np.arange(len(tiles) + 1))
-    for k, t in enumerate(tiles):
-        if t.clip is None or starts[k] == starts[k + 1]:
-            continue
-        sel = np.flatnonzero(inside[starts[k]:starts[k + 1]]) + starts[k]
-        if sel.size:
-            inside[sel] = shapely.contains_xy(t.part, x[sel], y[sel]) | shapely.intersects_xy(
-                t.part.boundary, x[sel], y[sel])
+    h = np.einsum("ij,ij->i", d, N[ti]) - focus[ti]
+    depth = dof / 2 + 1e-6 if in_focus else np.maximum(dof, half[ti] / 2)
+    inside = (np.abs(x) <= half[ti]) & (np.abs(y) <= half[ti]) & (np.abs(h) <= depth)
+    clipped = np.array([t.clip is not None for t in tiles])
+    sel = np.flatnonzero(inside & clipped[ti])
+    if sel.size:
+        parts = np.empty(len(tiles), dtype=object)
+        parts[:] = [t.part for t in tiles]
+        shapely.prepare(parts[clipped])
+        inside[sel] = shapely.intersects_xy(parts[ti[sel]], x[sel], y[sel])
     np.add.at(count, idx[inside], 1)
+    if pairs:
+        return count, idx[inside], ti[inside]
     return count
 
 
@@ -516,6 +542,185 @@ def fill_gaps(surface: Surface, samples: Samples, tiles: list[_Tile], params: Pl
     return added, bad
 
 
+# --- exact exposure ------------------------------------------------------------------------------
+
+
+def _nominal(params: PlanParams, depth: np.ndarray) -> np.ndarray:
+    """The least square of a cell at split depth d: its share (pitch / 2^d) plus the overlap."""
+    return params.pitch / 2.0 ** np.asarray(depth, dtype=float) + params.overlap
+
+
+def _exact_tiles(cells: partition.Cells, idx: np.ndarray, fit: partition.RegionFit, grown: np.ndarray, naming,
+                 s_dir: np.ndarray, t_dir: np.ndarray, focus_ok: bool) -> list[_Tile]:
+    """Tiles for cells ``idx`` of a fit, prepared in arrays (tens of thousands of tiles)."""
+    if len(idx) == 0:
+        return []
+    raster = fit.raster[idx]
+    size = fit.size[idx]
+    area = fit.raster_area[idx]
+    simple = (shapely.get_type_id(raster) == 3) & (shapely.get_num_interior_rings(raster) == 0)
+    full = simple & (area >= (1 - 1e-3) * size * size)
+    squares = shapely.box(-size / 2, -size / 2, size / 2, size / 2)
+    rings: list = [None] * len(idx)
+    cut = np.flatnonzero(simple & ~full)
+    if cut.size:
+        ext = shapely.get_exterior_ring(shapely.orient_polygons(raster[cut]))
+        xy, gi = shapely.get_coordinates(ext, return_index=True)
+        bounds = np.searchsorted(gi, np.arange(cut.size + 1))
+        for j, k in enumerate(cut):
+            rings[k] = xy[bounds[j]:bounds[j + 1] - 1]
+    for k in np.flatnonzero(~simple):
+        rings[k] = keyhole(raster[k])
+    uv = fit.centroid_uv[idx]
+    ab = np.stack([uv @ s_dir, uv @ t_dir], axis=1)
+    pab = np.stack([cells.pa[idx], cells.pb[idx]], axis=1)
+    pab = np.where(np.isnan(pab), ab, pab)
+    out = []
+    for j, i in enumerate(idx):
+        depth, sub = int(cells.depth[i]), int(cells.sub[i])
+        name = naming(cells, i)
+        if depth:
+            name += "".join(f".{(sub >> (2 * (depth - 1 - d))) & 3}" for d in range(depth))
+        t = _Tile(row=int(cells.row[i]), col=name, uv=uv[j], size=float(size[j]), ab=ab[j], parent_ab=pab[j],
+                  x_hint=fit.x[i], depth=depth, sub=sub, p=fit.waypoint[i], n=fit.n[i], x=fit.x[i], y=fit.y[i],
+                  col_index=int(cells.col[i]), focus_offset=float(fit.focus_offset[i]),
+                  focus_error=float(fit.spread[i]) / 2, max_dev=float(fit.spread[i]), focus_ok=focus_ok,
+                  region=grown[i])
+        if full[j]:
+            t.part, t.clip, t.on_part = squares[j], None, float(area[j])
+            t.raster_area = float(size[j]) ** 2
+        else:
+            t.part, t.clip, t.on_part = raster[j], rings[j], float(area[j])
+            t.raster_area = float(area[j])
+        out.append(t)
+    return out
+
+
+def _refine_cells(surface: Surface, grid: partition.ArcGrid, cells: partition.Cells, params: PlanParams,
+                  naming, budget: int) -> tuple[list[_Tile], list[_Tile]]:
+    """Fit a tile to every cell; split the cells whose area does not fit the depth of field into
+    four, down to ``max_split_depth``; (good, not plannable). Cells with no part of their own (the
+    neighbours' overlap covers them) make no tile."""
+    D = surface.domain
+    S, ov, dof = params.tile_size, params.overlap, params.depth_of_field
+    margin = 0.02 * dof
+    good: list[_Tile] = []
+    bad: list[_Tile] = []
+    todo = cells
+    while len(todo):
+        grown, share = partition.regions(grid, todo, D, ov)
+        nominal = _nominal(params, todo.depth)
+        share_area = shapely.area(share)
+        keep = (shapely.area(grown) > 0) & (np.isnan(share_area) | (share_area >= params.min_tile_area * nominal**2))
+        todo, grown, nominal = todo.take(np.flatnonzero(keep)), grown[keep], nominal[keep]
+        if not len(todo):
+            break
+        fit = partition.fit_regions(surface, grown, grid.s_dir, nominal, params.field_limit, D, segment=S / 8)
+        unset = np.isnan(todo.pa)
+        todo.pa[unset] = fit.centroid_uv[unset] @ grid.s_dir
+        todo.pb[unset] = fit.centroid_uv[unset] @ grid.t_dir
+        ok = fit.spread <= dof - margin
+        good += _exact_tiles(todo, np.flatnonzero(ok), fit, grown, naming, grid.s_dir, grid.t_dir, True)
+        can = ~ok & (todo.depth < params.max_split_depth)
+        bad += _exact_tiles(todo, np.flatnonzero(~ok & ~can), fit, grown, naming, grid.s_dir, grid.t_dir, False)
+        sel = np.flatnonzero(can)
+        todo = partition.split_cells(grid, partition.tighten(grid, todo.take(sel), grown[sel]), D, ov)
+        if len(good) + len(todo) > budget:
+            raise PlanError(f"the plan would need more than plan.max_tiles ({params.max_tiles}) tiles after "
+                            f"splitting tiles for focus: check laser.depth_of_field and laser.tile_size")
+    return good, bad
+
+
+def _grid_name(cells: partition.Cells, i: int) -> str:
+    return f"c{int(cells.col[i]):02d}"
+
+
+def plan_exact(surface: Surface, params: PlanParams, s_dir: np.ndarray, t_dir: np.ndarray
+               ) -> tuple[partition.ArcGrid, list[_Tile], list[_Tile], dict]:
+    """The exact-exposure tiles on ``surface`` (whose domain is the area to raster: the outline
+    grown by the edge margin, less the keep-out zones)."""
+    S, ov = params.tile_size, params.overlap
+    grid = partition.build_grid(surface, surface.domain, S, s_dir, t_dir)
+    cells, info = partition.lay_cells(grid, surface.domain, S, ov)
+    _check_count(len(cells), params, "")
+    good, bad = _refine_cells(surface, grid, cells, params, _grid_name, params.max_tiles)
+    return grid, good, bad, info
+
+
+def fill_gaps_exact(surface: Surface, grid: partition.ArcGrid, samples: Samples, tiles: list[_Tile],
+                    params: PlanParams, max_rounds: int = 4) -> tuple[list[_Tile], list[_Tile]]:
+    """Extra tiles on part area no tile covers in focus: each rasters the gap grown by overlap / 2."""
+    added: list[_Tile] = []
+    bad: list[_Tile] = []
+    total = float(samples.weight.sum())
+    step = float(np.sqrt(np.median(samples.weight))) if len(samples.weight) else 0.002
+    s_dir, t_dir = grid.s_dir, grid.t_dir
+    for rnd in range(max_rounds):
+        cov = coverage(samples, tiles + added, params.depth_of_field)
+        free = _significant_gaps(samples, cov == 0, 0.02 * params.tile_size**2)
+        if samples.weight[free].sum() <= 1e-4 * total:
+            break
+        uv_free = samples.uv[free]
+        tree = cKDTree(uv_free)
+        taken = np.zeros(len(free), dtype=bool)
+        shares = []
+        for k in np.argsort(uv_free @ t_dir * 1e3 + uv_free @ s_dir):
+            if taken[k]:
+                continue
+            near = [j for j in tree.query_ball_point(uv_free[k], params.tile_size * 0.35) if not taken[j]]
+            taken[near] = True
+            shares.append(shapely.buffer(shapely.multipoints(uv_free[near]), 0.75 * step, cap_style="square"))
+        cells = partition.Cells.free(shares)
+
+        def naming(c: partition.Cells, i: int, rnd=rnd) -> str:
+            return f"f{rnd}{int(c.col[i]):03d}"
+
+        good, nogo = _refine_cells(surface, grid, cells, params, naming, params.max_tiles - len(tiles) - len(added))
+        added += good
+        bad += nogo
+        if not good:
+            break
+    return added, bad
+
+
+def _check_count(n: int, params: PlanParams, what: str) -> None:
+    if n > params.max_tiles:
+        raise PlanError(f"the part needs {n} tiles of {params.tile_size * 1000:g} mm{what}, more than plan.max_tiles "
+                        f"({params.max_tiles}): check laser.tile_size (metres) and the capture's depth_scale, "
+                        "or raise plan.max_tiles")
+
+
+def check_size(domain, params: PlanParams) -> None:
+    """Refuse, before any work that grows with the part, a part that needs more tiles than
+    ``max_tiles`` (its area in the model's plane, a lower bound of its surface, over a pitch
+    squared): a unit slip (millimetres for metres) must not cost minutes and gigabytes."""
+    estimate = domain.area / params.pitch**2
+    if estimate > params.max_tiles:
+        _check_count(int(estimate), params, f" ({domain.area:.3g} m\u00b2 of part)")
+
+
+def exposure_split(samples: Samples, tiles: list[_Tile], count_any: np.ndarray) -> dict[str, float | None]:
+    """Double-exposed area, split: inside the configured overlap band (every raster of the point
+    explained by a tile whose own region holds it) and excess. None where a tile has no region
+    (legacy plans: the benchmark scores them against the true part instead)."""
+    double = count_any >= 2
+    area = float(samples.weight[double].sum())
+    if any(t.region is None for t in tiles):
+        return {"double": area, "band": None, "excess": None}
+    idx = np.flatnonzero(double)
+    if idx.size == 0:
+        return {"double": 0.0, "band": 0.0, "excess": 0.0}
+    regions = np.empty(len(tiles), dtype=object)
+    regions[:] = [t.region for t in tiles]
+    tree = shapely.STRtree(regions)
+    # a sample on a region's edge (to the model's numerical tolerance) is held by it
+    q = tree.query(shapely.points(samples.uv[idx]), predicate="dwithin", distance=2e-4)
+    held = np.bincount(q[0], minlength=idx.size)
+    band = count_any[idx] <= held
+    b = float(samples.weight[idx[band]].sum())
+    return {"double": area, "band": b, "excess": area - b}
+
+
 # --- assembly ------------------------------------------------------------------------------------
 
 
@@ -536,7 +741,7 @@ def _order(tiles: list[_Tile], rows_t: np.ndarray, order: str) -> list[_Tile]:
 
         def key(t: _Tile) -> tuple:
             sub_rows = [(t.sub >> (2 * (t.depth - 1 - d))) & 3 for d in range(t.depth)]
-            return (round(sign * t.parent_ab[0], 6),) + tuple(
+            return (round(sign * float(t.parent_ab[0]), 6),) + tuple(
                 (s >= 2, sign * ((s & 1) - 0.5)) for s in sub_rows
             )
 
@@ -566,27 +771,61 @@ def _pose(t: _Tile, focal_length: float) -> tuple[float, ...]:
     return geometry.matrix_to_pose(T)
 
 
+def _poses(tiles: list[_Tile], focal_length: float) -> list[tuple[float, ...]]:
+    """``_pose`` for many tiles at once (the general case in arrays; rotations within a hair of
+    0 or 180 degrees one by one, as geometry.matrix_to_rotvec treats them)."""
+    if not tiles:
+        return []
+    p = np.array([t.p for t in tiles])
+    n = np.array([t.n for t in tiles])
+    foc = np.array([t.focus_offset for t in tiles])
+    R = np.stack([np.array([t.x for t in tiles]), np.array([t.y for t in tiles]), -n], axis=2)  # columns x, y, z
+    op = p + (foc + focal_length)[:, None] * n
+    cos = np.clip((np.trace(R, axis1=1, axis2=2) - 1.0) / 2.0, -1.0, 1.0)
+    angle = np.arccos(cos)
+    axis = np.stack([R[:, 2, 1] - R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0], R[:, 1, 0] - R[:, 0, 1]], axis=1)
+    odd = (angle < 1e-9) | (np.pi - angle < 1e-6)
+    rv = axis * (angle / (2.0 * np.where(odd, 1.0, np.sin(angle))))[:, None]
+    for i in np.flatnonzero(odd):
+        rv[i] = geometry.matrix_to_rotvec(R[i])
+    return [tuple(row) for row in np.concatenate([op, rv], axis=1).tolist()]
+
+
 def plan_surface(surface: Surface, params: PlanParams, reach: ReachCheck | None = None,
-                 sample_budget: int = 150_000) -> Plan:
-    """Plan the tiles for one surface model. Raises PlanError when nothing is plannable."""
+                 sample_budget: int = 150_000, keepouts: Sequence = ()) -> Plan:
+    """Plan the tiles for one surface model. ``keepouts``: zones on this model
+    (``keepout.SurfaceZone``, already grown by their margin) that no tile may raster. Raises
+    PlanError when nothing is plannable or the part needs more than ``max_tiles`` tiles."""
     if surface.domain is None or surface.domain.is_empty:
         raise PlanError("the surface model has no outline to plan on")
     t0 = time.perf_counter()
     measured = surface
-    if params.edge_margin > 0:  # plan on the outline grown by the margin, measure on the outline
-        from dataclasses import replace as _replace
-
-        surface = _replace(surface, domain=surface.domain.buffer(params.edge_margin, join_style="mitre"))
-    s_dir, t_dir = grid_axes(surface, np.asarray(params.up), np.asarray(params.robot_base))
-    grid, info = grid_tiles(surface, params, s_dir, t_dir)
+    zones = shapely.union_all([z.grown for z in keepouts]) if keepouts else None
+    check_size(surface.domain, params)
+    grown = surface.domain.buffer(params.edge_margin, join_style="mitre") if params.edge_margin > 0 else surface.domain
+    s_dir, t_dir = grid_axes(replace(surface, domain=grown), np.asarray(params.up), np.asarray(params.robot_base))
+    target = measured.domain if zones is None else measured.domain.difference(zones)
+    plan_domain = grown if zones is None else grown.difference(zones)
+    if plan_domain.is_empty:
+        raise PlanError("no tile can be planned: the keep-out zones cover the whole part")
+    # plan on the outline grown by the margin (less the keep-outs), measure on the outline itself
+    surface = replace(surface, domain=plan_domain)
+    exact = params.exposure == "exact" and params.clip
+    spacing = max(0.002, params.tile_size / 25, np.sqrt(measured.domain.area / sample_budget))
+    samples = sample_part(replace(measured, domain=target), spacing)
     t1 = time.perf_counter()
-    tiles, unfocusable = refine_focus(surface, grid, params)
+    if exact:
+        grid, tiles, unfocusable, info = plan_exact(surface, params, s_dir, t_dir)
+    else:
+        legacy, info = grid_tiles(surface, params, s_dir, t_dir)
+        _check_count(len(legacy), params, "")
+        tiles, unfocusable = refine_focus(surface, legacy, params)
     t2 = time.perf_counter()
-
-    spacing = max(0.002, params.tile_size / 25, np.sqrt(surface.domain.area / sample_budget))
-    samples = sample_part(measured, spacing)
     if params.gap_fill and tiles:
-        extra, bad = fill_gaps(surface, samples, tiles, params, s_dir, t_dir)
+        if exact:
+            extra, bad = fill_gaps_exact(surface, grid, samples, tiles, params)
+        else:
+            extra, bad = fill_gaps(surface, samples, tiles, params, s_dir, t_dir)
         tiles += extra
         unfocusable += bad
     t3 = time.perf_counter()
@@ -601,10 +840,17 @@ def plan_surface(surface: Surface, params: PlanParams, reach: ReachCheck | None 
     rejected = [Rejected(t.id, f"not plannable: the surface varies {t.max_dev * 1000:.2f} mm under the tile "
                          f"({t.size * 1000:.0f} mm), more than the depth of field {params.depth_of_field * 1000:.2f} mm",
                          tuple(float(v) for v in t.p)) for t in unfocusable]
+    if zones is not None and not params.clip:
+        # a head with one fixed pattern cannot leave a zone out of its square: no tile over one
+        feet = _footprints(surface, ordered) if ordered else []
+        over = shapely.intersects(np.asarray(feet, dtype=object), zones) if ordered else []
+        for t in [t for t, o in zip(ordered, over) if o]:
+            rejected.append(Rejected(t.id, "keep-out: its square covers a keep-out zone and plan.clip = false "
+                                     "(the head cannot leave the zone out)", tuple(float(v) for v in t.p)))
+        ordered = [t for t, o in zip(ordered, over) if not o]
     final: list[_Tile] = []
     poses = {}
-    for t in ordered:
-        pose = _pose(t, params.focal_length)
+    for t, pose in zip(ordered, _poses(ordered, params.focal_length)):
         reason = _reach_problem(pose, params, reach)
         if reason:
             rejected.append(Rejected(t.id, f"unreachable: {reason}", tuple(float(v) for v in t.p)))
@@ -614,28 +860,38 @@ def plan_surface(surface: Surface, params: PlanParams, reach: ReachCheck | None 
     if not final:
         why = rejected[0].reason if rejected else "the outline holds no area a tile can cover"
         raise PlanError(f"no plannable tile ({len(rejected)} rejected; first: {why})")
+    for t in final:
+        if not t.raster_area:
+            t.raster_area = float(t.on_part) if (params.clip and t.clip is not None) else t.size * t.size
 
-    cov = coverage(samples, final, params.depth_of_field)
-    metrics = _metrics(samples, final, cov, params, surface)
+    metrics = _metrics(samples, final, params, surface)
     metrics.update({
+        "exposure": "exact" if exact else "legacy",
+        "keepout_zones": len(keepouts),
+        "keepout_area_m2": round(float(measured.domain.intersection(zones).area), 6) if zones is not None else 0.0,
         "rows": info["rows"], "split_tiles": sum(1 for t in final if t.depth > 0),
         "gap_fill_tiles": sum(1 for t in final if t.col.startswith("f")),
         "rejected_tiles": len(rejected),
-        "timing_s": {"grid": round(t1 - t0, 4), "focus": round(t2 - t1, 4), "gaps": round(t3 - t2, 4),
+        "timing_s": {"grid": round(t2 - t1, 4), "gaps": round(t3 - t2, 4),
                      "total": round(time.perf_counter() - t0, 4)},
     })
     out_tiles = []
+    waypoints = np.array([t.p for t in final]).tolist()
+    normals = np.array([t.n for t in final]).tolist()
+    clips = [None if t.clip is None else tuple(map(tuple, np.asarray(t.clip, dtype=float).tolist())) for t in final]
     for pass_ in range(1, params.passes + 1):
-        for t in final:
+        for t, wp, nn, clip in zip(final, waypoints, normals, clips):
             out_tiles.append(Tile(
-                id=t.id, row=t.row, col=t.col_index, pass_=pass_, size=t.size,
-                waypoint=tuple(float(v) for v in t.p), normal=tuple(float(v) for v in t.n), pose=poses[id(t)],
-                clip=None if t.clip is None else tuple((float(a), float(b)) for a, b in t.clip),
+                id=t.id, row=t.row, col=t.col_index, pass_=pass_, size=float(t.size),
+                waypoint=tuple(wp), normal=tuple(nn), pose=poses[id(t)], clip=clip,
                 focus_offset=float(t.focus_offset), focus_error=float(t.focus_error), area=float(t.on_part),
+                raster_area=float(t.raster_area),
             ))
     outer, holes = _outline_rings(measured)
-    _log.info("plan ready", tiles=len(final), passes=params.passes, rejected=len(rejected),
+    _log.info("plan ready", tiles=len(final), passes=params.passes, rejected=len(rejected), exposure=metrics["exposure"],
               coverage=metrics["coverage"], seconds=metrics["timing_s"]["total"])
+    from cellctl.planning.keepout import rings_base
+
     return Plan(
         focal_length=params.focal_length, depth_of_field=params.depth_of_field, tile_size=params.tile_size,
         overlap=params.overlap,
@@ -643,7 +899,11 @@ def plan_surface(surface: Surface, params: PlanParams, reach: ReachCheck | None 
         tiles=tuple(out_tiles), rejected=tuple(rejected), metrics=metrics,
         outline=tuple(tuple(tuple(float(c) for c in p) for p in ring) for ring in outer),
         holes=tuple(tuple(tuple(float(c) for c in p) for p in ring) for ring in holes),
-        meta={"order": params.order, "clip": params.clip, "s_dir": s_dir.tolist(), "t_dir": t_dir.tolist()},
+        meta={"order": params.order, "clip": params.clip, "exposure": metrics["exposure"],
+              "s_dir": s_dir.tolist(), "t_dir": t_dir.tolist(), "raster_rate_m2_s": params.raster_rate},
+        keepouts=tuple(PlanKeepOut(index=z.keepout.index, source=z.keepout.to_json(), name=z.keepout.name,
+                                   ring=rings_base(measured, z.uv)[0], grown=rings_base(measured, z.grown),
+                                   margin=z.margin) for z in keepouts),
     )
 
 
@@ -655,15 +915,16 @@ def _from_plan_tile(t: Tile) -> _Tile:
     return _Tile(row=t.row, col="", uv=np.zeros(2), size=t.size, ab=np.zeros(2), parent_ab=np.zeros(2),
                  x_hint=T[:3, 0], p=w, n=np.asarray(t.normal), x=T[:3, 0], y=T[:3, 1],
                  clip=None if t.clip is None else np.asarray(t.clip), part=part,
-                 on_part=t.area or float(part.area), focus_offset=t.focus_offset, focus_error=t.focus_error)
+                 on_part=t.area or float(part.area), focus_offset=t.focus_offset, focus_error=t.focus_error,
+                 raster_area=t.raster_area or float(part.area))
 
 
 def apply_reach(plan: Plan, surface: Surface, params: PlanParams, reach: ReachCheck,
                 sample_budget: int = 150_000) -> Plan:
     """Ask the robot about every pose (a check only the daemon, which holds the robot, can make),
-    move unreachable tiles to ``rejected`` and recompute the metrics without them."""
-    from dataclasses import replace
-
+    move unreachable tiles to ``rejected`` and recompute the metrics without them. The tiles'
+    own regions are not in the plan: the excess double exposure is then the smaller of the
+    plan's and the new total (dropping tiles never adds excess), an upper bound."""
     bad = {t.id: why for t in plan.tiles if t.pass_ == 1 for why in [reach(t.pose)] if why}
     if not bad:
         return plan
@@ -674,9 +935,19 @@ def apply_reach(plan: Plan, surface: Surface, params: PlanParams, reach: ReachCh
                                      for t in plan.tiles if t.pass_ == 1 and t.id in bad)
     work = [_from_plan_tile(t) for t in kept if t.pass_ == 1]
     spacing = max(0.002, params.tile_size / 25, np.sqrt(surface.domain.area / sample_budget))
-    samples = sample_part(surface, spacing)
-    metrics = {**plan.metrics, **_metrics(samples, work, coverage(samples, work, params.depth_of_field), params, surface),
-               "rejected_tiles": len(rejected)}
+    domain = surface.domain
+    for k in plan.keepouts:  # the zones as the plan recorded them, back on this model
+        from cellctl.planning.keepout import project_to_surface
+
+        for ring in k.grown:
+            domain = domain.difference(Polygon(project_to_surface(surface, np.asarray(ring))))
+    samples = sample_part(replace(surface, domain=domain), spacing)
+    new = _metrics(samples, work, params, surface)
+    old = plan.metrics
+    if old.get("double_exposed_excess_m2") is not None:
+        excess = min(float(old["double_exposed_excess_m2"]), new["double_exposed_m2"])
+        _split_into(new, new["double_exposed_m2"], new["double_exposed_m2"] - excess, excess)
+    metrics = {**old, **new, "rejected_tiles": len(rejected)}
     return replace(plan, tiles=kept, rejected=rejected, metrics=metrics)
 
 
@@ -691,7 +962,21 @@ def _reach_problem(pose: Sequence[float], params: PlanParams, reach: ReachCheck 
     return None
 
 
-def _metrics(samples: Samples, tiles: list[_Tile], cov: np.ndarray, params: PlanParams, surface: Surface) -> dict:
+def _split_into(m: dict, double: float, band: float | None, excess: float | None) -> None:
+    part = m["part_area_m2"] or 1.0
+    m["double_exposed_m2"] = round(double, 6)
+    m["double_exposed_fraction"] = round(double / part, 5)
+    m["double_exposed_band_m2"] = None if band is None else round(band, 6)
+    m["double_exposed_band_fraction"] = None if band is None else round(band / part, 5)
+    m["double_exposed_excess_m2"] = None if excess is None else round(excess, 6)
+    m["double_exposed_excess_fraction"] = None if excess is None else round(excess / part, 5)
+
+
+def _metrics(samples: Samples, tiles: list[_Tile], params: PlanParams, surface: Surface) -> dict:
+    """Against the planner's own model, first pass. Areas on the part are surface areas; rastered
+    areas are in the tiles' planes (what the head sweeps, which the laser-on time follows)."""
+    cov = coverage(samples, tiles, params.depth_of_field)
+    count_any = coverage(samples, tiles, params.depth_of_field, in_focus=False)
     part_area = float(samples.weight.sum())
     covered = float(samples.weight[cov > 0].sum())
     twice = float(samples.weight[cov > 1].sum())
@@ -699,8 +984,11 @@ def _metrics(samples: Samples, tiles: list[_Tile], cov: np.ndarray, params: Plan
     ablated_plain = sum(t.size * t.size for t in tiles)
     ablated = ablated_clipped if params.clip else ablated_plain
     off = ablated - ablated_clipped
+    rastered = float(sum(t.raster_area or (t.on_part if (params.clip and t.clip is not None) else t.size**2)
+                         for t in tiles))
     ideal = part_area / (params.pitch**2)
-    return {
+    laser_on = rastered * params.passes / params.raster_rate if params.raster_rate else None
+    m = {
         "part_area_m2": round(part_area, 6),
         "coverage": round(covered / part_area, 5) if part_area else 0.0,
         "tiles": len(tiles),
@@ -712,8 +1000,16 @@ def _metrics(samples: Samples, tiles: list[_Tile], cov: np.ndarray, params: Plan
         "off_part_fraction_plain_squares": round((ablated_plain - ablated_clipped) / ablated_plain, 5) if ablated_plain else 0.0,
         "ablated_twice_m2": round(twice, 6),
         "ablated_twice_fraction": round(twice / part_area, 5) if part_area else 0.0,
+        "rastered_area_m2": round(rastered, 6),
+        "rastered_per_part_area": round(rastered / part_area, 4) if part_area else None,
+        "raster_rate_m2_s": params.raster_rate,
+        "laser_on_s": None if laser_on is None else round(laser_on, 2),
+        "laser_on_s_per_m2": None if laser_on is None or not part_area else round(laser_on / part_area, 1),
         "worst_focus_error_m": round(max((t.focus_error for t in tiles), default=0.0), 7),
         "depth_of_field_half_m": round(params.depth_of_field / 2, 7),
         "pitch_m": round(params.pitch, 7),
+        "overlap_m": params.overlap,
     }
-
+    split = exposure_split(samples, tiles, count_any)
+    _split_into(m, split["double"], split["band"], split["excess"])
+    return m

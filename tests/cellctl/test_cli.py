@@ -33,7 +33,7 @@ def test_sim_writes_plan_picture_and_report(tmp_path, fast_overrides):
     assert report["final_state"] == "Complete"
     assert report["tiles"]["done"] == report["tiles_planned"] > 0
     plan = json.loads((out / "plan.json").read_text())
-    assert plan["schema"] == "cellctl.plan/1" and len(plan["tiles"]) == report["tiles_planned"]
+    assert plan["schema"] == "cellctl.plan/2" and len(plan["tiles"]) == report["tiles_planned"]
     assert (out / "plan.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert main(["journal", "show", "--journal", str(out / "journal.sqlite")]) == 0
     assert main(["journal", "show", report["job"], "--journal", str(out / "journal.sqlite")]) == 0

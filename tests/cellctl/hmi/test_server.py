@@ -63,7 +63,7 @@ def test_a_job_driven_over_zenoh_publishes_plan_progress_and_journal(hmi_cell, c
         job = loaded["job"]
         assert c.command("sim-1", "start", operator="anna")["ok"]
         plan = inbox.wait(lambda k, m: k == "plan", 60)
-        assert plan["job"] == job and plan["plan"]["schema"] == "cellctl.plan/1" and plan["files"]["picture"].endswith("plan.png")
+        assert plan["job"] == job and plan["plan"]["schema"] == "cellctl.plan/2" and plan["files"]["picture"].endswith("plan.png")
         queried = c.request(K.plan)
         assert queried["ok"] and queried["approved"] is False and queried["plan"] == plan["plan"]
         assert c.get_bytes(K.plan_png)[:8] == b"\x89PNG\r\n\x1a\n"

@@ -43,7 +43,7 @@ def test_plan_meets_the_targets_against_the_true_part(planned, params, name):
     assert s.coverage >= 0.995, s
     assert s.off_part_fraction <= 0.03, s
     assert s.out_of_focus_area == 0.0, s
-    assert s.beam_error_max_deg <= 1.0, s
+    assert s.beam_vs_area_max_deg <= 1.0, s
     assert all(t.focus_error <= params.depth_of_field / 2 for t in plan.tiles)
 
 
@@ -57,7 +57,7 @@ def test_tiles_centred_off_a_pointed_part_keep_the_beam_on_the_true_normal(param
     local = scene.to_part(np.array([t.waypoint for t in plan.tiles]))
     assert not shapely.contains_xy(scene.outline, local[:, 0], local[:, 1]).all()  # some centres are off it
     s = score(plan, scene)
-    assert s.beam_error_max_deg <= 0.8, s
+    assert s.beam_vs_area_max_deg <= 0.8, s
     assert s.coverage >= 0.995 and s.off_part_fraction <= 0.03, s
 
 
@@ -101,19 +101,25 @@ def test_holes_get_clip_polygons_that_leave_them_out(planned):
 def test_fixed_pattern_heads_get_plain_squares_and_the_metrics_say_so(planned):
     scene, plain = planned("holes_panel", clip=False)
     assert all(t.clip is None for t in plain.tiles)
-    clipped = planned("holes_panel")[1]
+    assert plain.metrics["exposure"] == "legacy"  # a plain square cannot be cut to its cell
+    clipped = planned("holes_panel", exposure="legacy")[1]
     assert plain.metrics["off_part_fraction"] > 0.02
     assert clipped.metrics["off_part_fraction"] == 0.0
     assert plain.metrics["off_part_fraction_plain_squares"] == pytest.approx(clipped.metrics["off_part_fraction_plain_squares"], abs=0.01)
     assert score(plain, scene).off_part_fraction > 0.02 > score(clipped, scene).off_part_fraction
 
 
-def test_tight_bend_splits_tiles_until_they_are_in_focus(planned, params):
-    scene, plan = planned("steep_bend")
+@pytest.mark.parametrize("exposure", ["exact", "legacy"])
+def test_tight_bend_splits_tiles_until_they_are_in_focus(planned, params, exposure):
+    scene, plan = planned("steep_bend", depth_of_field=0.002, exposure=exposure)
     split = [t for t in plan.tiles if t.size < params.tile_size]
-    assert split, "the 60 mm radius knee cannot hold a 50 mm tile within 4 mm of depth"
+    assert split, "the 60 mm radius knee cannot hold a 50 mm tile within 2 mm of depth"
     assert all("." in t.id for t in split)
-    assert max(t.focus_error for t in plan.tiles) <= params.depth_of_field / 2
+    assert max(t.focus_error for t in plan.tiles) <= 0.001
+    s = score(plan, scene)
+    assert s.out_of_focus_area == 0.0 and s.coverage >= 0.995, s
+    if exposure == "exact":  # the children partition their parent's cell: still no excess
+        assert s.double_excess_area <= 0.02 * s.part_area, s
 
 
 def test_unsplittable_tiles_are_reported_not_kept(planned, params):
