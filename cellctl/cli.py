@@ -165,18 +165,18 @@ def cmd_plan(args: argparse.Namespace) -> int:
     from rich.table import Table
 
     from cellctl import log
-    from cellctl.perception.pipeline import check_fit, perceive
     from cellctl.perception.sources import load_captures
+    from cellctl.planning.from_captures import plan_captures
+    from cellctl.planning.keepout import load_keepouts
     from cellctl.planning.outputs import write_plan_files
-    from cellctl.planning.planner import PlanParams, plan_surface
 
     loaded = _load(args)
     log.configure(args.log_level or "warning", loaded.config.log.format)
+    zones = load_keepouts(args.keepout) if args.keepout else ()
     captures = load_captures(args.capture)
     prompts = [args.prompt] * len(captures) if args.prompt else [loaded.config.camera.prompt] * len(captures)
-    result = perceive(captures, loaded.config.perception, prompts)
-    check_fit(result.surface, loaded.config.perception)
-    plan = plan_surface(result.surface, PlanParams.from_config(loaded.config))
+    done = plan_captures(captures, loaded.config, prompts, zones, str(args.keepout or "keepouts"))
+    plan, result = done.plan, done.perception
     files = write_plan_files(plan, args.out, loaded.config, result.cloud, f"Plan from {len(captures)} capture(s)")
     console = Console()
     table = Table(title=f"plan: {len(plan.tiles)} tiles, {len(plan.rejected)} rejected")
@@ -378,6 +378,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--capture", action="append", required=True, help="capture folder or .bag/.db3 recording (repeatable)")
     p.add_argument("--prompt", type=_pixel, default=None, metavar="U,V", help="prompt pixel (default: image centre)")
     p.add_argument("--out", "-o", required=True, help="folder for plan.json, plan.png, plan_3d.png, plan.script")
+    p.add_argument("--keepout", type=Path, default=None, metavar="FILE",
+                   help="keep-out zones the beam must never enter: a JSON list of {\"capture\": N, \"pixels\": [[u, v], ...]} "
+                        "or {\"frame\": \"base\", \"points\": [[x, y, z], ...]} (docs/planning.md)")
     p.set_defaults(handler=cmd_plan)
 
     p = sub.add_parser("journal", help="read the job journal")

@@ -28,6 +28,7 @@ class PlanRequest:
     prompts: list
     out_dir: str
     title: str
+    keepouts: Any = ()  # the job's keep-out zones, in their JSON form (cellctl.planning.keepout)
 
 
 @dataclass(frozen=True)
@@ -40,16 +41,14 @@ class PlanResult:
 
 def plan_job(req: PlanRequest) -> PlanResult:
     """The whole offline computation: captures to plan files. Runs in the worker."""
-    from cellctl.perception.pipeline import check_fit, perceive
+    from cellctl.planning.from_captures import plan_captures
     from cellctl.planning.outputs import write_plan_files
-    from cellctl.planning.planner import PlanParams, plan_surface
 
     t0 = time.perf_counter()
-    result = perceive(req.captures, req.config.perception, req.prompts)
-    check_fit(result.surface, req.config.perception)
-    plan = plan_surface(result.surface, PlanParams.from_config(req.config))
-    files = write_plan_files(plan, req.out_dir, req.config, result.cloud, req.title)
-    return PlanResult(plan, result.surface, {k: str(v) for k, v in files.items()}, time.perf_counter() - t0)
+    done = plan_captures(req.captures, req.config, req.prompts, req.keepouts or (), "job.keepouts")
+    files = write_plan_files(done.plan, req.out_dir, req.config, done.perception.cloud, req.title)
+    return PlanResult(done.plan, done.perception.surface, {k: str(v) for k, v in files.items()},
+                      time.perf_counter() - t0)
 
 
 def _serve(conn, log_args: dict) -> None:
@@ -57,6 +56,7 @@ def _serve(conn, log_args: dict) -> None:
 
     import cellctl.perception.pipeline  # noqa: F401  (import the heavy libraries before work arrives)
     import cellctl.planning.outputs  # noqa: F401
+    import cellctl.planning.planner  # noqa: F401
 
     log.configure(log_args["level"], "json" if log_args["fmt"] == "auto" else log_args["fmt"],
                   file=_Path(log_args["file"]) if log_args["file"] else None)

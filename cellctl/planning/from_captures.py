@@ -1,0 +1,38 @@
+"""From captures to a checked plan: plausibility, perception, keep-out zones, planning. The one
+sequence `cellctl plan` and the daemon's planner worker both run."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Sequence
+
+from cellctl.planning import keepout, plausibility
+from cellctl.planning.plan import Plan
+
+
+@dataclass(frozen=True, eq=False)
+class Planned:
+    plan: Plan
+    perception: Any  # cellctl.perception.pipeline.Perception
+    zones: tuple[keepout.SurfaceZone, ...]
+
+
+def plan_captures(captures: Sequence, config, prompts: Sequence | None = None,
+                  keepouts: Sequence[keepout.KeepOut] | Any = (), keepout_source: str = "keepouts") -> Planned:
+    """``keepouts``: parsed zones, or their JSON form (a job's ``keepouts``). Raises PlanError or
+    CaptureError with one line naming the capture, the zone or the key."""
+    from cellctl.perception.pipeline import check_fit, perceive
+    from cellctl.planning.planner import PlanParams, plan_surface
+
+    zones = (tuple(keepouts) if all(isinstance(z, keepout.KeepOut) for z in keepouts or ())
+             else keepout.parse_keepouts(keepouts, keepout_source))
+    plausibility.check_captures(captures, config.camera, config.limits)
+    keepout.check_captures(zones, captures, keepout_source)
+    result = perceive(captures, config.perception, prompts)
+    check_fit(result.surface, config.perception)
+    seen = [v.capture for v in result.views]  # after registration
+    plausibility.check_part(result.surface, seen, config.camera)
+    on_surface = keepout.cast_zones(zones, result.surface, seen, config.plan.keepout_margin, source=keepout_source)
+    plan = plan_surface(result.surface, PlanParams.from_config(config), keepouts=on_surface)
+    plausibility.check_plan(plan, config.limits, config.plan.max_view_angle, seen)
+    return Planned(plan, result, on_surface)
