@@ -1,7 +1,15 @@
-"""Planner benchmark: plan quality on synthetic scenes against the true geometry, side by side
-with the reference design's method, and planning time as the tile count grows.
+"""Planner benchmark: plan quality on synthetic scenes against the true geometry, today's tiling
+(``plan.exposure = "legacy"``) side by side with exact exposure on the same surface models, keep-out
+zones scored ray by ray, and planning time as the tile count grows.
 
-    .venv/bin/python benches/bench_planner.py [--quick]
+    .venv/bin/python benches/bench_planner.py [--quick] [--overlap 0.003] [--no-timing] [--no-quality]
+
+Columns: cover = true part area ablated in focus; off = rastered area that misses the part;
+DOF = rastered part area out of focus; beam = worst angle between a tile's beam and the mean
+true normal of the part area it rasters; inc = worst angle between a beam and the true normal
+anywhere it ablates; r/part = rastered area (tile planes) over part area; band / excess = part
+area rastered twice within the configured overlap band / beyond it, % of part area;
+laser s/m2 = laser-on time per square metre of part at laser.raster_rate.
 """
 
 from __future__ import annotations
@@ -9,47 +17,163 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+from dataclasses import dataclass, replace
 from pathlib import Path
 
-from shapely.geometry import box
+import numpy as np
+import shapely
+from shapely.geometry import Point, Polygon, box
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from benches.reference import reference_plan  # noqa: E402
 from cellctl import geometry, log  # noqa: E402
 from cellctl.config import load_config  # noqa: E402
 from cellctl.perception.pipeline import perceive  # noqa: E402
 from cellctl.perception.surface import Surface  # noqa: E402
+from cellctl.planning.keepout import KeepOut, cast_zones  # noqa: E402
 from cellctl.planning.planner import PlanParams, plan_surface  # noqa: E402
 from fakes.plan_score import score  # noqa: E402
-from fakes.scenes import Cylinder, Scene, fixture_pose, make_scene, render  # noqa: E402
+from fakes.scenes import (Bump, Cylinder, Flat, Knee, Scene, Surface as TrueSurface, fixture_pose,  # noqa: E402
+                          make_scene, render)
 
-SCENES = ["bent_coupon", "rotated_coupon", "saddle_panel", "steep_bend", "holes_panel", "l_panel", "ripple_coupon"]
+SCENES = ["bent_coupon", "rotated_coupon", "saddle_panel", "steep_bend", "holes_panel", "l_panel", "ripple_coupon",
+          "dome_panel", "hexagon_panel", "triangle_panel"]
 
 
-def quality(cfg, quick: bool) -> None:
-    params = PlanParams.from_config(cfg)
-    header = f"{'scene':16s} {'method':10s} {'tiles':>5s} {'cover %':>8s} {'off part %':>10s} {'out of DOF %':>12s} {'beam max deg':>12s}"
-    print("\n== plan quality against the true geometry (tile 50 mm, overlap 5 mm, DOF 4 mm) ==")
-    print(header)
-    rows = {}
-    for name in SCENES[:3] if quick else SCENES:
-        scene = make_scene(name)
-        eye, target = scene.views()[0]
-        cap = render(scene, geometry.look_at(eye, target, [0, 0, 1]))
-        ours = plan_surface(perceive([cap], cfg.perception).surface, params)
-        plain = plan_surface(perceive([cap], cfg.perception).surface,
-                             PlanParams(**{**params.__dict__, "clip": False}))
-        ref = reference_plan(cap, params.tile_size, params.overlap, params.focal_length, params.depth_of_field)
-        for label, plan in (("cellctl", ours), ("plain sq.", plain), ("reference", ref)):
+@dataclass(frozen=True)
+class Twist(TrueSurface):
+    """z = k x y: a twisted panel."""
+
+    k: float
+
+    def height(self, x, y):
+        return self.k * np.asarray(x) * np.asarray(y)
+
+    def gradient(self, x, y):
+        shape = np.broadcast(x, y).shape
+        return np.broadcast_to(self.k * np.asarray(y), shape).copy(), np.broadcast_to(self.k * np.asarray(x), shape).copy()
+
+
+def _rect(w: float, h: float) -> Polygon:
+    return box(-w / 2, -h / 2, w / 2, h / 2)
+
+
+def doc_parts() -> list[Scene]:
+    """The parts docs/planning.md lists beyond the bench's scenes (those a scene can express)."""
+    r90 = fixture_pose(spin=np.radians(90))
+    return [
+        Scene("disc", Flat(), Point(0, 0).buffer(0.12, quad_segs=64)),
+        Scene("strip_50mm_70deg", Cylinder(0.8), _rect(0.3, 0.05), T_base_part=fixture_pose(spin=np.radians(70))),
+        Scene("coupon_70x50mm", Flat(), _rect(0.07, 0.05)),
+        Scene("twisted_panel", Twist(0.6), _rect(0.3, 0.22)),
+        Scene("concave_cylinder", Cylinder(-0.5), _rect(0.3, 0.2)),
+        Scene("cross_curved_cylinder", Cylinder(0.4), _rect(0.2, 0.3), T_base_part=r90),
+        Scene("fixture_vertical", Cylinder(0.6), _rect(0.3, 0.2), T_base_part=fixture_pose(tilt=0.0)),
+        Scene("fixture_60deg", Cylinder(0.6), _rect(0.3, 0.2), T_base_part=fixture_pose(tilt=np.radians(60))),
+        Scene("bend_upside_down", Knee(-0.03, 0.06, np.radians(50)), box(-0.17, -0.1, 0.11, 0.1),
+              T_base_part=fixture_pose(spin=np.pi)),
+        Scene("plate_550x380mm", Flat(), _rect(0.55, 0.38), view_distance=0.7),
+        Scene("dome_two_holes", Bump(0.025, 0.07), _rect(0.32, 0.24).difference(
+            shapely.union_all([Point(-0.08, 0.05).buffer(0.015), Point(0.09, -0.06).buffer(0.012)]))),
+    ]
+
+
+def capture_of(scene: Scene):
+    eye, target = scene.views()[0]
+    return render(scene, geometry.look_at(eye, target, [0, 0, 1]))
+
+
+def _row(name: str, label: str, s, plan, seconds: float, rate: float) -> str:
+    A = s.ablate_area or s.part_area
+    oof = s.out_of_focus_area / s.ablated_area * 100 if s.ablated_area else 0.0
+    laser = s.ablated_area / rate / A
+    return (f"{name:22s} {label:7s} {s.tiles:5d} {s.coverage * 100:7.2f} {s.off_part_fraction * 100:6.2f} {oof:5.2f} "
+            f"{s.beam_vs_area_max_deg:6.2f} {s.incidence_max_deg:5.1f} {s.rastered_per_part:6.3f} "
+            f"{s.double_band_area / A * 100:6.1f} {s.double_excess_area / A * 100:7.2f} {laser:8.0f} {seconds:6.2f}")
+
+
+HEADER = (f"{'scene':22s} {'method':7s} {'tiles':>5s} {'cover%':>7s} {'off%':>6s} {'DOF%':>5s} {'beam':>6s} {'inc':>5s} "
+          f"{'r/part':>6s} {'band%':>6s} {'excess%':>7s} {'laser':>8s} {'plan s':>6s}")
+
+
+def quality(cfg, quick: bool, overlap: float, extra: bool) -> None:
+    base = replace(PlanParams.from_config(cfg), overlap=overlap)
+    rate = base.raster_rate
+    print(f"\n== plan quality against the true geometry (1024 x 768 capture, 0.5 mm depth noise; tile "
+          f"{base.tile_size * 1000:g} mm, overlap {overlap * 1000:g} mm, DOF {base.depth_of_field * 1000:g} mm, "
+          f"raster rate {rate:g} m2/s) ==")
+    print("beam / inc in degrees, laser in s per m2 of part; legacy = today's tiling, exact = exact exposure")
+    print(HEADER)
+    scenes = [make_scene(n) for n in (SCENES[:3] if quick else SCENES)] + ([] if quick or not extra else doc_parts())
+    worst = {"excess": 0.0, "beam": 0.0, "cover": 1.0, "off": 0.0, "oof": 0.0, "laser_ratio": 0.0, "double": 0.0}
+    for scene in scenes:
+        surface = perceive([capture_of(scene)], cfg.perception).surface
+        res = {}
+        for label in ("legacy", "exact"):
+            t0 = time.perf_counter()
+            plan = plan_surface(surface, replace(base, exposure=label))
+            dt = time.perf_counter() - t0
             s = score(plan, scene)
-            oof = s.out_of_focus_area / s.ablated_area * 100 if s.ablated_area else 0.0
-            print(f"{name:16s} {label:10s} {s.tiles:5d} {s.coverage * 100:8.2f} {s.off_part_fraction * 100:10.2f} "
-                  f"{oof:12.2f} {s.beam_error_max_deg:12.2f}")
-            rows[(name, label)] = s
-    if ("rotated_coupon", "cellctl") in rows:
-        a, r = rows[("bent_coupon", "cellctl")].tiles, rows[("rotated_coupon", "cellctl")].tiles
-        print(f"rotated 30 deg needs {r} tiles, aligned {a}: {'OK' if r <= a else 'MORE'}")
+            res[label] = s
+            print(_row(scene.name, label, s, plan, dt, rate))
+        e, g = res["exact"], res["legacy"]
+        A = e.ablate_area
+        ratio = (e.ablated_area / e.ablate_area) / (g.ablated_area / g.ablate_area)
+        print(f"{'':22s} exact/legacy laser-on time per m2: {ratio:.3f} ({(1 - ratio) * 100:.1f} % less)")
+        worst["excess"] = max(worst["excess"], e.double_excess_area / A)
+        worst["double"] = max(worst["double"], e.double_area / A)
+        worst["beam"] = max(worst["beam"], e.beam_vs_area_max_deg)
+        worst["cover"] = min(worst["cover"], e.coverage)
+        worst["off"] = max(worst["off"], e.off_part_fraction)
+        worst["oof"] = max(worst["oof"], e.out_of_focus_area)
+        worst["laser_ratio"] = max(worst["laser_ratio"], ratio)
+    print(f"exact, worst over {len(scenes)} scenes: coverage {worst['cover'] * 100:.2f} %, off part {worst['off'] * 100:.2f} %, "
+          f"out of focus {worst['oof'] * 1e6:.1f} mm2, double exposed {worst['double'] * 100:.1f} %, excess "
+          f"{worst['excess'] * 100:.2f} % of part, beam {worst['beam']:.2f} deg, laser-on time "
+          f"{(1 - worst['laser_ratio']) * 100:.1f} % below legacy at least")
+
+
+def _zones_for(scene: Scene) -> list[Polygon]:
+    """Two zones on the true part (its frame): a rivet-sized disc and a data plate near an edge."""
+    c = scene.outline.representative_point()
+    minx, miny, maxx, maxy = scene.outline.bounds
+    rivet = Point(c.x + 0.3 * (maxx - c.x), c.y).buffer(0.012, quad_segs=16)
+    plate = box(minx + 0.02, miny + 0.015, minx + 0.07, miny + 0.045)
+    return [z.intersection(scene.outline.buffer(0.01)) for z in (rivet, plate)]
+
+
+def _to_pixels(scene: Scene, capture, zone: Polygon) -> list[list[float]]:
+    ring = np.asarray(zone.exterior.coords)[:-1]
+    z = scene.surface.height(ring[:, 0], ring[:, 1])
+    p_base = geometry.transform_points(scene.T_base_part, np.stack([ring[:, 0], ring[:, 1], z], 1))
+    p_cam = geometry.transform_points(geometry.invert(capture.T_base_camera), p_base)
+    i = capture.intrinsics
+    return [[float(i.fx * x / w + i.ppx), float(i.fy * y / w + i.ppy)] for x, y, w in p_cam]
+
+
+def keepouts(cfg, quick: bool, overlap: float) -> None:
+    base = replace(PlanParams.from_config(cfg), overlap=overlap)
+    margin = cfg.plan.keepout_margin
+    print(f"\n== keep-out zones (a 24 mm disc drawn in the capture's pixels, a 50 x 30 mm plate in the base frame; margin "
+          f"{margin * 1000:g} mm), scored ray by ray against the true part ==")
+    print(f"{'scene':22s} {'method':17s} {'tiles':>5s} {'in zones mm2':>12s} {'cover rest %':>12s}")
+    for name in (SCENES[:2] if quick else ["bent_coupon", "saddle_panel", "holes_panel", "l_panel", "dome_panel"]):
+        scene = make_scene(name)
+        cap = capture_of(scene)
+        p = perceive([cap], cfg.perception)
+        zones = _zones_for(scene)
+        ring = np.asarray(zones[1].exterior.coords)[:-1]
+        pts = geometry.transform_points(scene.T_base_part, np.stack(
+            [ring[:, 0], ring[:, 1], scene.surface.height(ring[:, 0], ring[:, 1])], 1))
+        given = [KeepOut(0, capture=0, pixels=tuple(map(tuple, _to_pixels(scene, cap, zones[0])))),
+                 KeepOut(1, points=tuple(map(tuple, pts.tolist())))]
+        on_surface = cast_zones(given, p.surface, [v.capture for v in p.views], margin)
+        for label, exposure, z in (("legacy (no zones)", "legacy", ()), ("legacy", "legacy", on_surface),
+                                   ("exact", "exact", on_surface)):
+            plan = plan_surface(p.surface, replace(base, exposure=exposure), keepouts=z)
+            s = score(plan, scene, keepouts=zones, keepout_margin=margin)
+            print(f"{name:22s} {label:17s} {s.tiles:5d} {s.keepout_violation_area * 1e6:12.1f} "
+                  f"{s.coverage_outside_keepouts * 100:12.2f}")
 
 
 def panel(width: float, height: float) -> Surface:
@@ -58,31 +182,45 @@ def panel(width: float, height: float) -> Surface:
     return scene.surface_model()
 
 
-def timing(cfg, quick: bool) -> None:
-    params = PlanParams(**{**PlanParams.from_config(cfg).__dict__, "workspace_min": None, "workspace_max": None,
-                           "gap_fill": True})
-    print("\n== planning time from the surface model (tile 50 mm) ==")
-    print(f"{'panel':>14s} {'tiles':>7s} {'seconds':>8s} {'ms/tile':>8s}")
-    sizes = [(0.5, 0.5), (1.0, 1.0), (2.0, 1.0), (4.0, 2.0)] + ([] if quick else [(6.0, 3.5), (8.0, 4.5)])
-    base = None
-    for w, h in sizes:
-        surf = panel(w, h)
-        t0 = time.perf_counter()
-        plan = plan_surface(surf, params)
-        dt = time.perf_counter() - t0
-        n = len(plan.tiles)
-        base = base or dt / n
-        print(f"{w:5.1f} x {h:4.1f} m {n:7d} {dt:8.2f} {dt / n * 1000:8.3f}  (x{dt / n / base:.2f} per tile vs smallest)")
+def timing(cfg, quick: bool, overlap: float) -> None:
+    params = replace(PlanParams.from_config(cfg), workspace_min=None, workspace_max=None, overlap=overlap,
+                     max_tiles=200_000)
+    pitch = params.pitch
+    targets = [150, 1000, 5000] + ([] if quick else [20000])
+    print(f"\n== planning time from the surface model (tile {params.tile_size * 1000:g} mm, overlap {overlap * 1000:g} mm; "
+          "legacy and exact on the same panel, one after the other) ==")
+    print(f"{'panel':>14s} {'method':>7s} {'tiles':>7s} {'seconds':>8s} {'ms/tile':>8s} {'growth':>7s}  exact/legacy")
+    first: dict[str, float] = {}
+    for n in targets:
+        side = float(np.sqrt(n)) * pitch
+        surf = panel(side, side)
+        row = {}
+        for label in ("legacy", "exact"):
+            t0 = time.perf_counter()
+            plan = plan_surface(surf, replace(params, exposure=label))
+            dt = time.perf_counter() - t0
+            k = len(plan.tiles)
+            first.setdefault(label, dt / k)
+            row[label] = dt
+            print(f"{side:5.2f} x {side:4.2f} m {label:>7s} {k:7d} {dt:8.2f} {dt / k * 1000:8.3f} "
+                  f"{dt / k / first[label]:6.2f}x" + (f"  {row['exact'] / row['legacy']:.2f}" if label == "exact" else ""))
 
 
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--overlap", type=float, default=0.003, help="plan.overlap for every run (default 3 mm)")
+    ap.add_argument("--no-quality", action="store_true")
+    ap.add_argument("--no-timing", action="store_true")
+    ap.add_argument("--no-extra", action="store_true", help="skip the docs/planning.md parts")
     args = ap.parse_args()
     log.configure("error", "console")
     cfg = load_config().config
-    quality(cfg, args.quick)
-    timing(cfg, args.quick)
+    if not args.no_quality:
+        quality(cfg, args.quick, args.overlap, not args.no_extra)
+        keepouts(cfg, args.quick, args.overlap)
+    if not args.no_timing:
+        timing(cfg, args.quick, args.overlap)
 
 
 if __name__ == "__main__":

@@ -43,6 +43,7 @@ class Score:
     keepout_violation_area: float = 0.0  # rastered inside a keep-out zone (as drawn, true geometry)
     coverage_outside_keepouts: float = 0.0  # coverage of the part less the zones grown by their margin
     ablate_area: float = 0.0  # the part area to ablate: part less the grown zones
+    incidence_max_deg: float = 0.0  # worst angle between a beam and the true normal where it ablates
 
     def row(self) -> dict:
         return {k: (round(v, 5) if isinstance(v, float) else v) for k, v in self.__dict__.items()}
@@ -109,6 +110,7 @@ def score(plan: Plan, scene: Scene, spacing: float = 0.0015, raster: float = 0.0
     ablated = off = oof = violation = 0.0
     pair_s, pair_d = [], []
     area_angles = []
+    incidence = 0.0
     for t, T, c, idx in zip(tiles, frames, centres if tiles else [], lists):
         X, Y, Z = T[:3, 0], T[:3, 1], T[:3, 2]
         half = t.size / 2
@@ -156,6 +158,7 @@ def score(plan: Plan, scene: Scene, spacing: float = 0.0015, raster: float = 0.0
             # mean true normal of the rastered part area: each raster cell stands for cell / cos of
             # the surface it meets
             n = scene.surface.normal(hit[on, 0], hit[on, 1]) @ scene.T_base_part[:3, :3].T
+            incidence = max(incidence, float(np.degrees(np.arccos(np.clip(-(n @ Z), -1.0, 1.0).min()))))
             cosv = np.clip(-(n @ Z), 0.05, 1.0)
             mean = (n / cosv[:, None]).sum(axis=0)
             mean /= np.linalg.norm(mean)
@@ -193,5 +196,5 @@ def score(plan: Plan, scene: Scene, spacing: float = 0.0015, raster: float = 0.0
         double_area=double, double_band_area=band, double_excess_area=double - band,
         keepout_violation_area=violation,
         coverage_outside_keepouts=float(w[cov & outside].sum() / ablate) if ablate else 0.0,
-        ablate_area=ablate,
+        ablate_area=ablate, incidence_max_deg=incidence,
     )
