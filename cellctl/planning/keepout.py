@@ -155,7 +155,7 @@ def check_captures(zones: Sequence[KeepOut], captures: Sequence, source: str = "
         out = (px[:, 0] < -0.5) | (px[:, 1] < -0.5) | (px[:, 0] > intr.width - 0.5) | (px[:, 1] > intr.height - 0.5)
         if out.any():
             j = int(np.argmax(out))
-            raise PlanError(f"{_where(source, z.index, 'pixels')}[{j}]: {list(z.pixels[j])} is outside capture "
+            raise PlanError(f"{_where(source, z.index, 'pixels')}[{j}]: [{z.pixels[j][0]:g}, {z.pixels[j][1]:g}] is outside capture "
                             f"{z.capture}'s {intr.width}x{intr.height} image")
 
 
