@@ -177,8 +177,11 @@ def keepouts(cfg, quick: bool, overlap: float) -> None:
 
 
 def panel(width: float, height: float) -> Surface:
-    """A gently curved panel's exact surface model (radius 3 m), for timing the planner alone."""
-    scene = Scene("panel", Cylinder(3.0), box(-width / 2, -height / 2, width / 2, height / 2), T_base_part=fixture_pose())
+    """A gently curved panel's exact surface model (radius 3 m, or its width for a larger one: a
+    fuselage skin, not a half-pipe), for timing the planner alone."""
+    radius = max(3.0, width, height)
+    scene = Scene("panel", Cylinder(radius), box(-width / 2, -height / 2, width / 2, height / 2),
+                  T_base_part=fixture_pose())
     return scene.surface_model()
 
 

@@ -24,6 +24,15 @@ from shapely.geometry import Polygon
 from cellctl.perception.surface import Surface
 
 
+def _rotate(R: np.ndarray, a, b, c, o=None) -> np.ndarray:
+    """R @ (a, b, c) for many points, with no BLAS call (on a loaded machine BLAS threads cost
+    more than they save on these thin arrays)."""
+    out = np.empty((len(a), 3))
+    for k in range(3):
+        out[:, k] = R[k, 0] * a + R[k, 1] * b + R[k, 2] * c + (0.0 if o is None else o[k])
+    return out
+
+
 def _bilinear(Z: np.ndarray, x0: float, y0: float, h: float, x, y) -> np.ndarray:
     fx = (np.asarray(x, dtype=float) - x0) / h
     fy = (np.asarray(y, dtype=float) - y0) / h
@@ -328,6 +337,16 @@ def regions(grid: ArcGrid, cells: Cells, domain, overlap: float) -> tuple[np.nda
     return grown, share
 
 
+def _group_min(values: np.ndarray, groups: np.ndarray, n: int) -> np.ndarray:
+    """Minimum of ``values`` per group 0..n-1 (inf for an empty group)."""
+    out = np.full(n, np.inf)
+    order = np.argsort(groups, kind="stable")
+    g = groups[order]
+    starts = np.flatnonzero(np.r_[True, g[1:] != g[:-1]])
+    out[g[starts]] = np.minimum.reduceat(values[order], starts)
+    return out
+
+
 @dataclass(frozen=True, eq=False)
 class RegionFit:
     """Each region's tile: beam normal, frame, square, focal plane and raster polygon."""
@@ -393,32 +412,32 @@ def fit_regions(surface: Surface, region_uv: np.ndarray, s_dir: np.ndarray, nomi
     Iv = np.bincount(seg_tile, wbar * (u1 - u0), N)  # closed integral of w du = -area integral of dw/dv
     n_loc = np.stack([-Iu, Iv, A2 / 2], axis=1)
     n_loc /= np.maximum(np.linalg.norm(n_loc, axis=1, keepdims=True), 1e-30)
-    n = n_loc @ R.T
-    c = np.stack([cu, cv, w_c], axis=1) @ R.T + o
+    n = _rotate(R, n_loc[:, 0], n_loc[:, 1], n_loc[:, 2])
+    c = _rotate(R, cu, cv, w_c, o)
     lam = -(s_dir[0] * n_loc[:, 0] + s_dir[1] * n_loc[:, 1]) / np.where(np.abs(n_loc[:, 2]) < 1e-9, 1e-9, n_loc[:, 2])
-    x = np.stack([np.full(N, s_dir[0]), np.full(N, s_dir[1]), lam], axis=1) @ R.T
+    x = _rotate(R, np.full(N, s_dir[0]), np.full(N, s_dir[1]), lam)
     x -= np.sum(x * n, axis=1, keepdims=True) * n
     x /= np.linalg.norm(x, axis=1, keepdims=True)
     y = np.cross(-n, x)
 
-    P = np.stack([uu, vv, ww], axis=1) @ R.T + o
+    # heights along each tile's beam, and the boundary in tile coordinates, all in the local frame:
+    # (q - c_local) . (R^T v) = (R q + o - c) . v
     ptile = np.concatenate([vert_tile, seg_tile, gtile, np.arange(N)])
-    d = P - c[ptile]
-    h = np.einsum("ij,ij->i", d, n[ptile])
-    lo = np.full(N, np.inf)
-    hi = np.full(N, -np.inf)
-    np.minimum.at(lo, ptile, h)
-    np.maximum.at(hi, ptile, h)
+    c_loc = np.stack([cu, cv, w_c], axis=1)
+    dq = [q - c_loc[ptile, k] for k, q in enumerate((uu, vv, ww))]
+
+    def along(v: np.ndarray, rows: np.ndarray, upto: int | None = None) -> np.ndarray:
+        vl = v @ R  # local components, one row per tile
+        sl = slice(0, upto)
+        return dq[0][sl] * vl[rows, 0] + dq[1][sl] * vl[rows, 1] + dq[2][sl] * vl[rows, 2]
+
+    h = along(n, ptile)
+    lo, hi = _group_min(h, ptile, N), -_group_min(-h, ptile, N)
     # the region in tile coordinates: its boundary projected along the beam
-    dv_ = d[:nv]
-    px = np.einsum("ij,ij->i", dv_, x[vert_tile])
-    py = np.einsum("ij,ij->i", dv_, y[vert_tile])
-    bx0, by0 = np.full(N, np.inf), np.full(N, np.inf)
-    bx1, by1 = np.full(N, -np.inf), np.full(N, -np.inf)
-    np.minimum.at(bx0, vert_tile, px)
-    np.minimum.at(by0, vert_tile, py)
-    np.maximum.at(bx1, vert_tile, px)
-    np.maximum.at(by1, vert_tile, py)
+    px = along(x, vert_tile, nv)
+    py = along(y, vert_tile, nv)
+    bx0, by0 = _group_min(px, vert_tile, N), _group_min(py, vert_tile, N)
+    bx1, by1 = -_group_min(-px, vert_tile, N), -_group_min(-py, vert_tile, N)
     cx, cy = (bx0 + bx1) / 2, (by0 + by1) / 2
     need = np.maximum(bx1 - bx0, by1 - by0)
     nominal = np.asarray(nominal, dtype=float)
@@ -434,8 +453,11 @@ def fit_regions(surface: Surface, region_uv: np.ndarray, s_dir: np.ndarray, nomi
     focus_offset = foc - t_hit
 
     # the raster polygon: each part's coordinates (in the order the rings were read) replaced by
-    # their tile coordinates, the parts regrouped per tile
-    shapely.set_coordinates(parts, np.stack([px - cx[vert_tile], py - cy[vert_tile]], axis=1))
+    # their tile coordinates, the parts regrouped per tile; a region a few microns over its square
+    # (rounding) is held to it
+    half = (size / 2)[vert_tile]
+    shapely.set_coordinates(parts, np.stack([np.clip(px - cx[vert_tile], -half, half),
+                                             np.clip(py - cy[vert_tile], -half, half)], axis=1))
     counts = np.bincount(part_tile, minlength=N)
     raster = np.empty(N, dtype=object)
     single = counts[part_tile] == 1
@@ -446,12 +468,12 @@ def fit_regions(surface: Surface, region_uv: np.ndarray, s_dir: np.ndarray, nomi
         grouped = shapely.multipolygons(parts[sel], indices=np.searchsorted(multi, part_tile[sel]))
         raster[multi] = grouped
     # a region that fills its square is rastered as the plain square; simplify only the others
-    part = shapely.area(raster) < (1 - 1e-3) * size * size
+    part = np.flatnonzero(shapely.area(raster) < (1 - 1e-3) * size * size)
     raster[part] = shapely.simplify(raster[part], 2e-5)
-    bad = ~shapely.is_valid(raster)
-    if bad.any():
+    bad = part[~shapely.is_valid(raster[part])]
+    if bad.size:
         raster[bad] = shapely.make_valid(raster[bad])
-    too_big = need > size
+    too_big = need > size * (1 + 2e-4)  # capped by the head's field: cut by the square
     if too_big.any():
         half = size[too_big] / 2
         raster[too_big] = shapely.intersection(raster[too_big], shapely.box(-half, -half, half, half))

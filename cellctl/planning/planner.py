@@ -451,14 +451,12 @@ def sample_part(surface: Surface, spacing: float) -> Samples:
     return Samples(np.stack([u, v], 1), surface.point(u, v), w)
 
 
-def coverage(samples: Samples, tiles: list[_Tile], dof: float, in_focus: bool = True,
-             pairs: bool = False):
-    """How many tiles ablate each sample: inside the tile's square and clip polygon, and within
-    half the depth of field of its focal plane (``in_focus``; else anywhere near it: what is
-    rastered at all). With ``pairs`` also the (sample, tile) index pairs."""
-    count = np.zeros(len(samples.p), dtype=np.int32)
+def coverage_counts(samples: Samples, tiles: list[_Tile], dof: float) -> tuple[np.ndarray, np.ndarray]:
+    """How many tiles ablate each sample (in focus, and at all): inside the tile's square and clip
+    polygon, and within half the depth of field of its focal plane (at all: anywhere near it)."""
+    n = len(samples.p)
     if not tiles:
-        return (count, np.zeros(0, np.int64), np.zeros(0, np.int64)) if pairs else count
+        return np.zeros(n, dtype=np.int32), np.zeros(n, dtype=np.int32)
     P = np.array([t.p for t in tiles])
     X = np.array([t.x for t in tiles])
     Y = np.array([t.y for t in tiles])
@@ -468,16 +466,16 @@ def coverage(samples: Samples, tiles: list[_Tile], dof: float, in_focus: bool = 
     # each sample against its nearest tile centres: arrays all the way, no per-tile lists
     k = min(len(tiles), 8)
     dist, ti = cKDTree(P).query(samples.p, k=k, distance_upper_bound=float(half.max() * 1.5 + dof))
-    dist, ti = dist.reshape(len(samples.p), -1), ti.reshape(len(samples.p), -1)
+    dist, ti = dist.reshape(n, -1), ti.reshape(n, -1)
     hit = np.isfinite(dist)
-    idx = np.repeat(np.arange(len(samples.p)), hit.sum(axis=1))
+    idx = np.repeat(np.arange(n), hit.sum(axis=1))
     ti = ti[hit]
     d = samples.p[idx] - P[ti]
     x = np.einsum("ij,ij->i", d, X[ti])
     y = np.einsum("ij,ij->i", d, Y[ti])
-    h = np.einsum("ij,ij->i", d, N[ti]) - focus[ti]
-    depth = dof / 2 + 1e-6 if in_focus else np.maximum(dof, half[ti] / 2)
-    inside = (np.abs(x) <= half[ti]) & (np.abs(y) <= half[ti]) & (np.abs(h) <= depth)
+    h = np.abs(np.einsum("ij,ij->i", d, N[ti]) - focus[ti])
+    hs = half[ti]
+    inside = (np.abs(x) <= hs) & (np.abs(y) <= hs) & (h <= np.maximum(dof, hs / 2))
     clipped = np.array([t.clip is not None for t in tiles])
     sel = np.flatnonzero(inside & clipped[ti])
     if sel.size:
@@ -485,10 +483,14 @@ def coverage(samples: Samples, tiles: list[_Tile], dof: float, in_focus: bool = 
         parts[:] = [t.part for t in tiles]
         shapely.prepare(parts[clipped])
         inside[sel] = shapely.intersects_xy(parts[ti[sel]], x[sel], y[sel])
-    np.add.at(count, idx[inside], 1)
-    if pairs:
-        return count, idx[inside], ti[inside]
-    return count
+    focused = inside & (h <= dof / 2 + 1e-6)
+    return (np.bincount(idx[focused], minlength=n).astype(np.int32),
+            np.bincount(idx[inside], minlength=n).astype(np.int32))
+
+
+def coverage(samples: Samples, tiles: list[_Tile], dof: float) -> np.ndarray:
+    """How many tiles ablate each sample in focus."""
+    return coverage_counts(samples, tiles, dof)[0]
 
 
 def _significant_gaps(samples: Samples, gap: np.ndarray, min_area: float) -> np.ndarray:
@@ -615,7 +617,7 @@ def _refine_cells(surface: Surface, grid: partition.ArcGrid, cells: partition.Ce
         todo, grown, nominal = todo.take(np.flatnonzero(keep)), grown[keep], nominal[keep]
         if not len(todo):
             break
-        fit = partition.fit_regions(surface, grown, grid.s_dir, nominal, params.field_limit, D, segment=S / 8)
+        fit = partition.fit_regions(surface, grown, grid.s_dir, nominal, params.field_limit, D, segment=S / 4)
         unset = np.isnan(todo.pa)
         todo.pa[unset] = fit.centroid_uv[unset] @ grid.s_dir
         todo.pb[unset] = fit.centroid_uv[unset] @ grid.t_dir
@@ -648,18 +650,21 @@ def plan_exact(surface: Surface, params: PlanParams, s_dir: np.ndarray, t_dir: n
 
 
 def fill_gaps_exact(surface: Surface, grid: partition.ArcGrid, samples: Samples, tiles: list[_Tile],
-                    params: PlanParams, max_rounds: int = 4) -> tuple[list[_Tile], list[_Tile]]:
-    """Extra tiles on part area no tile covers in focus: each rasters the gap grown by overlap / 2."""
+                    params: PlanParams, max_rounds: int = 4) -> tuple[list[_Tile], list[_Tile], tuple | None]:
+    """Extra tiles on part area no tile covers in focus: each rasters the gap grown by overlap / 2.
+    Also the coverage counts of the final tiles, when the last look found no gap (else None)."""
     added: list[_Tile] = []
     bad: list[_Tile] = []
+    counts = None
     total = float(samples.weight.sum())
     step = float(np.sqrt(np.median(samples.weight))) if len(samples.weight) else 0.002
     s_dir, t_dir = grid.s_dir, grid.t_dir
     for rnd in range(max_rounds):
-        cov = coverage(samples, tiles + added, params.depth_of_field)
-        free = _significant_gaps(samples, cov == 0, 0.02 * params.tile_size**2)
+        counts = coverage_counts(samples, tiles + added, params.depth_of_field)
+        free = _significant_gaps(samples, counts[0] == 0, 0.02 * params.tile_size**2)
         if samples.weight[free].sum() <= 1e-4 * total:
             break
+        counts = None
         uv_free = samples.uv[free]
         tree = cKDTree(uv_free)
         taken = np.zeros(len(free), dtype=bool)
@@ -680,7 +685,7 @@ def fill_gaps_exact(surface: Surface, grid: partition.ArcGrid, samples: Samples,
         bad += nogo
         if not good:
             break
-    return added, bad
+    return added, bad, counts
 
 
 def _check_count(n: int, params: PlanParams, what: str) -> None:
@@ -821,9 +826,10 @@ def plan_surface(surface: Surface, params: PlanParams, reach: ReachCheck | None 
         _check_count(len(legacy), params, "")
         tiles, unfocusable = refine_focus(surface, legacy, params)
     t2 = time.perf_counter()
+    counts = None
     if params.gap_fill and tiles:
         if exact:
-            extra, bad = fill_gaps_exact(surface, grid, samples, tiles, params)
+            extra, bad, counts = fill_gaps_exact(surface, grid, samples, tiles, params)
         else:
             extra, bad = fill_gaps(surface, samples, tiles, params, s_dir, t_dir)
         tiles += extra
@@ -864,7 +870,9 @@ def plan_surface(surface: Surface, params: PlanParams, reach: ReachCheck | None 
         if not t.raster_area:
             t.raster_area = float(t.on_part) if (params.clip and t.clip is not None) else t.size * t.size
 
-    metrics = _metrics(samples, final, params, surface)
+    if len(final) != len(tiles):
+        counts = None  # tiles rejected since the coverage was counted
+    metrics = _metrics(samples, final, params, surface, counts)
     metrics.update({
         "exposure": "exact" if exact else "legacy",
         "keepout_zones": len(keepouts),
@@ -972,11 +980,11 @@ def _split_into(m: dict, double: float, band: float | None, excess: float | None
     m["double_exposed_excess_fraction"] = None if excess is None else round(excess / part, 5)
 
 
-def _metrics(samples: Samples, tiles: list[_Tile], params: PlanParams, surface: Surface) -> dict:
+def _metrics(samples: Samples, tiles: list[_Tile], params: PlanParams, surface: Surface,
+             counts: tuple | None = None) -> dict:
     """Against the planner's own model, first pass. Areas on the part are surface areas; rastered
     areas are in the tiles' planes (what the head sweeps, which the laser-on time follows)."""
-    cov = coverage(samples, tiles, params.depth_of_field)
-    count_any = coverage(samples, tiles, params.depth_of_field, in_focus=False)
+    cov, count_any = counts if counts is not None else coverage_counts(samples, tiles, params.depth_of_field)
     part_area = float(samples.weight.sum())
     covered = float(samples.weight[cov > 0].sum())
     twice = float(samples.weight[cov > 1].sum())
