@@ -797,7 +797,7 @@ def _poses(tiles: list[_Tile], focal_length: float) -> list[tuple[float, ...]]:
 
 
 def plan_surface(surface: Surface, params: PlanParams, reach: ReachCheck | None = None,
-                 sample_budget: int = 150_000, keepouts: Sequence = ()) -> Plan:
+                 sample_budget: int = 100_000, keepouts: Sequence = ()) -> Plan:
     """Plan the tiles for one surface model. ``keepouts``: zones on this model
     (``keepout.SurfaceZone``, already grown by their margin) that no tile may raster. Raises
     PlanError when nothing is plannable or the part needs more than ``max_tiles`` tiles."""
@@ -928,7 +928,7 @@ def _from_plan_tile(t: Tile) -> _Tile:
 
 
 def apply_reach(plan: Plan, surface: Surface, params: PlanParams, reach: ReachCheck,
-                sample_budget: int = 150_000) -> Plan:
+                sample_budget: int = 100_000) -> Plan:
     """Ask the robot about every pose (a check only the daemon, which holds the robot, can make),
     move unreachable tiles to ``rejected`` and recompute the metrics without them. The tiles'
     own regions are not in the plan: the excess double exposure is then the smaller of the

@@ -57,6 +57,7 @@ def _serve(conn, log_args: dict) -> None:
     import cellctl.perception.pipeline  # noqa: F401  (import the heavy libraries before work arrives)
     import cellctl.planning.outputs  # noqa: F401
     import cellctl.planning.planner  # noqa: F401
+    import scipy.ndimage  # noqa: F401  (the gap search labels with it)
 
     log.configure(log_args["level"], "json" if log_args["fmt"] == "auto" else log_args["fmt"],
                   file=_Path(log_args["file"]) if log_args["file"] else None)
