@@ -111,7 +111,7 @@ def score(plan: Plan, scene: Scene, spacing: float = 0.0015, raster: float = 0.0
     pair_s, pair_d = [], []
     area_angles = []
     incidence = 0.0
-    for t, T, c, idx in zip(tiles, frames, centres if tiles else [], lists):
+    for i, (t, T, c, idx) in enumerate(zip(tiles, frames, centres if tiles else [], lists)):
         X, Y, Z = T[:3, 0], T[:3, 1], T[:3, 2]
         half = t.size / 2
         # the raster's edges that are shared with other tiles: not along the outline or a zone
@@ -139,8 +139,10 @@ def score(plan: Plan, scene: Scene, spacing: float = 0.0015, raster: float = 0.0
                         else np.full(int(inside.sum()), np.inf))
                 pair_s.append(idx[inside])
                 pair_d.append(dist)
-        # what the raster really hits
-        k = np.arange(-half + raster / 2, half, raster)
+        # what the raster really hits: a grid of rays, each standing for raster^2 of the tile plane,
+        # offset differently for each tile so that edges which line up with a grid (a square's own)
+        # are sampled as often as any other
+        k = np.arange(-half + raster * ((0.6180339887 * (i + 1)) % 1.0), half, raster)
         gx, gy = np.meshgrid(k, k)
         gx, gy = gx.ravel(), gy.ravel()
         sel = _inside_clip(t.clip, gx, gy)

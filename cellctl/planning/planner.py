@@ -943,10 +943,10 @@ def apply_reach(plan: Plan, surface: Surface, params: PlanParams, reach: ReachCh
                                      for t in plan.tiles if t.pass_ == 1 and t.id in bad)
     work = [_from_plan_tile(t) for t in kept if t.pass_ == 1]
     spacing = max(0.002, params.tile_size / 25, np.sqrt(surface.domain.area / sample_budget))
+    from cellctl.planning.keepout import project_to_surface
+
     domain = surface.domain
     for k in plan.keepouts:  # the zones as the plan recorded them, back on this model
-        from cellctl.planning.keepout import project_to_surface
-
         for ring in k.grown:
             domain = domain.difference(Polygon(project_to_surface(surface, np.asarray(ring))))
     samples = sample_part(replace(surface, domain=domain), spacing)

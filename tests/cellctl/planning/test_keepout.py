@@ -142,3 +142,30 @@ def test_schema_1_plan_files_still_load(tmp_path):
     (tmp_path / "old.json").write_text(json.dumps(data))
     old = load_plan(tmp_path / "old.json")
     assert len(old.tiles) == len(plan.tiles) and old.keepouts == () and old.tiles[0].raster_area == 0.0
+
+
+def test_reach_rejections_keep_the_zones_out_of_the_metrics(holes):
+    from cellctl.planning.planner import apply_reach
+
+    cfg, scene, cap = holes
+    surf = scene.surface_model()
+    zone = Point(0.0, 0.0).buffer(0.02)
+    given = (KeepOut(0, points=tuple(map(tuple, _base_points(scene, zone)))),)
+    params = PlanParams.from_config(cfg)
+    plan = plan_surface(surf, params, keepouts=cast_zones(given, surf, [], 0.002))
+    cut = apply_reach(plan, surf, params, lambda pose: "beyond the reach" if pose[1] > 0.1 else None)
+    assert cut.rejected and cut.keepouts == plan.keepouts
+    m = cut.metrics
+    assert m["part_area_m2"] == pytest.approx(plan.metrics["part_area_m2"], rel=0.01)  # still less the zone
+    assert m["coverage"] < plan.metrics["coverage"]
+    assert m["double_exposed_excess_m2"] <= plan.metrics["double_exposed_excess_m2"] + 1e-9
+
+
+def test_cli_refuses_a_bad_keepout_file_in_one_line(tmp_path, capsys):
+    from cellctl.cli import main
+
+    (tmp_path / "zones.json").write_text(json.dumps([{"capture": 0, "pixels": [[1, 1], [2, 2]]}]))
+    assert main(["plan", "--capture", str(tmp_path / "none"), "--keepout", str(tmp_path / "zones.json"),
+                 "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err == f"cellctl: error: {tmp_path / 'zones.json'}[0].pixels: a zone needs at least 3 points, got 2"
