@@ -285,6 +285,17 @@ def split_cells(grid: ArcGrid, cells: Cells, domain, overlap: float) -> Cells:
     return Cells.concat(out) if out else cells.take([])
 
 
+def polygonal(geoms: np.ndarray) -> np.ndarray:
+    """Intersections keep only their areas: a cell touching the outline along an edge or at a
+    corner also yields lines and points."""
+    geoms = np.asarray(geoms, dtype=object)
+    mixed = np.flatnonzero(shapely.get_type_id(geoms) == 7)  # GeometryCollection
+    for i in mixed:
+        polys = polygons_of(geoms[i])
+        geoms[i] = (polys[0] if len(polys) == 1 else shapely.MultiPolygon(polys)) if polys else Polygon()
+    return geoms
+
+
 def tighten(grid: ArcGrid, cells: Cells, grown: np.ndarray) -> Cells:
     """Grid cells' (a, t) bounds shrunk to the extent of their regions (an end cell reaches a
     tile's width past the part; split it there and its children would miss the part)."""
@@ -326,14 +337,13 @@ def regions(grid: ArcGrid, cells: Cells, domain, overlap: float) -> tuple[np.nda
         edge = np.flatnonzero(~inside)
         if edge.size:
             own = grid_polygons(grid, g.take(edge), 0.0)
-            grown[gi[edge]] = shapely.intersection(big[edge], domain)
-            share[gi[edge]] = shapely.intersection(own, domain)
+            grown[gi[edge]] = polygonal(shapely.intersection(big[edge], domain))
+            share[gi[edge]] = polygonal(shapely.intersection(own, domain))
     fi = np.flatnonzero(~is_grid)
     if fi.size:
         sh = cells.share[fi]
-        share[fi] = shapely.intersection(np.asarray(list(sh), dtype=object), domain)
-        grown[fi] = shapely.intersection(shapely.buffer(np.asarray(list(share[fi]), dtype=object), overlap / 2,
-                                                        join_style="mitre"), domain)
+        share[fi] = polygonal(shapely.intersection(sh, domain))
+        grown[fi] = polygonal(shapely.intersection(shapely.buffer(share[fi], overlap / 2, join_style="mitre"), domain))
     return grown, share
 
 
