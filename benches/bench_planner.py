@@ -185,28 +185,32 @@ def panel(width: float, height: float) -> Surface:
     return scene.surface_model()
 
 
-def timing(cfg, quick: bool, overlap: float) -> None:
+def timing(cfg, quick: bool, overlap: float, repeat: int) -> None:
     params = replace(PlanParams.from_config(cfg), workspace_min=None, workspace_max=None, overlap=overlap,
                      max_tiles=200_000)
     pitch = params.pitch
     targets = [150, 1000, 5000] + ([] if quick else [20000])
     print(f"\n== planning time from the surface model (tile {params.tile_size * 1000:g} mm, overlap {overlap * 1000:g} mm; "
-          "legacy and exact on the same panel, one after the other) ==")
+          f"legacy and exact on the same panel, alternating, best of {repeat}: the machine is shared) ==")
     print(f"{'panel':>14s} {'method':>7s} {'tiles':>7s} {'seconds':>8s} {'ms/tile':>8s} {'growth':>7s}  exact/legacy")
+    plan_surface(panel(0.3, 0.3), params)  # imports and first calls out of the way
     first: dict[str, float] = {}
     for n in targets:
         side = float(np.sqrt(n)) * pitch
         surf = panel(side, side)
-        row = {}
+        best = {"legacy": np.inf, "exact": np.inf}
+        count = {}
+        for _ in range(repeat if n <= 5000 else max(1, repeat - 1)):
+            for label in ("legacy", "exact"):
+                t0 = time.perf_counter()
+                plan = plan_surface(surf, replace(params, exposure=label))
+                best[label] = min(best[label], time.perf_counter() - t0)
+                count[label] = len(plan.tiles)
         for label in ("legacy", "exact"):
-            t0 = time.perf_counter()
-            plan = plan_surface(surf, replace(params, exposure=label))
-            dt = time.perf_counter() - t0
-            k = len(plan.tiles)
+            dt, k = best[label], count[label]
             first.setdefault(label, dt / k)
-            row[label] = dt
             print(f"{side:5.2f} x {side:4.2f} m {label:>7s} {k:7d} {dt:8.2f} {dt / k * 1000:8.3f} "
-                  f"{dt / k / first[label]:6.2f}x" + (f"  {row['exact'] / row['legacy']:.2f}" if label == "exact" else ""))
+                  f"{dt / k / first[label]:6.2f}x" + (f"  {best['exact'] / best['legacy']:.2f}" if label == "exact" else ""))
 
 
 def main() -> None:
@@ -216,6 +220,7 @@ def main() -> None:
     ap.add_argument("--no-quality", action="store_true")
     ap.add_argument("--no-timing", action="store_true")
     ap.add_argument("--no-extra", action="store_true", help="skip the docs/planning.md parts")
+    ap.add_argument("--repeat", type=int, default=3, help="timing: best of this many runs (default 3)")
     args = ap.parse_args()
     log.configure("error", "console")
     cfg = load_config().config
@@ -223,7 +228,7 @@ def main() -> None:
         quality(cfg, args.quick, args.overlap, not args.no_extra)
         keepouts(cfg, args.quick, args.overlap)
     if not args.no_timing:
-        timing(cfg, args.quick, args.overlap)
+        timing(cfg, args.quick, args.overlap, args.repeat)
 
 
 if __name__ == "__main__":

@@ -139,12 +139,16 @@ def score(plan: Plan, scene: Scene, spacing: float = 0.0015, raster: float = 0.0
                         else np.full(int(inside.sum()), np.inf))
                 pair_s.append(idx[inside])
                 pair_d.append(dist)
-        # what the raster really hits: a grid of rays, each standing for raster^2 of the tile plane,
-        # offset differently for each tile so that edges which line up with a grid (a square's own)
-        # are sampled as often as any other
-        k = np.arange(-half + raster * ((0.6180339887 * (i + 1)) % 1.0), half, raster)
+        # what the raster really hits: one ray at a random place in each raster x raster cell of the
+        # square (stratified: an edge that lines up with a grid, a square's own, is sampled as
+        # fairly as any other, and a thin strip along an edge is not all-or-nothing)
+        rng = np.random.default_rng(i)
+        k = np.arange(-half, half, raster)
         gx, gy = np.meshgrid(k, k)
-        gx, gy = gx.ravel(), gy.ravel()
+        gx = gx.ravel() + rng.uniform(0.0, raster, gx.size)
+        gy = gy.ravel() + rng.uniform(0.0, raster, gy.size)
+        keep = (gx <= half) & (gy <= half)
+        gx, gy = gx[keep], gy[keep]
         sel = _inside_clip(t.clip, gx, gy)
         gx, gy = gx[sel], gy[sel]
         origin = c + np.outer(gx, X) + np.outer(gy, Y)
