@@ -15,6 +15,7 @@ laser s/m2 = laser-on time per square metre of part at laser.raster_rate.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 from dataclasses import dataclass, replace
@@ -191,26 +192,32 @@ def timing(cfg, quick: bool, overlap: float, repeat: int) -> None:
     pitch = params.pitch
     targets = [150, 1000, 5000] + ([] if quick else [20000])
     print(f"\n== planning time from the surface model (tile {params.tile_size * 1000:g} mm, overlap {overlap * 1000:g} mm; "
-          f"legacy and exact on the same panel, alternating, best of {repeat}: the machine is shared) ==")
-    print(f"{'panel':>14s} {'method':>7s} {'tiles':>7s} {'seconds':>8s} {'ms/tile':>8s} {'growth':>7s}  exact/legacy")
+          f"legacy and exact on the same panel, alternating, best of {repeat}: the machine is shared; cpu = the "
+          f"process's CPU seconds, what a quiet machine would take) ==")
+    print(f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
+    print(f"{'panel':>14s} {'method':>7s} {'tiles':>7s} {'seconds':>8s} {'cpu s':>7s} {'ms/tile':>8s} {'growth':>7s}  "
+          "exact/legacy (wall, cpu)")
     plan_surface(panel(0.3, 0.3), params)  # imports and first calls out of the way
     first: dict[str, float] = {}
     for n in targets:
         side = float(np.sqrt(n)) * pitch
         surf = panel(side, side)
         best = {"legacy": np.inf, "exact": np.inf}
+        cpu = {"legacy": np.inf, "exact": np.inf}
         count = {}
         for _ in range(repeat if n <= 5000 else max(1, repeat - 1)):
             for label in ("legacy", "exact"):
-                t0 = time.perf_counter()
+                t0, c0 = time.perf_counter(), time.process_time()
                 plan = plan_surface(surf, replace(params, exposure=label))
                 best[label] = min(best[label], time.perf_counter() - t0)
+                cpu[label] = min(cpu[label], time.process_time() - c0)
                 count[label] = len(plan.tiles)
         for label in ("legacy", "exact"):
             dt, k = best[label], count[label]
-            first.setdefault(label, dt / k)
-            print(f"{side:5.2f} x {side:4.2f} m {label:>7s} {k:7d} {dt:8.2f} {dt / k * 1000:8.3f} "
-                  f"{dt / k / first[label]:6.2f}x" + (f"  {best['exact'] / best['legacy']:.2f}" if label == "exact" else ""))
+            first.setdefault(label, cpu[label] / k)
+            print(f"{side:5.2f} x {side:4.2f} m {label:>7s} {k:7d} {dt:8.2f} {cpu[label]:7.2f} {cpu[label] / k * 1000:8.3f} "
+                  f"{cpu[label] / k / first[label]:6.2f}x" + (
+                      f"  {best['exact'] / best['legacy']:.2f}, {cpu['exact'] / cpu['legacy']:.2f}" if label == "exact" else ""))
 
 
 def main() -> None:
