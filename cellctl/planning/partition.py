@@ -245,7 +245,7 @@ def grid_polygons(grid: ArcGrid, cells: Cells, grow: float, k: int = 5) -> np.nd
     return shapely.polygons(uv)
 
 
-def split_cells(grid: ArcGrid, cells: Cells, domain, overlap: float) -> Cells:
+def split_cells(grid: ArcGrid, cells: Cells) -> Cells:
     """Four children per cell: grid cells at the arc-length midpoints of their (a, t) span, free
     cells at the middle of their share's bounding box; bottom-left first, as the laser sees it."""
     out = []

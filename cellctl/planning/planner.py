@@ -626,7 +626,7 @@ def _refine_cells(surface: Surface, grid: partition.ArcGrid, cells: partition.Ce
         can = ~ok & (todo.depth < params.max_split_depth)
         bad += _exact_tiles(todo, np.flatnonzero(~ok & ~can), fit, grown, naming, grid.s_dir, grid.t_dir, False)
         sel = np.flatnonzero(can)
-        todo = partition.split_cells(grid, partition.tighten(grid, todo.take(sel), grown[sel]), D, ov)
+        todo = partition.split_cells(grid, partition.tighten(grid, todo.take(sel), grown[sel]))
         if len(good) + len(todo) > budget:
             raise PlanError(f"the plan would need more than plan.max_tiles ({params.max_tiles}) tiles after "
                             f"splitting tiles for focus: check laser.depth_of_field and laser.tile_size")
@@ -769,16 +769,10 @@ def _outline_rings(surface: Surface) -> tuple[list, list]:
     return outer, holes
 
 
-def _pose(t: _Tile, focal_length: float) -> tuple[float, ...]:
-    op = t.p + (t.focus_offset + focal_length) * t.n
-    T = np.eye(4)
-    T[:3, 0], T[:3, 1], T[:3, 2], T[:3, 3] = t.x, t.y, -t.n, op
-    return geometry.matrix_to_pose(T)
-
-
 def _poses(tiles: list[_Tile], focal_length: float) -> list[tuple[float, ...]]:
-    """``_pose`` for many tiles at once (the general case in arrays; rotations within a hair of
-    0 or 180 degrees one by one, as geometry.matrix_to_rotvec treats them)."""
+    """Each tile's laser tool pose: origin at ``waypoint + (focus_offset + focal_length) * n``,
+    z = -n, x and y the tile's edges (the rotation vectors in arrays; rotations within a hair of 0
+    or 180 degrees one by one, as geometry.matrix_to_rotvec treats them)."""
     if not tiles:
         return []
     p = np.array([t.p for t in tiles])

@@ -8,7 +8,6 @@ import numpy as np
 import pytest
 from shapely.geometry import box
 
-from cellctl import geometry
 from cellctl.config import load_config
 from cellctl.planning import plausibility
 from cellctl.planning.from_captures import plan_captures
