@@ -76,7 +76,7 @@ def bench_trips(n: int, rate: float, out: Path) -> dict:
     loaded = load_config(REPO / "config" / "sim.toml", [
         "camera.width=320", "camera.height=240", "sim.time_scale=0.01", f"interlocks.rate={rate:g}",
         "driver.enclosure.bypass_chain=true", "laser.tile_size=0.01", "plan.overlap=0.0", "laser.tile_time=4",
-        "laser.fire_timeout=60"])
+        "laser.fire_timeout=60", "devices.distance_sensors='none://'"])
     rng = random.Random(1)
     rec = {k: [] for k in ("detect_off", "detect_stop", "onset_detect", "onset_off_cmd", "onset_stop_cmd",
                            "onset_beam_off")}
@@ -168,7 +168,8 @@ def bench_overhead(n_tiles: int, rate: float, out: Path) -> dict:
     plan_obj = grid_plan(rows, cols, tile_size=0.005, overlap=0.0)
     plan_obj = type(plan_obj)(**{**plan_obj.__dict__, "tiles": plan_obj.tiles[:n_tiles]})
     plan_path = plan_obj.save(out / "overhead-plan.json")
-    overrides = ["camera.width=320", "camera.height=240", "sim.time_scale=0", f"interlocks.rate={rate:g}"]
+    overrides = ["camera.width=320", "camera.height=240", "sim.time_scale=0", f"interlocks.rate={rate:g}",
+                 "devices.distance_sensors='none://'"]  # a synthetic plan: nowhere near the simulated part
     loaded = load_config(REPO / "config" / "sim.toml", overrides)
     t0 = time.perf_counter()
     with SimCell(loaded, out / "overhead") as cell:

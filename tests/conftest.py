@@ -79,7 +79,10 @@ def sim_config_path(repo_root: Path) -> Path:
     return repo_root / "config" / "sim.toml"
 
 
-FAST = ["camera.width=320", "camera.height=240", "sim.time_scale=0", "interlocks.rate=400"]
+# small frames, no waiting; no distance sensors, since most tests fire synthetic plans (fakes.plans)
+# that lie nowhere near the simulated part (tests of the standoff check set them again)
+FAST = ["camera.width=320", "camera.height=240", "sim.time_scale=0", "interlocks.rate=400",
+        "devices.distance_sensors='none://'"]
 
 
 @pytest.fixture

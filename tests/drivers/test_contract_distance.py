@@ -15,9 +15,9 @@ from cellctl.core.errors import DeviceError, DeviceUnavailable
 from cellctl.runtime.config import load_config
 from drivers.base import DistanceSensors
 from drivers.registry import DriverContext, open_device, parse_url
-from fakes.testing import wait_for
 from fakes.robot import FakeRobot
 from fakes.scenes import cast_rays
+from fakes.testing import wait_for
 from fakes.world import SimClock, SimWorld
 
 

@@ -50,6 +50,7 @@ from fakes.plans import nearest_tile, write_grid_plan
 
 REPO = Path(__file__).resolve().parents[3]
 OVERRIDES = ["camera.width=320", "camera.height=240", "sim.time_scale=0.005", "interlocks.rate=400",
+             "devices.distance_sensors='none://'",
              "driver.enclosure.bypass_chain=true"]
 COMMANDS = ["reset", "start", "stop", "hold", "unhold", "suspend", "unsuspend", "abort", "clear"]
 FAULTS = ["door_open", "estop", "fume_fail", "air_low", "light_curtain", "key_off", "plc_link_down",

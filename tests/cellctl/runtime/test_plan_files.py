@@ -90,7 +90,7 @@ def test_an_unreachable_pose_is_refused_before_any_tile_fires(sim_cell, tmp_path
 
 @pytest.mark.parametrize("text, error", [
     ("{not json", "not valid JSON"),
-    (json.dumps({"schema": "cellctl.plan/9", "units": "m", "frame": "base"}), "this cellctl reads 'cellctl.plan/1'"),
+    (json.dumps({"schema": "cellctl.plan/9", "units": "m", "frame": "base"}), "this cellctl reads 'cellctl.plan/1' and 'cellctl.plan/2'"),
 ])
 def test_sim_refuses_a_broken_plan_file_on_the_console(tmp_path, capsys, text, error):
     path = tmp_path / "plan.json"
@@ -115,7 +115,8 @@ def test_paths_on_the_command_line_are_the_working_directory_s(tmp_path, monkeyp
     grid_plan(1, 2).save(tmp_path / "mine.json")
     (tmp_path / "sub").mkdir()
     assert main(["sim", "--plan", "mine.json", "--out", "sub/out", "--set", "sim.time_scale=0",
-                 "--set", "camera.width=320", "--set", "camera.height=240"]) == 0
+                 "--set", "camera.width=320", "--set", "camera.height=240",
+                 "--set", "devices.distance_sensors='none://'"]) == 0  # a synthetic plan, off the simulated part
     out = capsys.readouterr().out
     for name in ("plan.json", "plan.png", "plan_3d.png", "plan.script", "report.json", "cellctl.log", "journal.sqlite"):
         assert f"wrote sub/out/{name}" in out

@@ -10,6 +10,8 @@ from cellctl.core.vocab import Phase, State
 from fakes.scenes import cast_rays
 from fakes.testing import wait_for
 
+SENSORS = ("devices.distance_sensors='fake://'", "sim.time_scale=0.002", "plan.approval=operator")
+
 
 def scanned_job_at_approval(cell):
     sup = cell.supervisor
@@ -37,7 +39,7 @@ def focus_errors(cell, plan):
 
 
 def test_a_part_shifted_3mm_after_the_scan_holds_before_any_tile_fires(sim_cell):
-    with sim_cell("sim.time_scale=0.002", "plan.approval=operator", "sim.truth.part_shift=[0, 0, -0.003, 0, 0, 0]") as cell:
+    with sim_cell(*SENSORS, "sim.truth.part_shift=[0, 0, -0.003, 0, 0, 0]") as cell:
         sup = scanned_job_at_approval(cell)
         cell.world().inject("part_shifted")
         cell.command("approve")
@@ -51,7 +53,7 @@ def test_a_part_shifted_3mm_after_the_scan_holds_before_any_tile_fires(sim_cell)
 
 
 def test_a_part_shifted_1mm_is_corrected_tile_by_tile_and_fires_in_focus(sim_cell):
-    with sim_cell("sim.time_scale=0.002", "plan.approval=operator", "sim.truth.part_shift=[0, 0, -0.001, 0, 0, 0]") as cell:
+    with sim_cell(*SENSORS, "sim.truth.part_shift=[0, 0, -0.001, 0, 0, 0]") as cell:
         sup = scanned_job_at_approval(cell)
         cell.world().inject("part_shifted")
         cell.command("approve")

@@ -12,7 +12,7 @@ from cellctl.runtime.config import load_config
 from cellctl.sim.faults import FAULT_KINDS, FaultRun, FaultSchedule, load_schedule
 from fakes.plans import write_grid_plan
 
-FAST = ["camera.width=320", "camera.height=240", "interlocks.rate=400"]
+FAST = ["camera.width=320", "camera.height=240", "interlocks.rate=400", "devices.distance_sensors='none://'"]
 
 
 def schedule_file(tmp_path, text: str) -> Path:
