@@ -78,6 +78,9 @@ class Operator(StrEnum):
     REJECT = "reject"
     DECIDE = "decide"
     MODE = "mode"
+    EXCLUDE = "exclude"  # edits of a plan waiting for approval: leave tiles out,
+    KEEPOUT = "keepout"  # add or remove keep-out zones (the job plans again),
+    REPLAN = "replan"  # or plan again from the same captures
 
     @property
     def packml(self) -> Command | None:
@@ -229,6 +232,7 @@ class Event(StrEnum):
     PHASE = "phase"
     PLAN = "plan"
     PLAN_REFUSED = "plan_refused"
+    PLAN_EDIT = "plan_edit"  # an operator's edit of a plan waiting for approval
     SCAN = "scan"
     TILE = "tile"
     IN_DOUBT = "in_doubt"

@@ -147,7 +147,7 @@ def draw_plan(plan: Plan, path: str | Path, title: str = "") -> Path:
         return np.stack([d @ right, d @ up], axis=-1) * 1000.0
 
     tiles = [t for t in plan.tiles if t.pass_ == 1]
-    keepouts = [proj(ring) for ring in getattr(plan, "keepouts", ()) or ()]
+    keepouts = [proj(ring) for zone in plan.keepouts for ring in (zone.grown or (zone.ring,)) if len(ring) >= 3]
     squares = [proj(_corners(t, plan)) for t in tiles]
     rings = [proj(r) for r in plan.outline]
     everything = np.vstack(squares + rings + keepouts + [np.zeros((1, 2))])
@@ -231,7 +231,7 @@ def draw_plan(plan: Plan, path: str | Path, title: str = "") -> Path:
     if plan.rejected:
         legend.append((f"rejected ({len(plan.rejected)})", (220, 0, 0)))
     if keepouts:
-        legend.append((f"keep-out ({len(keepouts)})", (200, 30, 30)))
+        legend.append((f"keep-out ({len(plan.keepouts)}, with margin)", (200, 30, 30)))
     for i, (text, colour) in enumerate(legend):
         y = ly + 10 + 18 * i
         draw.ellipse([lx, y - 6, lx + 12, y + 6], outline=colour, width=3)

@@ -928,14 +928,24 @@ def apply_reach(plan: Plan, surface: Surface, params: PlanParams, reach: ReachCh
     move unreachable tiles to ``rejected`` and recompute the metrics without them. The tiles'
     own regions are not in the plan: the excess double exposure is then the smaller of the
     plan's and the new total (dropping tiles never adds excess), an upper bound."""
-    bad = {t.id: why for t in plan.tiles if t.pass_ == 1 for why in [reach(t.pose)] if why}
+    bad = {t.id: f"unreachable: {why}" for t in plan.tiles if t.pass_ == 1 for why in [reach(t.pose)] if why}
     if not bad:
         return plan
-    kept = tuple(t for t in plan.tiles if t.id not in bad)
-    if not kept:
+    if len(bad) == len({t.id for t in plan.tiles}):
         raise PlanError(f"no plannable tile ({len(bad)} unreachable; first: {next(iter(bad.values()))})")
-    rejected = plan.rejected + tuple(Rejected(t.id, f"unreachable: {bad[t.id]}", t.waypoint)
-                                     for t in plan.tiles if t.pass_ == 1 and t.id in bad)
+    return drop_tiles(plan, surface, params, bad, sample_budget)
+
+
+def drop_tiles(plan: Plan, surface: Surface | None, params: PlanParams, reasons: dict[str, str],
+               sample_budget: int = 100_000) -> Plan:
+    """The plan without the tiles ``reasons`` names (by id, every pass), which move to ``rejected``
+    with their reason; the metrics are recomputed on ``surface`` (kept as they were without one)."""
+    kept = tuple(t for t in plan.tiles if t.id not in reasons)
+    rejected = plan.rejected + tuple(Rejected(t.id, reasons[t.id], t.waypoint)
+                                     for t in plan.tiles if t.pass_ == 1 and t.id in reasons)
+    if surface is None or not kept:
+        return replace(plan, tiles=kept, rejected=rejected,
+                       metrics={**plan.metrics, "tiles": len({t.id for t in kept}), "rejected_tiles": len(rejected)})
     work = [_from_plan_tile(t) for t in kept if t.pass_ == 1]
     spacing = max(0.002, params.tile_size / 25, np.sqrt(surface.domain.area / sample_budget))
     from cellctl.planning.keepout import project_to_surface

@@ -6,9 +6,9 @@ from __future__ import annotations
 
 from typing import Annotated, Any
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-from cellctl.core.errors import CommandRefused
+from cellctl.core.errors import CommandRefused, PlanError
 from cellctl.core.vocab import Refusal
 
 Pixel = Annotated[int, Field(ge=0, le=100_000)]
@@ -27,6 +27,9 @@ class JobSpec(BaseModel):
     prompts: tuple[Annotated[list[Pixel], Field(min_length=2, max_length=2)], ...] | None = Field(
         None, max_length=64, description="one [u, v] prompt pixel per capture; default the config's prompt")
     plan: Path | None = Field(None, description="a plan.json to execute instead of scanning and planning")
+    keepouts: tuple[dict[str, Any], ...] = Field(
+        (), max_length=256, description="zones the beam never enters: {\"capture\": N, \"pixels\": [[u, v], ...]} "
+        "or {\"frame\": \"base\", \"points\": [[x, y, z], ...]} (docs/planning.md)")
 
     @model_validator(mode="before")
     @classmethod
@@ -34,8 +37,9 @@ class JobSpec(BaseModel):
         """JSON has lists where the model keeps tuples (strict mode takes no list for a tuple)."""
         if isinstance(data, dict):
             data = dict(data)
-            if isinstance(data.get("captures"), list):
-                data["captures"] = tuple(data["captures"])
+            for key in ("captures", "keepouts"):
+                if isinstance(data.get(key), list):
+                    data[key] = tuple(data[key])
             if isinstance(data.get("prompts"), list):
                 data["prompts"] = tuple(list(p) if isinstance(p, tuple) else p for p in data["prompts"])
         return data
@@ -44,7 +48,20 @@ class JobSpec(BaseModel):
     def _one_source(self) -> JobSpec:
         if self.plan is not None and self.captures:
             raise ValueError("give either captures or a plan, not both")
+        if self.plan is not None and self.keepouts:
+            raise ValueError("keepouts are planned around: a plan file has its own (plan it with cellctl plan --keepout)")
         return self
+
+    @field_validator("keepouts")
+    @classmethod
+    def _zones(cls, v: tuple[dict[str, Any], ...]) -> tuple[dict[str, Any], ...]:
+        from cellctl.planning.keepout import parse_keepouts
+
+        try:
+            parse_keepouts(list(v), "zone")
+        except PlanError as exc:
+            raise ValueError(str(exc)) from None
+        return v
 
     def to_dict(self) -> dict[str, Any]:
         return self.model_dump(mode="json", exclude_none=True)

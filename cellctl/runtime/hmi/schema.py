@@ -64,6 +64,27 @@ class Decide(_Strict):
     decision: Literal["refire", "skip"]
 
 
+class Approve(_Strict):
+    operator: Operator
+    revision: int | None = Field(None, ge=0, description="the plan revision the operator looked at; refused if "
+                                 "the plan changed since (every edit makes a new revision)")
+
+
+class Exclude(_Strict):
+    operator: Operator
+    tiles: list[Annotated[int, Field(ge=1)]] = Field(min_length=1, max_length=10_000,
+                                                     description="tile numbers as plan.png shows them")
+    revision: int | None = Field(None, ge=0, description="the plan revision the numbers were read from")
+
+
+class Keepout(_Strict):
+    operator: Operator
+    add: list[dict[str, Any]] = Field(default_factory=list, max_length=256,
+                                      description="zones to add, as a job's keepouts (docs/planning.md)")
+    remove: list[Annotated[int, Field(ge=0)]] = Field(default_factory=list, max_length=256,
+                                                      description="indexes of the job's zones to remove")
+
+
 class ModeArgs(_Strict):
     operator: Operator
     mode: Literal["production", "maintenance", "manual"]
@@ -73,10 +94,13 @@ SCHEMAS: dict[str, type[_Strict]] = {
     **{c: Plain for c in PACKML_COMMANDS},
     "load": Load,
     "resume": Resume,
-    "approve": Plain,
+    "approve": Approve,
     "reject": Reject,
     "decide": Decide,
     "mode": ModeArgs,
+    "exclude": Exclude,
+    "keepout": Keepout,
+    "replan": Plain,
 }
 assert set(SCHEMAS) == set(COMMANDS)
 

@@ -188,6 +188,8 @@ class Supervisor:
             "laser_enable": reading.laser_enable if reading else None,
             "last_fault": self.last_fault,
             "plan_files": self.job.plan_files if self.job else {},
+            "plan_revision": self.job.revision if self.job and self.job.plan else None,
+            "keepouts": list(self.job.keepouts) if self.job else [],
         }
 
     def wait_until(self, predicate: Callable[[State], bool], timeout: float) -> bool:

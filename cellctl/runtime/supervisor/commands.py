@@ -11,7 +11,7 @@ from typing import Any
 import structlog
 
 from cellctl.core.errors import CellError, CommandRefused
-from cellctl.core.vocab import LINK_CAUSES, Cause, Command, Decision, Event, Mode, Operator, Phase, Refusal, State
+from cellctl.core.vocab import LINK_CAUSES, Cause, Command, Decision, Event, Mode, Operator, Refusal, State
 from cellctl.core.vocab import TileState as T
 from cellctl.runtime.jobspec import JobSpec
 from cellctl.runtime.supervisor.context import CellContext
@@ -29,14 +29,18 @@ class Commands:
         self.jobs = jobs
         self.acting = acting
         self._internal_error = internal_error
-        self._handlers: dict[Operator, Callable[[dict], str]] = {
-            **{o: (lambda a, c=o.packml: self._packml(c)) for o in Operator if o.packml is not None},
-            Operator.LOAD: self._load,
-            Operator.RESUME: self._resume,
-            Operator.APPROVE: lambda a: self._approve(True, a),
-            Operator.REJECT: lambda a: self._approve(False, a),
-            Operator.DECIDE: self._decide,
-            Operator.MODE: self._mode,
+        jobs = self.jobs
+        self._handlers: dict[Operator, Callable[[dict, str], str]] = {
+            **{o: (lambda a, op, c=o.packml: self._packml(c)) for o in Operator if o.packml is not None},
+            Operator.LOAD: lambda a, op: self._load(a),
+            Operator.RESUME: lambda a, op: self._resume(a),
+            Operator.APPROVE: lambda a, op: jobs.approve(True, None, _revision(a)),
+            Operator.REJECT: lambda a, op: jobs.approve(False, str(a.get("reason") or ""), _revision(a)),
+            Operator.DECIDE: lambda a, op: self._decide(a),
+            Operator.MODE: lambda a, op: self._mode(a),
+            Operator.EXCLUDE: lambda a, op: jobs.exclude(_numbers(a), op, _revision(a)),
+            Operator.KEEPOUT: lambda a, op: jobs.edit_keepouts(list(a.get("add") or []), _indexes(a), op),
+            Operator.REPLAN: lambda a, op: jobs.request_replan(f"asked by {op}"),
         }
 
     def _job_id(self) -> str | None:
@@ -69,7 +73,7 @@ class Commands:
             self._log(operator, name, args, False, msg, received, Refusal.INVALID)
             return {"ok": False, "error": msg, "code": Refusal.INVALID, "state": state()}
         try:
-            message = self._handlers[command](args)
+            message = self._handlers[command](args, operator)
         except CommandRefused as exc:
             self._log(operator, name, args, False, str(exc), received, exc.code)
             return {"ok": False, "error": str(exc), "code": exc.code, "state": state()}
@@ -160,19 +164,6 @@ class Commands:
             raise CommandRefused(f"Resume refused: {exc}", Refusal.NOT_FOUND) from None
         return f"job {job_id} reopened at phase {self.jobs.job.phase}"
 
-    def _approve(self, approve: bool, args: dict) -> str:
-        what = "Approve" if approve else "Reject"
-        job = self.jobs.job
-        if job is None or job.phase != Phase.APPROVAL:
-            raise CommandRefused(f"{what} refused: no plan is waiting for approval", Refusal.STATE)
-        with self.ctx.cv:
-            if approve:
-                job.approved = True
-            else:
-                job.rejected = str(args.get("reason") or "rejected by the operator")
-            self.ctx.cv.notify_all()
-        return f"plan {'approved' if approve else 'rejected'}"
-
     def _decide(self, args: dict) -> str:
         job = self.jobs.job
         if job is None:
@@ -199,3 +190,24 @@ class Commands:
             raise CommandRefused(f"mode: must be one of {', '.join(m.label for m in Mode)}", Refusal.INVALID)
         self.ctx.machine.set_mode(Mode[name])
         return f"unit mode is {Mode[name].label}"
+
+
+def _revision(args: dict) -> int | None:
+    r = args.get("revision")
+    if r is not None and (not isinstance(r, int) or isinstance(r, bool) or r < 0):
+        raise CommandRefused("'revision' must be the plan revision shown with the plan (an integer)", Refusal.INVALID)
+    return r
+
+
+def _numbers(args: dict) -> list[int]:
+    tiles = args.get("tiles")
+    if not isinstance(tiles, list) or not tiles or not all(isinstance(n, int) and not isinstance(n, bool) for n in tiles):
+        raise CommandRefused("exclude: 'tiles' must be a list of tile numbers as plan.png shows them", Refusal.INVALID)
+    return tiles
+
+
+def _indexes(args: dict) -> list[int]:
+    remove = args.get("remove") or []
+    if not isinstance(remove, list) or not all(isinstance(i, int) and not isinstance(i, bool) for i in remove):
+        raise CommandRefused("keepout: 'remove' must be a list of zone indexes", Refusal.INVALID)
+    return remove

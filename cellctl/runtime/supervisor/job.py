@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -40,6 +40,10 @@ class JobRun:
     plan_files: dict[str, str] = field(default_factory=dict)
     approved: bool = False
     rejected: str | None = None
+    captures: list | None = None  # the scan's captures, while in memory: a replan needs no new scan
+    keepouts: list[dict] = field(default_factory=list)  # the zones the next plan honours (the spec's, as edited)
+    revision: int = 0  # counts the plans an operator was shown: approve and exclude name the one they saw
+    replan: str | None = None  # why the plan waiting for approval is to be made again
     phase: Phase = Phase.LOADED
     phase_times: dict[str, float] = field(default_factory=dict)
     started: float | None = None
@@ -93,7 +97,7 @@ class JobRunner:
         if self.job is not None and self.job.phase not in ENDED_PHASES:
             journal.set_status(self.job.id, JobStatus.STOPPED, f"job replaced by a new job {spec.name!r}")
         job_id = journal.create_job(self.ctx.config.cell.id, spec.name, spec.to_dict())
-        self.job = JobRun(job_id, spec, TileLedger(journal, job_id))
+        self.job = JobRun(job_id, spec, TileLedger(journal, job_id), keepouts=list(spec.keepouts))
         self.ctx.emit("event", {"kind": Event.JOB, "job": job_id, "message": f"job {spec.name!r} loaded"})
         return f"job {job_id} loaded"
 
@@ -106,7 +110,8 @@ class JobRunner:
         journal = self.ctx.journal
         rec = journal.job(job_id)
         doubt = journal.recover(job_id)
-        run = JobRun(rec.id, JobSpec.parse(rec.spec), TileLedger(journal, job_id))
+        spec = JobSpec.parse(rec.spec)
+        run = JobRun(rec.id, spec, TileLedger(journal, job_id), keepouts=list(spec.keepouts))
         if rec.plan:
             run.plan = plan_from_json(rec.plan, f"journal {job_id}")
             run.approved = rec.status in (JobStatus.RUNNING, JobStatus.HELD, JobStatus.SUSPENDED) or any(
@@ -164,10 +169,16 @@ class JobRunner:
             if job.spec.plan is not None:
                 self._timed(Phase.PLAN, self._load_plan_file)
             else:
-                captures = self._timed(Phase.SCAN, self._scan)
-                self._timed(Phase.PLAN, lambda: self._plan(captures))
-        if not job.approved:
+                job.captures = self._timed(Phase.SCAN, self._scan)
+                self._timed(Phase.PLAN, lambda: self._plan(job.captures))
+        while not job.approved:
             self._timed(Phase.APPROVAL, self._await_approval)
+            if job.replan and not job.approved:  # an operator's edit: plan again, from the same captures
+                _log.info("planning again", job=job.id, why=job.replan)
+                job.replan = None
+                if job.captures is None:  # reopened after a restart: the captures are gone
+                    job.captures = self._timed(Phase.SCAN, self._scan)
+                self._timed(Phase.PLAN, lambda: self._plan(job.captures))
         self._timed(Phase.TILES, lambda: self.tiles.run(job, job.ledger, self._tile_done))
         self._checkpoint()
         self.ctx.machine.state_complete(State.EXECUTE)
@@ -232,6 +243,9 @@ class JobRunner:
     def _store_plan(self, plan: Plan, files: dict[str, str]) -> None:
         job = self.job
         assert job is not None
+        if job.plan is not None:
+            job.revision += 1
+        plan = replace(plan, meta={**plan.meta, "revision": job.revision})
         job.plan = plan
         job.plan_files = files
         self.ctx.journal.store_plan(job.id, plan.to_json(), [(t.id, t.pass_) for t in plan.tiles])
@@ -291,7 +305,7 @@ class JobRunner:
         config = self.ctx.config
         prompts = list(job.spec.prompts) if job.spec.prompts else [config.camera.prompt] * len(captures)
         req = PlanRequest(captures=list(captures), config=config, prompts=prompts, out_dir=str(self.job_dir()),
-                          title=f"Plan for job {job.spec.name} ({job.id})")
+                          title=f"Plan for job {job.spec.name} ({job.id})", keepouts=list(job.keepouts))
         machine, shutdown = self.ctx.machine, self.ctx.shutdown
         going = lambda: not shutdown.is_set() and machine.state not in (
             State.STOPPING, State.STOPPED, State.ABORTING, State.ABORTED)
@@ -320,7 +334,7 @@ class JobRunner:
             job.approved = True
             self.ctx.journal.event(job.id, Event.PLAN, "plan approved automatically (plan.approval = auto)",
                                    durable=True)
-        while not job.approved:
+        while not job.approved and not job.replan:
             self._checkpoint()
             if job.rejected:
                 self.set_status(JobStatus.REJECTED, f"plan rejected: {job.rejected}")
@@ -328,7 +342,87 @@ class JobRunner:
                 quiet(self.ctx.machine.command, Command.STOP)
                 raise Interrupted("rejected")
             self.ctx.wait_change(0.2)
-        self.set_status(JobStatus.RUNNING)
+        if job.approved:
+            self.set_status(JobStatus.RUNNING)
+
+    # --- operator edits of a plan waiting for approval ----------------------------------------------------
+    def _editable(self, what: str, revision: int | None = None) -> JobRun:
+        job = self.job
+        if job is None or job.phase != Phase.APPROVAL or job.plan is None:
+            raise CommandRefused(f"{what} refused: no plan is waiting for approval", Refusal.STATE)
+        if revision is not None and revision != job.revision:
+            raise CommandRefused(f"{what} refused: the plan changed since revision {revision} (it is at revision "
+                                 f"{job.revision}): look at it again", Refusal.STATE)
+        return job
+
+    def approve(self, approve: bool, reason: str | None, revision: int | None) -> str:
+        what = "Approve" if approve else "Reject"
+        job = self._editable(what, revision)
+        if job.replan:
+            raise CommandRefused(f"{what} refused: the plan is being made again ({job.replan})", Refusal.STATE)
+        with self.ctx.cv:
+            if approve:
+                job.approved = True
+            else:
+                job.rejected = reason or "rejected by the operator"
+            self.ctx.cv.notify_all()
+        return f"plan revision {job.revision} {'approved' if approve else 'rejected'}"
+
+    def exclude(self, numbers: list[int], operator: str, revision: int | None) -> str:
+        """Leave tiles out of the plan waiting for approval (every pass of each); the plan, its
+        picture and its tile numbers are made again, as a new revision."""
+        from cellctl.planning.outputs import write_plan_files
+        from cellctl.planning.planner import PlanParams, drop_tiles
+
+        job = self._editable("Exclude", revision)
+        tiles = job.plan.tiles
+        bad = [n for n in numbers if not 1 <= n <= len(tiles)]
+        if bad:
+            raise CommandRefused(f"Exclude refused: the plan has no tile #{bad[0]} (#1..#{len(tiles)})", Refusal.NOT_FOUND)
+        ids = {tiles[n - 1].id for n in numbers}
+        if ids == {t.id for t in tiles}:
+            raise CommandRefused("Exclude refused: that would leave no tile (reject the plan instead)", Refusal.INVALID)
+        plan = drop_tiles(job.plan, job.surface, PlanParams.from_config(self.ctx.config),
+                          {i: f"excluded by {operator}" for i in ids})
+        files = write_plan_files(plan, self.job_dir(), self.ctx.config,
+                                 title=f"Plan for job {job.spec.name} ({job.id}), revision {job.revision + 1}")
+        self._store_plan(plan, {**job.plan_files, **{k: str(v) for k, v in files.items()}})
+        labels = ", ".join(f"#{n} ({tiles[n - 1].id})" for n in sorted(set(numbers)))
+        self.ctx.journal.event(job.id, Event.PLAN_EDIT, f"{operator}: tiles {labels} excluded; plan revision {job.revision}",
+                               {"operator": operator, "excluded": sorted(ids), "revision": job.revision}, durable=True)
+        return f"{len(ids)} tile(s) excluded: plan revision {job.revision}, {len(plan.tiles)} tiles to fire"
+
+    def edit_keepouts(self, add: list[dict], remove: list[int], operator: str) -> str:
+        from cellctl.planning.keepout import parse_keepouts
+
+        job = self._editable("Keepout")
+        if job.spec.plan is not None:
+            raise CommandRefused("Keepout refused: a plan file is executed as it was made (plan it again with "
+                                 "cellctl plan --keepout)", Refusal.STATE)
+        bad = [i for i in remove if not 0 <= i < len(job.keepouts)]
+        if bad:
+            raise CommandRefused(f"Keepout refused: the job has no keep-out zone {bad[0]} "
+                                 f"({len(job.keepouts)} zone(s), from 0)", Refusal.NOT_FOUND)
+        zones = [z for i, z in enumerate(job.keepouts) if i not in set(remove)] + list(add)
+        try:
+            parse_keepouts(zones, "keepouts")
+        except PlanError as exc:
+            raise CommandRefused(f"Keepout refused: {exc}", Refusal.INVALID) from None
+        job.keepouts = zones
+        self.ctx.journal.event(job.id, Event.PLAN_EDIT, f"{operator}: {len(add)} keep-out zone(s) added, "
+                               f"{len(remove)} removed; planning again",
+                               {"operator": operator, "add": add, "remove": remove, "keepouts": zones}, durable=True)
+        self.request_replan(f"keep-out zones edited by {operator}")
+        return f"keep-out zones now {len(zones)}: planning again"
+
+    def request_replan(self, why: str) -> str:
+        job = self._editable("Replan")
+        if job.spec.plan is not None:
+            raise CommandRefused("Replan refused: a plan file is executed as it was made", Refusal.STATE)
+        with self.ctx.cv:
+            job.replan = why
+            self.ctx.cv.notify_all()
+        return "planning again"
 
     # --- what is said of it ---------------------------------------------------------------------------------
     def progress(self) -> dict:
