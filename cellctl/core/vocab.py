@@ -165,6 +165,14 @@ DEFAULT_REACTIONS: dict[Cause, Reaction] = {
 """What a trip does unless the config says otherwise; internal errors always abort."""
 
 
+class JobKind(StrEnum):
+    """What a job does: strip a part, or commission the cell."""
+
+    STRIP = "strip"
+    CALIBRATE_CAMERA = "calibrate_camera"  # hand-eye: the camera on the flange, from a ChArUco board
+    CALIBRATE_LASER = "calibrate_laser"  # the focal length and the laser TCP, from marks on a coupon
+
+
 class Phase(StrEnum):
     """Where a job stands inside Execute (and before and after it)."""
 
@@ -176,6 +184,7 @@ class Phase(StrEnum):
     APPROVAL = "approval"
     DECISIONS = "decisions"  # tiles in doubt wait for the operator
     TILES = "tiles"
+    CALIBRATE = "calibrate"  # a calibration run solves what it captured
     COMPLETE = "complete"
     REJECTED = "rejected"
 
@@ -240,6 +249,7 @@ class Event(StrEnum):
     COMMAND = "command"
     FAULT = "fault"
     STANDOFF = "standoff"  # a tile's measured standoff and tilt, and what was done about them
+    CALIBRATION = "calibration"  # a calibration run's poses, captures and result
     NOTE = "note"
     ERROR = "error"
     STOP = "stop"

@@ -49,6 +49,7 @@ class Tile:
     focus_error: float = 0.0  # worst distance of the tile's part area from the focal plane
     area: float = 0.0  # part area the tile ablates, m^2
     raster_area: float = 0.0  # area the head rasters per pass, in the tile's plane, m^2 (0: not recorded)
+    power: float | None = None  # fraction of the source's power for this tile (None: the job's setting)
 
     def pattern(self) -> TilePattern:
         return TilePattern(size=self.size, clip=self.clip)
@@ -106,6 +107,8 @@ class Plan:
             }
             if t.raster_area:
                 d["raster_area"] = _r(t.raster_area, 9)
+            if t.power is not None:
+                d["power"] = _r(t.power, 6)
             if t.clip is not None:
                 d["clip"] = [_rl(p) for p in t.clip]
             tiles.append(d)
@@ -157,6 +160,15 @@ def _num(x: Any, where: str, positive: bool = False) -> float:
     if positive and x <= 0:
         raise PlanError(f"{where}: must be > 0, got {x!r}")
     return float(x)
+
+
+def _power(x: Any, where: str) -> float | None:
+    if x is None:
+        return None
+    v = _num(x, where, positive=True)
+    if v > 1.0:
+        raise PlanError(f"{where}: a fraction of the source's power, at most 1, got {x!r}")
+    return v
 
 
 def _vec(x: Any, n: int, where: str) -> tuple[float, ...]:
@@ -212,6 +224,7 @@ def plan_from_json(data: Any, source: str = "plan.json") -> Plan:
             clip=clip, focus_offset=_num(t.get("focus_offset", 0.0), f"{w}.focus_offset"),  # type: ignore[arg-type]
             focus_error=_num(t.get("focus_error", 0.0), f"{w}.focus_error"), area=_num(t.get("area", 0.0), f"{w}.area"),
             raster_area=_num(t.get("raster_area", 0.0), f"{w}.raster_area"),
+            power=_power(t.get("power"), f"{w}.power"),
         ))
     rejected = tuple(
         Rejected(str(_need(r, "id", f"{source}: rejected")), str(r.get("reason", "")),

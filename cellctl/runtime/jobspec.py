@@ -9,7 +9,7 @@ from typing import Annotated, Any
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from cellctl.core.errors import CommandRefused, PlanError
-from cellctl.core.vocab import Refusal
+from cellctl.core.vocab import JobKind, Refusal
 
 Pixel = Annotated[int, Field(ge=0, le=100_000)]
 Path = Annotated[str, Field(min_length=1, max_length=4096)]
@@ -22,6 +22,7 @@ class JobSpec(BaseModel):
     model_config = ConfigDict(extra="forbid", strict=True, frozen=True)
 
     name: str = Field("job", min_length=1, max_length=200)
+    kind: JobKind = Field(JobKind.STRIP, strict=False, description="strip a part (the default), or calibrate the camera or the laser")
     captures: tuple[Path, ...] = Field(
         (), max_length=64, description="capture folders or recordings on the cell PC instead of scanning; empty: scan")
     prompts: tuple[Annotated[list[Pixel], Field(min_length=2, max_length=2)], ...] | None = Field(
@@ -48,6 +49,8 @@ class JobSpec(BaseModel):
     def _one_source(self) -> JobSpec:
         if self.plan is not None and self.captures:
             raise ValueError("give either captures or a plan, not both")
+        if self.kind != JobKind.STRIP and (self.plan is not None or self.captures or self.keepouts):
+            raise ValueError(f"a {self.kind} job takes no captures, plan or keepouts: it plans its own run")
         if self.plan is not None and self.keepouts:
             raise ValueError("keepouts are planned around: a plan file has its own (plan it with cellctl plan --keepout)")
         return self

@@ -159,9 +159,11 @@ class Commands:
         if not isinstance(job_id, str):
             raise CommandRefused("resume: needs 'job', the id of a job in the journal", Refusal.INVALID)
         try:
-            self.jobs.reopen(job_id)
+            reopened = self.jobs.reopen(job_id)
         except CellError as exc:
             raise CommandRefused(f"Resume refused: {exc}", Refusal.NOT_FOUND) from None
+        if not reopened:
+            raise CommandRefused(f"Resume refused: job {job_id} is a calibration run: start a new one", Refusal.STATE)
         return f"job {job_id} reopened at phase {self.jobs.job.phase}"
 
     def _decide(self, args: dict) -> str:

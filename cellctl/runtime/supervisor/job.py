@@ -14,10 +14,11 @@ import structlog
 
 from cellctl.core import geometry
 from cellctl.core.errors import CaptureError, CommandRefused, DeviceTimeout, PlanError
-from cellctl.core.vocab import Cause, Command, Event, JobStatus, Phase, Refusal, State, TileState
+from cellctl.core.vocab import Cause, Command, Event, JobKind, JobStatus, Phase, Refusal, State, TileState
 from cellctl.planning.plan import Plan, load_plan, plan_from_json
 from cellctl.runtime.jobspec import JobSpec
 from cellctl.runtime.ledger import TileLedger
+from cellctl.runtime.supervisor.calibrate import CalibrationRuns
 from cellctl.runtime.supervisor.context import CellContext
 from cellctl.runtime.supervisor.devices import quiet
 from cellctl.runtime.supervisor.reporting import Fault, Interrupted
@@ -44,6 +45,9 @@ class JobRun:
     keepouts: list[dict] = field(default_factory=list)  # the zones the next plan honours (the spec's, as edited)
     revision: int = 0  # counts the plans an operator was shown: approve and exclude name the one they saw
     replan: str | None = None  # why the plan waiting for approval is to be made again
+    run: dict | None = None  # a calibration run's poses or marks, as the operator approves them
+    fired_poses: dict[int, tuple] = field(default_factory=dict)  # tile number -> the pose it fired from
+    result: dict | None = None  # what a calibration run wrote
     phase: Phase = Phase.LOADED
     phase_times: dict[str, float] = field(default_factory=dict)
     started: float | None = None
@@ -62,6 +66,7 @@ class JobRunner:
         self.planner = planner  # PlanWorker
         self._resolve = resolve
         self.job: JobRun | None = None
+        self.calibration = CalibrationRuns(ctx, self, tiles, loaded.base_dir)
 
     # --- what the acting states tell the job ------------------------------------------------------------
     def started(self) -> None:
@@ -106,11 +111,15 @@ class JobRunner:
         if unfinished:
             self.reopen(unfinished[0].id)
 
-    def reopen(self, job_id: str) -> None:
+    def reopen(self, job_id: str) -> bool:
+        """Make the journal's job ``job_id`` the cell's job again; False for one that is not resumed."""
         journal = self.ctx.journal
         rec = journal.job(job_id)
         doubt = journal.recover(job_id)
         spec = JobSpec.parse(rec.spec)
+        if spec.kind != JobKind.STRIP:  # its captures and approval were for a cell that has since restarted
+            journal.set_status(job_id, JobStatus.STOPPED, f"{spec.kind} run not resumed after a restart: start it again")
+            return False
         run = JobRun(rec.id, spec, TileLedger(journal, job_id), keepouts=list(spec.keepouts))
         if rec.plan:
             run.plan = plan_from_json(rec.plan, f"journal {job_id}")
@@ -122,6 +131,7 @@ class JobRunner:
                       durable=True)
         _log.info("job reopened", job=job_id, in_doubt=doubt, phase=run.phase)
         self.ctx.emit("event", {"kind": Event.JOB, "job": job_id, "message": "job reopened", "in_doubt": doubt})
+        return True
 
     def why_no_start(self) -> str | None:
         """Why Start has no job to run, in words that say what to do next; None when it has one."""
@@ -148,7 +158,7 @@ class JobRunner:
         self.ctx.journal.event(self.job.id, Event.PHASE, f"phase {name}")
         self.ctx.emit("progress", self.progress())
 
-    def _timed(self, name: Phase, fn: Callable[[], Any]) -> Any:
+    def timed(self, name: Phase, fn: Callable[[], Any]) -> Any:
         self.phase(name)
         t0 = time.perf_counter()
         try:
@@ -164,22 +174,29 @@ class JobRunner:
             raise Fault(Cause.INTERNAL_ERROR, "Execute without a job")
         self._checkpoint()
         self.set_status(JobStatus.RUNNING if job.approved else JobStatus.SCANNING)
+        if job.spec.kind != JobKind.STRIP:
+            self.timed(Phase.INTERLOCKS, self._check_interlocks)
+            run = self.calibration.camera if job.spec.kind == JobKind.CALIBRATE_CAMERA else self.calibration.laser
+            run(job, self._checkpoint)
+            self._checkpoint()
+            self.ctx.machine.state_complete(State.EXECUTE)
+            return
         if job.plan is None:
-            self._timed(Phase.INTERLOCKS, self._check_interlocks)
+            self.timed(Phase.INTERLOCKS, self._check_interlocks)
             if job.spec.plan is not None:
-                self._timed(Phase.PLAN, self._load_plan_file)
+                self.timed(Phase.PLAN, self._load_plan_file)
             else:
-                job.captures = self._timed(Phase.SCAN, self._scan)
-                self._timed(Phase.PLAN, lambda: self._plan(job.captures))
+                job.captures = self.timed(Phase.SCAN, self._scan)
+                self.timed(Phase.PLAN, lambda: self._plan(job.captures))
         while not job.approved:
-            self._timed(Phase.APPROVAL, self._await_approval)
+            self.timed(Phase.APPROVAL, self._await_approval)
             if job.replan and not job.approved:  # an operator's edit: plan again, from the same captures
                 _log.info("planning again", job=job.id, why=job.replan)
                 job.replan = None
                 if job.captures is None:  # reopened after a restart: the captures are gone
-                    job.captures = self._timed(Phase.SCAN, self._scan)
-                self._timed(Phase.PLAN, lambda: self._plan(job.captures))
-        self._timed(Phase.TILES, lambda: self.tiles.run(job, job.ledger, self._tile_done))
+                    job.captures = self.timed(Phase.SCAN, self._scan)
+                self.timed(Phase.PLAN, lambda: self._plan(job.captures))
+        self.timed(Phase.TILES, lambda: self.tiles.run(job, job.ledger, self._tile_done))
         self._checkpoint()
         self.ctx.machine.state_complete(State.EXECUTE)
 
@@ -222,13 +239,13 @@ class JobRunner:
         try:
             plan = self.check_plan_file(job.spec.plan, reach=True)
         except CommandRefused as exc:
-            self._refuse_plan(str(exc).removeprefix("Load refused: "))
+            self.refuse(str(exc).removeprefix("Load refused: "))
         # the operator approves it on its picture, numbered as the journal will number its tiles
         files = write_plan_files(plan, self.job_dir(), self.ctx.config,
                                  title=f"Plan file {Path(job.spec.plan).name} for job {job.spec.name} ({job.id})")
         self._store_plan(plan, {"source": str(self._resolve(job.spec.plan)), **{k: str(v) for k, v in files.items()}})
 
-    def _refuse_plan(self, why: str) -> None:
+    def refuse(self, why: str) -> None:
         job = self.job
         assert job is not None
         job.rejected = why
@@ -318,10 +335,41 @@ class JobRunner:
         except PlanningInterrupted:
             raise Interrupted("planning interrupted") from None
         except (PlanError, CaptureError) as exc:
-            self._refuse_plan(str(exc))
+            self.refuse(str(exc))
         job.surface = result.surface
         self._store_plan(plan, result.files)
         _log.info("plan stored", job=job.id, tiles=len(plan.tiles), seconds=round(result.seconds, 2))
+
+    # --- what a calibration run asks of the job ------------------------------------------------------------
+    def offer_run(self, job: JobRun, run: dict, summary: str) -> None:
+        """A calibration run's poses, listed for the operator's approval before the robot moves."""
+        import json
+
+        folder = self.job_dir()
+        folder.mkdir(parents=True, exist_ok=True)
+        path = folder / "calibration-run.json"
+        path.write_text(json.dumps(run, indent=1))
+        job.run = run
+        job.plan_files = {"run": str(path)}
+        self.ctx.journal.event(job.id, Event.CALIBRATION, f"{summary}: waiting for approval", run, durable=True)
+        self.set_status(JobStatus.AWAITING_APPROVAL)
+        self.ctx.emit("plan", {"job": job.id, "run": run, "files": job.plan_files})
+
+    def store_run_plan(self, plan: Plan, summary: str) -> None:
+        """A calibration run that fires (the laser's marks): its marks are the plan's tiles."""
+        from cellctl.planning.outputs import write_plan_files
+
+        job = self.job
+        assert job is not None
+        files = write_plan_files(plan, self.job_dir(), self.ctx.config, title=f"{summary} ({job.id})")
+        job.run = {"kind": "laser", "marks": len(plan.tiles)}
+        self._store_plan(plan, {k: str(v) for k, v in files.items()})
+        self.ctx.journal.event(job.id, Event.CALIBRATION, f"{summary}: waiting for approval",
+                               {"marks": [t.id for t in plan.tiles]}, durable=True)
+
+    def await_approval_of_run(self, job: JobRun) -> None:
+        if not job.approved:
+            self.timed(Phase.APPROVAL, self._await_approval)
 
     def job_dir(self) -> Path:
         assert self.job is not None
@@ -348,8 +396,11 @@ class JobRunner:
     # --- operator edits of a plan waiting for approval ----------------------------------------------------
     def _editable(self, what: str, revision: int | None = None) -> JobRun:
         job = self.job
-        if job is None or job.phase != Phase.APPROVAL or job.plan is None:
+        if job is None or job.phase != Phase.APPROVAL or (job.plan is None and job.run is None):
             raise CommandRefused(f"{what} refused: no plan is waiting for approval", Refusal.STATE)
+        if job.spec.kind != JobKind.STRIP and what not in ("Approve", "Reject"):
+            raise CommandRefused(f"{what} refused: a {job.spec.kind} run is approved or rejected as planned",
+                                 Refusal.STATE)
         if revision is not None and revision != job.revision:
             raise CommandRefused(f"{what} refused: the plan changed since revision {revision} (it is at revision "
                                  f"{job.revision}): look at it again", Refusal.STATE)

@@ -37,11 +37,15 @@ class TileExecutor:
         self._checkpoint = checkpoint
         self._phase = phase
         self.standoff = StandoffStep(ctx)
+        self._with_standoff = True
         self.current: int | None = None  # the tile being moved to, fired or finished, by its number
 
     # --- the tile loop ------------------------------------------------------------------------------
-    def run(self, job, ledger: TileLedger, on_done: Callable[[float], None]) -> None:
-        """Every tile not done or skipped, in order; tiles in doubt wait for the operator."""
+    def run(self, job, ledger: TileLedger, on_done: Callable[[float], None], standoff: bool = True) -> None:
+        """Every tile not done or skipped, in order; tiles in doubt wait for the operator. Without
+        ``standoff`` (calibration marks, fired at standoffs around focus on purpose) the distance
+        sensors are not asked."""
+        self._with_standoff = standoff
         self.await_decisions(job, ledger)
         self._phase(Phase.TILES)
         self._checkpoint()
@@ -98,10 +102,11 @@ class TileExecutor:
         ledger.set(number, T.MOVING)
         try:
             self.move_and_settle(tile.pose)
-            pose = self._standoff(job, ledger, number, tile) if self.standoff.enabled else tile.pose
+            checked = self.standoff.enabled and self._with_standoff
+            pose = self._standoff(job, ledger, number, tile) if checked else tile.pose
             ledger.set(number, T.SETTLED)
             d.laser.load_pattern(tile.pattern())
-            d.laser_source.set_power(ctx.config.laser.power)
+            d.laser_source.set_power(tile.power if tile.power is not None else ctx.config.laser.power)
             blocked = self.gate(pose)  # reads devices: a lost link raises here
         except BaseException:
             quiet(ledger.set, number, T.PLANNED)
@@ -150,6 +155,7 @@ class TileExecutor:
                 self.in_doubt(job, ledger, number, f"the tile did not finish: {type(exc).__name__}: {exc}")
             raise
         ledger.set(number, T.DONE, f"tile #{number} ({tile.id}) done")
+        job.fired_poses[number] = tuple(pose)
         d.laser.emission_off()
         d.laser_source.emission_off()
         return True
