@@ -1,4 +1,4 @@
-"""`cellctl` command line: sim | plan | run | ctl | status | config | journal | fake."""
+"""`cellctl` command line: sim | plan | run | ctl | status | hmi | report | config | journal | fake."""
 
 from __future__ import annotations
 
@@ -388,6 +388,10 @@ def build_parser() -> argparse.ArgumentParser:
     pj.add_argument("--journal", default=None, help="journal file (default: the config's journal.path)")
     pj.add_argument("--limit", type=int, default=30)
     pj.set_defaults(handler=cmd_journal_show)
+    from cellctl.quality import cli as quality_cli
+
+    quality_cli.register_journal(jsub)
+    quality_cli.register(sub)
 
     p = sub.add_parser("config", help="validate and print a cell config")
     csub = p.add_subparsers(dest="config_command", required=True)

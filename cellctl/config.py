@@ -216,6 +216,11 @@ class JournalSection(Section):
     path: str = "journal.sqlite"  # relative paths live in the state directory
 
 
+class JobSection(Section):
+    # job spec fields a load must carry on this cell, for its quality records (cellctl report)
+    require: tuple[Literal["work_order", "part_serial", "notes"], ...] = ()
+
+
 class SimSection(Section):
     time_scale: float = Field(1.0, ge=0)  # 0 = no waiting at all, 0.1 = ten times faster
     scene: str = "bent_coupon"
@@ -272,6 +277,7 @@ class CellConfig(Section):
     limits: LimitsSection
     interlocks: InterlocksSection = InterlocksSection()
     journal: JournalSection = JournalSection()
+    job: JobSection = JobSection()
     sim: SimSection = SimSection()
     log: LogSection = LogSection()
     hmi: HmiSection = HmiSection()

@@ -43,6 +43,7 @@ class Daemon:
         self.supervisor = None
         self.hmi = None
         self.journal: Journal | None = None
+        self.records = None  # cellctl.quality.write.RecordWriter: a job's record when it ends
         self.servers: list[Any] = []
         self._devices_up = False
 
@@ -85,10 +86,15 @@ class Daemon:
         from cellctl.sim import is_simulated, start_servers
         from cellctl.supervisor import Supervisor
 
+        from cellctl.quality.write import RecordWriter, record_software
+
         path = self.loaded.journal_path()
         self.journal = Journal(path)
+        record_software(self.journal, self.loaded)  # what ran the jobs from here on, for their records
         time_scale = self.config.sim.time_scale if is_simulated(self.loaded) else 1.0
         self.supervisor = Supervisor(self.loaded, self.journal, time_scale=time_scale, shared={})
+        sup = self.supervisor
+        self.records = RecordWriter(self.journal, lambda job: sup.out_dir if sup.flat_out else sup.out_dir / job)
         self.supervisor.subscribe(self._on_supervisor)
         self.servers = start_servers(self.supervisor)
         self.supervisor.start()
@@ -103,6 +109,10 @@ class Daemon:
     def _on_supervisor(self, kind: str, data: dict) -> None:
         if kind in ("state", "progress") or (kind == "event" and data.get("command") == "mode"):
             self._status_dirty.set()  # sent from the main loop: no socket work on supervisor threads
+        if kind == "state" and data.get("state") in ("Complete", "Stopped", "Aborted") and self.records is not None:
+            job = self.supervisor.job if self.supervisor is not None else None
+            if job is not None:
+                self.records.job_ended(job.id)  # written on its own thread if the job has ended
 
     def _status_text(self) -> str:
         sup = self.supervisor
@@ -172,6 +182,9 @@ class Daemon:
 
             _step("simulators stop", stop_servers, self.servers)
             self.servers = []
+        if self.records is not None:
+            _step("quality records", self.records.close)
+            self.records = None
         if self.journal is not None:
             _step("journal close", self.journal.close)
         _log.info("cellctl stopped", reason=reason)

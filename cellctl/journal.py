@@ -9,10 +9,17 @@ COMMIT returns); only a power loss can take back a commit that was not synced. `
 job status changes, faults and operator commands are synced (``synchronous=FULL``); ``done`` is not:
 a power loss can at worst turn the last done tile back into firing, that is in doubt, the safe side,
 and the next synced commit (the next tile's ``firing``) syncs it along with everything before it.
+
+Every history entry (the events table) carries the SHA-256 of the entry before it and its own
+(cellctl/chain.py), written in the same transaction as the entry, so the durable and the WAL paths
+chain alike; ``meta.chain_head`` keeps the last entry's id and hash. A journal written before the
+chain (schema 1) is migrated when opened: the chain starts at a marked entry that holds a digest of
+every entry before it. `cellctl journal verify` checks the chain end to end.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import secrets
 import sqlite3
@@ -20,11 +27,12 @@ import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterable, Iterator
+from typing import Any, Iterable, Iterator, NamedTuple
 
+from cellctl import chain
 from drivers.base import CellError
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # 2: the events table is hash-chained (prev_hash, hash)
 
 TILE_STATES = ("planned", "moving", "settled", "firing", "done", "in_doubt", "skipped")
 ACTIVE_JOB_STATUSES = ("loaded", "scanning", "planning", "awaiting_approval", "running", "held", "suspended")
@@ -59,7 +67,9 @@ CREATE TABLE IF NOT EXISTS events (
     ts REAL NOT NULL,
     kind TEXT NOT NULL,
     message TEXT NOT NULL,
-    data TEXT
+    data TEXT,
+    prev_hash TEXT,
+    hash TEXT
 );
 CREATE INDEX IF NOT EXISTS events_job ON events(job_id, id);
 """
@@ -120,11 +130,40 @@ class Journal:
             row = self._db.execute("SELECT value FROM meta WHERE key='schema'").fetchone()
         except sqlite3.DatabaseError as exc:
             raise JournalError(f"{self.path}: cannot open the journal: {exc}") from None
+        self._lock = threading.Lock()
         if row is None:
             self._db.execute("INSERT INTO meta VALUES ('schema', ?)", (str(SCHEMA_VERSION),))
+        elif int(row[0]) == 1:
+            self._migrate_v1()
         elif int(row[0]) != SCHEMA_VERSION:
             raise JournalError(f"{self.path}: journal schema {row[0]}, this cellctl reads {SCHEMA_VERSION}")
-        self._lock = threading.Lock()
+
+    def _migrate_v1(self) -> None:
+        """Schema 1 had no chain: add the columns and start the chain at a marked entry whose data
+        holds a digest of every entry before it, so those are covered from here on as well."""
+        with self._lock:
+            self._db.execute("PRAGMA synchronous=FULL")
+            try:
+                self._db.execute("BEGIN IMMEDIATE")
+                cols = {r[1] for r in self._db.execute("PRAGMA table_info(events)")}
+                for col in ("prev_hash", "hash"):
+                    if col not in cols:
+                        self._db.execute(f"ALTER TABLE events ADD COLUMN {col} TEXT")
+                old = [chain.Entry(*r) for r in self._db.execute(
+                    "SELECT id, job_id, ts, kind, message, data FROM events ORDER BY id")]
+                data = json.dumps({"earlier": len(old), "earlier_digest": chain.legacy_digest(old),
+                                   "from_schema": 1})
+                self._insert_event(_Ev(None, time.time(), chain.CHAIN_KIND,
+                                       f"hash chain starts here; {len(old)} earlier entries covered by their digest",
+                                       data), (0, chain.GENESIS))
+                self._db.execute("UPDATE meta SET value=? WHERE key='schema'", (str(SCHEMA_VERSION),))
+                self._db.execute("COMMIT")
+            except BaseException:
+                if self._db.in_transaction:
+                    self._db.execute("ROLLBACK")
+                raise
+            finally:
+                self._db.execute("PRAGMA synchronous=NORMAL")
 
     def close(self) -> None:
         with self._lock:
@@ -135,14 +174,42 @@ class Journal:
             self._db.close()
 
     # --- writing ---------------------------------------------------------------------------------
-    def _write(self, statements: Iterable[tuple[str, tuple]], durable: bool = False) -> None:
+    def _head(self) -> tuple[int, str]:
+        """(id, hash) of the last entry, inside the writing transaction (so no other writer is between)."""
+        row = self._db.execute("SELECT id, hash FROM events ORDER BY id DESC LIMIT 1").fetchone()
+        if row is None:
+            return 0, chain.GENESIS
+        if row[1] is None:
+            raise JournalError(f"{self.path}: entry {row[0]} carries no hash: the chain is broken "
+                               "(run `cellctl journal verify`)")
+        return row[0], row[1]
+
+    def _insert_event(self, ev: "_Ev", head: tuple[int, str]) -> tuple[int, str]:
+        h = chain.entry_hash(head[1], ev.job_id, ev.ts, ev.kind, ev.message, ev.data)
+        cur = self._db.execute(
+            "INSERT INTO events (job_id, ts, kind, message, data, prev_hash, hash) VALUES (?,?,?,?,?,?,?)",
+            (ev.job_id, float(ev.ts), ev.kind, ev.message, ev.data, head[1], h))
+        new = (int(cur.lastrowid), h)
+        self._db.execute("INSERT OR REPLACE INTO meta VALUES ('chain_head', ?)", (json.dumps(list(new)),))
+        return new
+
+    def chain_head(self) -> tuple[int, str] | None:
+        """(id, hash) of the journal's last entry: what a quality record quotes."""
+        rows = self._rows("SELECT id, hash FROM events ORDER BY id DESC LIMIT 1")
+        return (rows[0][0], rows[0][1]) if rows else None
+
+    def _write(self, statements: Iterable["tuple[str, tuple] | _Ev"], durable: bool = False) -> None:
         with self._lock:
             if durable:
                 self._db.execute("PRAGMA synchronous=FULL")
             try:
                 self._db.execute("BEGIN IMMEDIATE")
-                for sql, args in statements:
-                    self._db.execute(sql, args)
+                head = None
+                for st in statements:
+                    if isinstance(st, _Ev):
+                        head = self._insert_event(st, head or self._head())
+                    else:
+                        self._db.execute(*st)
                 self._db.execute("COMMIT")
             except BaseException:
                 if self._db.in_transaction:
@@ -180,10 +247,12 @@ class Journal:
         )
 
     def store_plan(self, job_id: str, plan: dict[str, Any], tiles: list[tuple[str, int]]) -> None:
-        """Keep the plan and one 'planned' row per (tile id, pass), in execution order."""
+        """Keep the plan and one 'planned' row per (tile id, pass), in execution order; the history
+        entry carries the stored plan's SHA-256, so the chain covers the plan too."""
         now = time.time()
-        statements: list[tuple[str, tuple]] = [
-            ("UPDATE jobs SET plan=?, updated=? WHERE id=?", (json.dumps(plan), now, job_id)),
+        plan_text = json.dumps(plan)
+        statements: list[Any] = [
+            ("UPDATE jobs SET plan=?, updated=? WHERE id=?", (plan_text, now, job_id)),
             ("DELETE FROM tiles WHERE job_id=?", (job_id,)),
         ]
         statements += [
@@ -191,7 +260,8 @@ class Journal:
              (job_id, seq, tile_id, pass_, "planned", now))
             for seq, (tile_id, pass_) in enumerate(tiles)
         ]
-        statements.append(_event_sql(job_id, now, "plan", f"plan stored: {len(tiles)} tiles", None))
+        statements.append(_event_sql(job_id, now, "plan", f"plan stored: {len(tiles)} tiles",
+                                     {"plan_sha256": hashlib.sha256(plan_text.encode()).hexdigest()}))
         self._write(statements, durable=True)
 
     def store_report(self, job_id: str, report: dict[str, Any]) -> None:
@@ -232,7 +302,7 @@ class Journal:
             ).fetchall()
         doubt = [r[0] for r in rows]
         now = time.time()
-        statements: list[tuple[str, tuple]] = [
+        statements: list[Any] = [
             ("UPDATE tiles SET state='in_doubt', updated=? WHERE job_id=? AND state='firing'", (now, job_id)),
             ("UPDATE tiles SET state='planned', updated=? WHERE job_id=? AND state IN ('moving','settled')",
              (now, job_id)),
@@ -282,6 +352,21 @@ class Journal:
             raise JournalError(f"job {job_id} has no tile #{seq}")
         return rows[0][0]
 
+    def history(self, job_id: str | None = None, kind: str | None = None) -> list[chain.Entry]:
+        """History entries as stored, with their hashes: one job's (``job_id``), or every job's and
+        none's of one ``kind``."""
+        sql = "SELECT id, job_id, ts, kind, message, data, prev_hash, hash FROM events"
+        where, args = [], []
+        if job_id is not None:
+            where.append("job_id=?")
+            args.append(job_id)
+        if kind is not None:
+            where.append("kind=?")
+            args.append(kind)
+        if where:
+            sql += " WHERE " + " AND ".join(where)
+        return [chain.Entry(*r) for r in self._rows(sql + " ORDER BY id", tuple(args))]
+
     def tile_counts(self, job_id: str) -> dict[str, int]:
         rows = self._rows("SELECT state, COUNT(*) FROM tiles WHERE job_id=? GROUP BY state", (job_id,))
         return {state: n for state, n in rows}
@@ -298,8 +383,90 @@ class Journal:
             yield EventRecord(r[0], r[1], r[2], r[3], r[4], json.loads(r[5]) if r[5] else None)
 
 
-def _event_sql(job_id: str | None, ts: float, kind: str, message: str, data: dict[str, Any] | None) -> tuple[str, tuple]:
-    return (
-        "INSERT INTO events (job_id, ts, kind, message, data) VALUES (?,?,?,?,?)",
-        (job_id, ts, kind, message, json.dumps(data, default=str) if data is not None else None),
-    )
+class _Ev(NamedTuple):
+    """One history entry to insert; _write chains it to the one before."""
+
+    job_id: str | None
+    ts: float
+    kind: str
+    message: str
+    data: str | None
+
+
+def _event_sql(job_id: str | None, ts: float, kind: str, message: str, data: dict[str, Any] | None) -> _Ev:
+    return _Ev(job_id, float(ts), kind, message, json.dumps(data, default=str) if data is not None else None)
+
+
+# --- verifying -------------------------------------------------------------------------------------
+
+def verify_journal(path: str | Path) -> chain.Verdict:
+    """Check a journal file end to end without writing to it: the hash chain over every history
+    entry, its recorded head, each job's stored plan against the hash its history recorded, and
+    each tile's state in the tiles table against its last state in the history."""
+    path = Path(path)
+    if not path.is_file():
+        raise JournalError(f"{path}: no journal here")
+    try:
+        db = sqlite3.connect(f"file:{path}?mode=ro", uri=True, timeout=10)
+    except sqlite3.Error as exc:
+        raise JournalError(f"{path}: cannot open the journal: {exc}") from None
+    try:
+        cols = {r[1] for r in db.execute("PRAGMA table_info(events)")}
+        if not cols:
+            raise JournalError(f"{path}: not a cellctl journal (no events table)")
+        hashed = "hash" in cols
+        rows = db.execute(f"SELECT id, job_id, ts, kind, message, data{', prev_hash, hash' if hashed else ''} "
+                          "FROM events ORDER BY id").fetchall()
+        entries = [chain.Entry(*r) for r in rows]
+        head_row = db.execute("SELECT value FROM meta WHERE key='chain_head'").fetchone()
+        recorded = tuple(json.loads(head_row[0])) if head_row else None
+        verdict = chain.verify(entries, recorded)  # type: ignore[arg-type]
+        if not verdict.ok:
+            return verdict
+        problem = _check_tables(db, entries)
+        if problem:
+            return chain.Verdict(False, verdict.entries, verdict.chained, verdict.first_chained, verdict.head,
+                                 problem[1], problem[0])
+        return verdict
+    except sqlite3.DatabaseError as exc:
+        raise JournalError(f"{path}: cannot read the journal: {exc}") from None
+    finally:
+        db.close()
+
+
+_QUIET_TILE_STATES = ("planned", "moving", "settled")  # states the history records only sometimes
+
+
+def _check_tables(db: sqlite3.Connection, entries: list[chain.Entry]) -> tuple[int | None, str] | None:
+    """(entry id, why) where the mutable tables disagree with the chained history, or None."""
+    plan_hash: dict[str, tuple[int, str]] = {}
+    last_tile: dict[tuple[str, int], tuple[int, str]] = {}
+    for e in entries:
+        if not e.job_id or not e.data:
+            continue
+        try:
+            data = json.loads(e.data)
+        except json.JSONDecodeError:
+            continue
+        if not isinstance(data, dict):
+            continue
+        if e.kind == "plan" and "plan_sha256" in data:
+            plan_hash[e.job_id] = (e.id, data["plan_sha256"])
+            for key in [k for k in last_tile if k[0] == e.job_id]:
+                del last_tile[key]  # a new plan replaces the tile rows
+        elif e.kind == "tile" and isinstance(data.get("seq"), int) and isinstance(data.get("state"), str):
+            last_tile[(e.job_id, data["seq"])] = (e.id, data["state"])
+    for job_id, plan in db.execute("SELECT id, plan FROM jobs WHERE plan IS NOT NULL"):
+        rec = plan_hash.get(job_id)
+        if rec is not None and hashlib.sha256(plan.encode()).hexdigest() != rec[1]:
+            return rec[0], f"job {job_id}: its stored plan does not match the hash entry {rec[0]} recorded (altered)"
+    for job_id, seq, state in db.execute("SELECT job_id, seq, state FROM tiles ORDER BY job_id, seq"):
+        rec = last_tile.get((job_id, seq))
+        if rec is None:
+            continue
+        expected = rec[1]
+        ok = state == expected or (expected == "planned" and state in _QUIET_TILE_STATES)
+        if not ok:
+            return rec[0], (f"job {job_id} tile #{seq} is {state!r} in the tiles table but {expected!r} in the "
+                            f"history (entry {rec[0]}): the table was altered")
+    return None

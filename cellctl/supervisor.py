@@ -108,12 +108,19 @@ class JobSpec:
     captures: tuple[str, ...] = ()  # capture folders or recordings instead of scanning with the camera
     prompts: tuple[tuple[int, int], ...] | None = None
     plan: str | None = None  # a plan.json to execute instead of scanning and planning
+    # the part's quality record (cellctl/quality): which work order, which part, what the operator noted
+    work_order: str | None = None
+    part_serial: str | None = None
+    notes: str | None = None
 
     def to_dict(self) -> dict:
         d = {"name": self.name, "captures": list(self.captures),
              "prompts": [list(p) for p in self.prompts] if self.prompts else None}
         if self.plan is not None:
             d["plan"] = self.plan
+        for k in QUALITY_FIELDS:
+            if getattr(self, k) is not None:
+                d[k] = getattr(self, k)
         return d
 
     @classmethod
@@ -122,7 +129,7 @@ class JobSpec:
             return cls()
         if not isinstance(d, dict):
             raise CommandRefused("job: must be an object with name, captures, prompts, plan")
-        unknown = set(d) - {"name", "captures", "prompts", "plan"}
+        unknown = set(d) - {"name", "captures", "prompts", "plan", *QUALITY_FIELDS}
         if unknown:
             raise CommandRefused(f"job: unknown key {sorted(unknown)[0]!r}")
         name = d.get("name", "job")
@@ -143,7 +150,16 @@ class JobSpec:
             raise CommandRefused("job.plan: must be the path of a plan.json")
         if plan is not None and caps:
             raise CommandRefused("job: give either captures or a plan, not both")
-        return cls(name=name, captures=tuple(caps), prompts=prompts, plan=plan)
+        quality = {}
+        for k, limit in QUALITY_FIELDS.items():
+            v = d.get(k)
+            if v is not None and (not isinstance(v, str) or not v.strip() or len(v) > limit):
+                raise CommandRefused(f"job.{k}: must be non-empty text of at most {limit} characters")
+            quality[k] = v.strip() if isinstance(v, str) else None
+        return cls(name=name, captures=tuple(caps), prompts=prompts, plan=plan, **quality)
+
+
+QUALITY_FIELDS = {"work_order": 100, "part_serial": 100, "notes": 4000}  # job spec field -> most characters
 
 
 @dataclass
@@ -598,12 +614,15 @@ class Supervisor:
     def _cmd_load(self, args: dict) -> str:
         self._require_state("Load", {State.IDLE, State.STOPPED, State.COMPLETE, State.ABORTED})
         spec = JobSpec.from_dict(args.get("job", {k: v for k, v in args.items()
-                                                  if k in ("name", "captures", "prompts", "plan")}))
+                                                  if k in ("name", "captures", "prompts", "plan", *QUALITY_FIELDS)}))
         for c in spec.captures:
             if not self.ctx.resolve(c).exists():
                 raise CommandRefused(f"Load refused: capture {c!r} does not exist")
         if spec.plan is not None and not self.ctx.resolve(spec.plan).is_file():
             raise CommandRefused(f"Load refused: plan {spec.plan!r} does not exist")
+        missing = [k for k in self.config.job.require if not getattr(spec, k)]
+        if missing:
+            raise CommandRefused(f"Load refused: job.{missing[0]} is required on this cell ([job] require)")
         if self.job is not None and self.job.phase not in ("complete", "rejected"):
             self.journal.set_status(self.job.id, "stopped", f"job replaced by a new job {spec.name!r}")
         job_id = self.journal.create_job(self.config.cell.id, spec.name, spec.to_dict())

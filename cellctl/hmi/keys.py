@@ -64,6 +64,10 @@ class CellKeys:
     def events(self) -> str:
         return f"{self.root}/events"
 
+    @property
+    def interlocks(self) -> str:  # the interlock inputs and the laser enable, on every change
+        return f"{self.root}/interlocks"
+
     # liveliness
     @property
     def alive(self) -> str:

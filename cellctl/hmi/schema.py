@@ -49,6 +49,10 @@ class JobArgs(_Strict):
         description="capture folders or recordings on the cell PC instead of scanning; empty: scan")
     prompts: list[Annotated[list[Pixel], Field(min_length=2, max_length=2)]] | None = Field(
         None, max_length=64, description="one [u, v] prompt pixel per capture; default the image centre")
+    work_order: str | None = Field(None, min_length=1, max_length=100,
+                                   description="the shop's work order, for the part's quality record")
+    part_serial: str | None = Field(None, min_length=1, max_length=100, description="the part's serial number")
+    notes: str | None = Field(None, min_length=1, max_length=4000, description="free text for the quality record")
 
 
 class Load(_Strict):

@@ -100,7 +100,8 @@ class HmiServer:
     def _declare(self) -> None:
         s, k = self.session, self.keys
         assert s is not None
-        for name, key in (("state", k.state), ("progress", k.progress), ("events", k.events), ("plan", k.plan)):
+        for name, key in (("state", k.state), ("progress", k.progress), ("events", k.events), ("plan", k.plan),
+                          ("interlocks", k.interlocks)):
             self._pubs[name] = s.declare_publisher(key, encoding=JSON)
         self._pubs["plan_png"] = s.declare_publisher(k.plan_png, encoding=PNG)
         routes: list[tuple[str, Callable[[zenoh.Query], None]]] = [
@@ -277,6 +278,7 @@ class HmiServer:
             "ok": True, "job": {"id": rec.id, "name": rec.name, "status": rec.status,
                                                         "created": rec.created, "updated": rec.updated, "spec": rec.spec},
             "tiles": j.tile_counts(job_id), "in_doubt": [t.seq for t in tiles if t.state == "in_doubt"],
+            "tile_states": [[t.seq, t.tile_id, t.pass_, t.state, t.fired] for t in tiles],
             "events": events, "next_after": events[-1]["id"] if len(events) >= limit else None,
         })
 
@@ -295,9 +297,16 @@ class HmiServer:
             if self.dropped % 100 == 1:
                 _log.warning("HMI publications dropped: the network is not keeping up", dropped=self.dropped)
 
+    def _interlocks(self) -> dict | None:
+        reading = self.sup.monitor.latest
+        if reading is None:
+            return None
+        return {"interlocks": dict(reading.inputs), "laser_enable": reading.laser_enable}
+
     def _publish_loop(self) -> None:
         next_tick = time.monotonic() + self.progress_period
         last_progress: dict | None = None
+        last_interlocks: dict | None = None
         while True:
             try:
                 item = self._outbox.get(timeout=max(0.0, next_tick - time.monotonic()))
@@ -314,6 +323,10 @@ class HmiServer:
                     if item is not _TICK or self.sup.machine.state not in WAIT_STATES or progress != last_progress:
                         self._put("progress", {"cell": self.keys.cell, **progress, "ts": time.time()})
                         last_progress = progress
+                    inputs = self._interlocks()
+                    if inputs is not None and inputs != last_interlocks:
+                        self._put("interlocks", {"cell": self.keys.cell, **inputs, "ts": time.time()})
+                        last_interlocks = inputs
                     continue
                 kind, data, ts = item
                 msg = {"cell": self.keys.cell, **data, "ts": ts}
