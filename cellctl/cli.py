@@ -425,6 +425,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--count", type=int, default=None, help="with --watch: stop after this many messages")
     p.set_defaults(handler=cmd_status)
 
+    from cellctl.webhmi import cli as webhmi_cli
+
+    webhmi_cli.register(sub)
+
     p = sub.add_parser("fake", help="run a protocol simulator standalone, or write synthetic captures")
     p.add_argument("name", choices=sorted({*SIM_SERVERS, *FAKE_TOOLS}))
     p.add_argument("args", nargs=argparse.REMAINDER, help="the simulator's own options (see --help)")

@@ -113,6 +113,10 @@ class HmiClient:
         return sorted(c for c in found if c)
 
     # --- watching --------------------------------------------------------------------------------
+    def subscribe(self, key: str, callback: Callable[[dict], None]) -> None:
+        """Call ``callback(message)`` for every JSON publication on ``key`` (e.g. ``cellctl/*/interlocks``)."""
+        self._decls.append(self.session.declare_subscriber(key, lambda s: callback(_decode(s.payload))))
+
     def watch(self, callback: Callable[[str, dict], None], cell: str | None = None) -> None:
         """Call ``callback(kind, message)`` for every state, progress, events and plan publication of
         one cell (or every cell), and ``("alive", {"cell", "alive"})`` as cells appear and vanish.

@@ -55,6 +55,9 @@ class JobArgs(_Strict):
     notes: str | None = Field(None, min_length=1, max_length=4000, description="free text for the quality record")
 
 
+_OPTIONAL_JOB_FIELDS = ("work_order", "part_serial", "notes")
+
+
 class Load(_Strict):
     operator: Operator
     job: JobArgs
@@ -110,6 +113,8 @@ def parse_command(name: str, payload: bytes | None, max_bytes: int = MAX_PAYLOAD
         more = f" (and {len(errors) - 1} more)" if len(errors) > 1 else ""
         raise PayloadError(f"{name}: {format_error(errors[0])}{more}") from None
     args = body.model_dump(exclude={"operator"})
+    if isinstance(args.get("job"), dict):  # quality fields only where given, as the journal keeps the spec
+        args["job"] = {k: v for k, v in args["job"].items() if v is not None or k not in _OPTIONAL_JOB_FIELDS}
     return body.operator, args
 
 
