@@ -47,8 +47,10 @@ function s(tag, attrs) {
   return el;
 }
 const pts = poly => poly.map(p => p.join(",")).join(" ");
-function fmtTime(ts) { return ts ? new Date(ts * 1000).toLocaleTimeString([], { hour12: false }) : ""; }
-function fmtDate(ts) { return ts ? new Date(ts * 1000).toLocaleString([], { hour12: false }) : ""; }
+const TIME = new Intl.DateTimeFormat([], { hour: "2-digit", minute: "2-digit", second: "2-digit", hour12: false });
+const DATE = new Intl.DateTimeFormat([], { dateStyle: "short", timeStyle: "medium", hour12: false });
+function fmtTime(ts) { return ts ? TIME.format(new Date(ts * 1000)) : ""; }
+function fmtDate(ts) { return ts ? DATE.format(new Date(ts * 1000)) : ""; }
 function fmtDur(sec) {
   if (sec === null || sec === undefined) return "";
   sec = Math.round(sec); const m = Math.floor(sec / 60), r = sec % 60;
@@ -110,16 +112,41 @@ function connect() {
   es.onerror = () => { link.className = "link down"; link.textContent = "reconnecting…"; };
 }
 
+// Messages are applied to the model as they come; the page is drawn at most every 15 ms for
+// whatever changed, so a burst of changes costs one render, not one per message.
+const pending = new Map();  // cell id -> Set of changed keys ("events" for the log)
+let pendingShown = [];
+let flushScheduled = false;
 function apply(msg) {
   const cell = cells[msg.cell] || (cells[msg.cell] = { cell: msg.cell, events: [], faults: [] });
+  const keys = pending.get(msg.cell) || new Set();
   if (msg.set) {
     Object.assign(cell, msg.set);
-    render(cell, Object.keys(msg.set));
+    for (const k of Object.keys(msg.set)) keys.add(k);
+    if (msg.set.state !== undefined || msg.set.state_ts !== undefined)
+      pendingShown.push({ cell: msg.cell, state: cell.state, ts: cell.state_ts, arrived: (performance.timeOrigin + performance.now()) / 1000 });
   }
   if (msg.event) {
     cell.events = (cell.events || []).concat([msg.event]).slice(-60);
-    renderEvents(cell);
+    keys.add("events");
   }
+  pending.set(msg.cell, keys);
+  if (!flushScheduled) {
+    flushScheduled = true;
+    setTimeout(flush, 15);  // not requestAnimationFrame: a page in the background gets none
+  }
+}
+function flush() {
+  if (!flushScheduled) return;
+  flushScheduled = false;
+  const work = [...pending.entries()];
+  pending.clear();
+  for (const [id, keys] of work) render(cells[id], [...keys]);
+  const now = (performance.timeOrigin + performance.now()) / 1000;
+  const hmi = window.cellctlHmi;
+  for (const sh of pendingShown) hmi.shown.push({ ...sh, at: now });
+  pendingShown = [];
+  if (hmi.shown.length > 5000) hmi.shown.splice(0, 1000);
 }
 
 // ---- login -----------------------------------------------------------------------------------------
@@ -205,7 +232,7 @@ function card(cell) {
 const SECTIONS = {
   header: ["alive", "name", "state", "mode", "cause", "progress", "job"],
   progress: ["progress", "job_info", "job"],
-  controls: ["progress", "in_doubt", "plan", "tiles", "job_info", "state"],
+  controls: ["progress", "in_doubt", "plan", "job_info"],
   plan: ["plan"],
   tiles: ["tiles", "in_doubt", "job_info", "job"],
   interlocks: ["interlocks", "laser_enable"],
@@ -224,13 +251,7 @@ function render(cell, keys) {
   if (want("interlocks")) renderInterlocks(cell);
   if (want("faults")) renderFaults(cell);
   if (want("events")) renderEvents(cell);
-  if (keys === null || keys.includes("state")) {
-    const now = Date.now() / 1000;
-    const hmi = window.cellctlHmi;
-    hmi.shown.push({ cell: cell.cell, state: cell.state, ts: cell.state_ts, at: now });
-    if (hmi.shown.length > 5000) hmi.shown.splice(0, 1000);
-    if (cell.state && hmi.firstState === null) hmi.firstState = performance.now();
-  }
+  if (cell.state && window.cellctlHmi.firstState === null) window.cellctlHmi.firstState = performance.now();
 }
 
 function renderHeader(cell) {
@@ -434,10 +455,21 @@ function eventText(e) {
     default: return `${e.kind}: ${e.message || ""}${e.tiles ? " (tiles " + e.tiles.join(", ") + ")" : ""}`;
   }
 }
+const SHOW_EVENTS = 40;
 function renderEvents(cell) {
+  // newest first; only the entries not drawn yet are made (the model keeps the last 60)
   const ol = cards[cell.cell].querySelector(".events ol");
-  ol.replaceChildren(...(cell.events || []).slice().reverse().slice(0, 40).map(e =>
-    h("li", { class: e.kind + (e.kind === "command" && !e.ok ? " refused" : "") }, h("span", { class: "time" }, fmtTime(e.ts)), eventText(e))));
+  const events = cell.events || [];
+  const drawn = ol.firstChild ? ol.firstChild._event : null;
+  let start = drawn ? events.lastIndexOf(drawn) + 1 : 0;
+  if (drawn && start === 0) { ol.replaceChildren(); start = 0; }  // a new snapshot: draw afresh
+  start = Math.max(start, events.length - SHOW_EVENTS);
+  for (const e of events.slice(start)) {
+    const li = h("li", { class: e.kind + (e.kind === "command" && !e.ok ? " refused" : "") }, h("span", { class: "time" }, fmtTime(e.ts)), eventText(e));
+    li._event = e;
+    ol.prepend(li);
+  }
+  while (ol.childNodes.length > SHOW_EVENTS) ol.lastChild.remove();
 }
 
 // ---- the journal -------------------------------------------------------------------------------------------------
