@@ -83,6 +83,10 @@ def cmd_sim(args: argparse.Namespace) -> int:
             show(cell.supervisor.progress())
         report_path = write_report(cell, final, time.perf_counter() - t0)
         report = json.loads(report_path.read_text())
+        if report.get("job"):
+            from cellctl.quality.write import write_record
+
+            record_paths = write_record(cell.journal, report["job"], out, out / "plan.png")
     table = Table(title=f"cellctl sim: job {report.get('job')} {final.label}")
     table.add_column("item")
     table.add_column("value", justify="right")
@@ -102,6 +106,8 @@ def cmd_sim(args: argparse.Namespace) -> int:
     console.print(table)
     for name in ("plan.json", "plan.png", "report.json"):
         console.print(f"wrote {out / name}" if (out / name).exists() else f"[red]missing {out / name}")
+    for path in (record_paths if report.get("job") else ()):
+        console.print(f"wrote {path}")
     return 0 if final == State.COMPLETE else 1
 
 

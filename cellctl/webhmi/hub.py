@@ -27,6 +27,10 @@ Listener = Callable[[str], None]  # gets one JSON text per change
 KEEP_EVENTS = 60
 KEEP_FAULTS = 20
 _TILE_PHASES = ("approval", "decisions", "tiles", "complete")
+# the status fields docs/hmi.md documents; any other a cell sends (a current layer, inspection
+# results, ...) is shown as it comes
+KNOWN_STATUS = {"ok", "cell", "name", "state", "state_id", "mode", "progress", "interlocks", "laser_enable",
+                "last_fault", "plan_files", "ts", "_key"}
 
 
 def _dumps(obj: Any) -> str:
@@ -111,7 +115,8 @@ class Hub:
             model = self.cells[cell] = {"cell": cell, "alive": False, "name": "", "state": None, "mode": None,
                                         "progress": {}, "interlocks": None, "laser_enable": None,
                                         "last_fault": None, "faults": [], "events": [], "job": None,
-                                        "job_info": None, "plan": None, "tiles": None, "in_doubt": []}
+                                        "job_info": None, "plan": None, "tiles": None, "in_doubt": [],
+                                        "status_extra": {}}
             self._send({"cell": cell, "set": model})
         return model
 
@@ -140,8 +145,13 @@ class Hub:
             self._pub_alive(cell, {"alive": alive})
 
     def _pub_alive(self, cell: str, msg: dict) -> None:
-        self._set(cell, alive=bool(msg.get("alive")))
-        if msg.get("alive"):
+        alive = bool(msg.get("alive"))
+        was = self._cell(cell).get("alive")
+        self._set(cell, alive=alive)
+        if was != alive:  # said by this HMI, not the cell: a killed daemon says nothing
+            self._pub_events(cell, {"kind": "link", "ts": time.time(), "message": (
+                "the cell is on the network" if alive else "the cell left the network (its daemon stopped, or the link is down)")})
+        if alive:
             self._mark(cell, "status", "plan", "tiles")
 
     def _job_changed(self, cell: str, job: str | None) -> None:
@@ -226,7 +236,8 @@ class Hub:
         st = replies[0]
         with self._lock:
             fields = dict(name=st.get("name", ""), interlocks=st.get("interlocks"), laser_enable=st.get("laser_enable"),
-                          last_fault=st.get("last_fault"), alive=True)
+                          last_fault=st.get("last_fault"), alive=True,
+                          status_extra={k: v for k, v in st.items() if k not in KNOWN_STATUS})
             if self._state_seq.get(cell, 0) == seq:  # no state publication overtook this reply
                 fields.update(state=st.get("state"), state_id=st.get("state_id"), mode=st.get("mode"))
                 progress = st.get("progress") or {}

@@ -28,7 +28,7 @@ const SVGNS = "http://www.w3.org/2000/svg";
 const cells = {};
 const me = { operator: null, login: "name" };
 const cards = {};
-window.cellctlHmi = { cells, shown: [], firstState: null, Tiles };  // for diagnostics and the tests
+window.cellctlHmi = { cells, shown: [], firstState: null, Tiles };  // for diagnostics and the tests (apply is added below)
 
 // ---- small helpers --------------------------------------------------------------------------------
 function h(tag, attrs, ...kids) {
@@ -204,6 +204,9 @@ function card(cell) {
       h("div", { class: "packml" }, PACKML.map(([c, label, cls]) =>
         h("button", { class: cls, "data-command": c, onclick: e => send(id, c, {}, e.target) }, label))),
       h("details", { class: "load" }, h("summary", {}, "Load a job"), loadForm),
+      h("div", { class: "modes" }, "unit mode ",
+        h("select", { class: "mode-select", "aria-label": "unit mode" }, ["production", "maintenance", "manual"].map(m => h("option", { value: m }, m))),
+        " ", h("button", { "data-command": "mode", onclick: e => send(id, "mode", { mode: e.target.parentNode.querySelector("select").value }, e.target) }, "Set mode")),
       h("div", { class: "approval", hidden: true },
         h("b", {}, "The plan waits for approval."),
         h("button", { class: "go", "data-command": "approve", onclick: e => send(id, "approve", {}, e.target) }, "Approve plan"),
@@ -231,7 +234,7 @@ function card(cell) {
 
 const SECTIONS = {
   header: ["alive", "name", "state", "mode", "cause", "progress", "job"],
-  progress: ["progress", "job_info", "job"],
+  progress: ["progress", "job_info", "job", "status_extra"],
   controls: ["progress", "in_doubt", "plan", "job_info"],
   plan: ["plan"],
   tiles: ["tiles", "in_doubt", "job_info", "job"],
@@ -257,6 +260,7 @@ function render(cell, keys) {
 function renderHeader(cell) {
   const el = cards[cell.cell];
   el.querySelector(".alive").className = "alive" + (cell.alive ? " yes" : "");
+  el.classList.toggle("gone", !cell.alive);
   el.querySelector(".alive").title = cell.alive ? "the cell's daemon is running" : "the cell is not on the network";
   el.querySelector(".name").textContent = cell.name || "";
   const st = el.querySelector(".state");
@@ -285,7 +289,7 @@ function renderProgress(cell) {
     ? `tile ${done} of ${total}` + (p.eta_s !== undefined && done < total ? ` · ETA ${fmtDur(p.eta_s)}` : "") + (counts ? ` (${counts})` : "")
     : (p.phase && p.phase !== "idle" ? p.phase : "");
   // fields a job's progress carries beyond the documented ones (current layer, inspection results, ...)
-  const extra = Object.fromEntries(Object.entries(p).filter(([k]) => !KNOWN_PROGRESS.has(k)));
+  const extra = { ...(cell.status_extra || {}), ...Object.fromEntries(Object.entries(p).filter(([k]) => !KNOWN_PROGRESS.has(k))) };
   const box = el.querySelector(".extras");
   box.replaceChildren(Object.keys(extra).length ? kvTable(extra) : "");
 }
@@ -502,6 +506,7 @@ async function loadHistory(cellId, job, after = 0) {
   if (r.next_after) box.append(h("button", { class: "more", onclick: () => loadHistory(cellId, job, r.next_after) }, "more"));
 }
 
+window.cellctlHmi.apply = apply;
 document.addEventListener("click", e => { const pop = document.getElementById("popover"); if (!pop.hidden && !pop.contains(e.target)) hidePopover(); });
 setupLogin();
 connect();

@@ -117,6 +117,23 @@ def test_a_job_from_the_page_through_a_crash_and_an_in_doubt_tile(daemons, hmi, 
     page.wait_for_selector(f"{card} .history table tr >> nth=3", timeout=WAIT)
     history = page.inner_text(f"{card} .history")
     assert "operator chose refire" in history and "WO-4711" in history
+    # fields a later cell adds to its progress or plan are drawn as they come (injected here: the
+    # simulated cell has no layers or inspection yet)
+    page.evaluate("""() => {
+        const c = window.cellctlHmi.cells['sim-1'];
+        window.cellctlHmi.apply({cell: 'sim-1', set: {progress: {...c.progress, layer: 2, layers: 3,
+            inspection: {remaining_paint: 0.12, rework_tiles: ['r01c02']}}}});
+        const view = {...c.plan.view, keepouts: [{id: 'fastener row', reason: 'titanium', poly: [[-10, -10], [10, -10], [10, 10]]}],
+                      rejected: [{id: 'r09c09', reason: 'unreachable', at: [0, 0]}]};
+        window.cellctlHmi.apply({cell: 'sim-1', set: {plan: {...c.plan, view}}});
+    }""")
+    page.wait_for_selector(f'{card} polygon.keepout[data-keepout="fastener row"]')
+    page.wait_for_selector(f'{card} g.rejected-marker[data-tile="r09c09"]')
+    extras = page.inner_text(f"{card} .extras")
+    assert "layer" in extras and "remaining paint" in extras and "r01c02" in extras
+    page.hover(f'{card} g.tile[data-seq="{seq}"]')
+    page.wait_for_selector("#tooltip:not([hidden])")
+    assert f"#{seq} " in page.inner_text("#tooltip") and "state: done" in page.inner_text("#tooltip")
     assert errors == []
 
     # the part's record, written by the daemon at the job's end, and the journal's chain
