@@ -267,16 +267,19 @@ class Journal:
     def store_report(self, job_id: str, report: dict[str, Any]) -> None:
         self._write([("UPDATE jobs SET report=?, updated=? WHERE id=?", (json.dumps(report), time.time(), job_id))])
 
-    def tile(self, job_id: str, seq: int, state: str, message: str | None = None, durable: bool = False) -> None:
+    def tile(self, job_id: str, seq: int, state: str, message: str | None = None, durable: bool = False,
+             data: dict[str, Any] | None = None) -> None:
         """Record a tile's new state; ``firing`` is always written with a full sync (see the module text
-        for why ``done`` need not be)."""
+        for why ``done`` need not be). ``data``: what was measured for the tile (``recipe_id``,
+        ``standoff_m``, read-backs, ...), kept in its history entry, where the quality record finds it."""
         if state not in TILE_STATES:
             raise JournalError(f"unknown tile state {state!r}")
         now = time.time()
         fired = ", fired=fired+1" if state == "firing" else ""
         statements = [(f"UPDATE tiles SET state=?, updated=?{fired} WHERE job_id=? AND seq=?", (state, now, job_id, seq))]
-        if message is not None or state in ("firing", "done", "in_doubt", "skipped"):
-            statements.append(_event_sql(job_id, now, "tile", message or f"tile #{seq} {state}", {"seq": seq, "state": state}))
+        if message is not None or data or state in ("firing", "done", "in_doubt", "skipped"):
+            statements.append(_event_sql(job_id, now, "tile", message or f"tile #{seq} {state}",
+                                         {**(data or {}), "seq": seq, "state": state}))
         self._write(statements, durable=durable or state == "firing")
 
     def unfire(self, job_id: str, seq: int, why: str) -> None:

@@ -140,3 +140,21 @@ def test_cellctl_report_last_writes_json_and_html(journal_copy, tmp_path, capsys
     assert "SN-0042" in (out / f"{job}.record.html").read_text()
     assert main(["report", "J-nope", "--journal", str(path), "--out", str(out)]) == 2
     assert "no job 'J-nope'" in capsys.readouterr().err
+
+
+def test_measurements_journaled_with_a_tile_reach_its_record(tmp_path):
+    j = Journal(tmp_path / "j.sqlite")
+    try:
+        job = j.create_job("cell-a", "flap", {"name": "flap", "part_serial": "SN-7"})
+        j.store_plan(job, {"tiles": []}, [("r00c00", 1)])
+        j.set_status(job, "running")
+        j.tile(job, 0, "firing", data={"recipe_id": "R-17"})
+        j.tile(job, 0, "done", data={"standoff_m": 0.2498, "readback": {"pulse_energy_mj": 1.02}})
+        j.set_status(job, "complete")
+        record = build_record(journal_rows(j, job))
+    finally:
+        j.close()
+    [t] = record["tiles"]
+    assert (t["recipe_id"], t["standoff_m"], t["readback"]) == ("R-17", 0.2498, {"pulse_energy_mj": 1.02})
+    assert [m["state"] for m in t["measurements"]] == ["firing", "done"]
+    assert record["job"]["part_serial"] == "SN-7" and record["job"]["status"] == "complete"
