@@ -71,6 +71,9 @@ def cmd_sim(args: argparse.Namespace) -> int:
     console = Console(stderr=False)
     t0 = time.perf_counter()
     with SimCell(loaded, out, Path(args.journal) if args.journal else None) as cell:
+        from cellctl.quality.write import record_software
+
+        record_software(cell.journal, loaded)  # the job's record names what ran it
         with Progress(TextColumn("[bold]{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total} tiles"),
                       TimeRemainingColumn(), console=console, transient=False) as bar:
             task = bar.add_task("scanning", total=None)

@@ -73,8 +73,13 @@ def cmd_hmi(args: argparse.Namespace) -> int:
         if not _is_loopback(bound[0]):
             print(f"cellctl hmi: warning: {bound[0]} is not loopback and the page has no TLS; put a TLS reverse "
                   "proxy in front of it for another machine", file=sys.stderr, flush=True)
-        server = uvicorn.Server(uvicorn.Config(app, log_level="warning", access_log=False, lifespan="off",
-                                               timeout_graceful_shutdown=1))
+        class Server(uvicorn.Server):
+            def handle_exit(self, sig, frame) -> None:
+                hub.end_streams()  # the event streams end first, so the shutdown waits on nothing
+                super().handle_exit(sig, frame)
+
+        server = Server(uvicorn.Config(app, log_level="warning", access_log=False, lifespan="off",
+                                       timeout_graceful_shutdown=2))
         server.run(sockets=[sock])
     finally:
         hub.close()

@@ -77,6 +77,15 @@ class Hub:
             except Exception:
                 pass
 
+    def end_streams(self) -> None:
+        """Tell every browser stream to end (at shutdown, so the server need not wait for them).
+        Safe from a signal handler: it takes no lock."""
+        for fn in list(self._listeners):
+            try:
+                fn("")
+            except Exception:
+                pass
+
     # --- browsers ---------------------------------------------------------------------------------
     def subscribe(self, fn: Listener) -> dict[str, Any]:
         """Register ``fn`` and return the snapshot it starts from, with nothing lost in between."""
@@ -141,6 +150,8 @@ class Hub:
             _log.exception("web HMI: publication not taken", kind=kind)
 
     def _alive(self, cell: str, alive: bool) -> None:
+        if not self._wanted(cell):
+            return
         with self._lock:
             self._pub_alive(cell, {"alive": alive})
 

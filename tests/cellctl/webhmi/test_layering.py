@@ -15,9 +15,9 @@ def test_the_web_hmi_imports_no_runtime_and_no_fakes():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "[]"
-    for f in PKG.rglob("*.py"):
+    for f in PKG.rglob("*.py"):  # nor by a string (importlib), which the check above would miss
         text = f.read_text()
-        assert "fakes" not in text.replace("simulated devices", "") or "import" not in text.split("fakes")[0][-30:], f
+        assert "importlib" not in text and "fakes." not in text and "supervisor import" not in text, f
 
 
 def test_the_page_is_plain_files_with_nothing_from_elsewhere():
