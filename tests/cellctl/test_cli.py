@@ -35,6 +35,9 @@ def test_sim_writes_plan_picture_and_report(tmp_path, fast_overrides):
     plan = json.loads((out / "plan.json").read_text())
     assert plan["schema"] == "cellctl.plan/1" and len(plan["tiles"]) == report["tiles_planned"]
     assert (out / "plan.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    record = json.loads((out / f"{report['job']}.record.json").read_text())  # the part's quality record
+    assert record["job"]["status"] == "complete" and record["software"] and (out / f"{report['job']}.record.html").exists()
+    assert main(["journal", "verify", "--journal", str(out / "journal.sqlite")]) == 0
     assert main(["journal", "show", "--journal", str(out / "journal.sqlite")]) == 0
     assert main(["journal", "show", report["job"], "--journal", str(out / "journal.sqlite")]) == 0
 
