@@ -17,9 +17,10 @@ import pytest
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 # small frames, a quick simulated clock; tiles big enough to be few, each firing long enough to be
-# caught firing (tile_time 6 s x time_scale 0.05 = 0.3 s)
+# caught firing (tile_time 6 s x time_scale 0.05 = 0.3 s); a slower monitor with a longer staleness,
+# so a machine shared with a browser and other work does not trip the cell on a late reading
 CELL = ["camera.width=320", "camera.height=240", "sim.time_scale=0.05", "laser.tile_size=0.08",
-        "laser.tile_time=6", "plan.approval='operator'"]
+        "laser.tile_time=6", "plan.approval='operator'", "interlocks.rate=20", "interlocks.stale_after=0.5"]
 
 
 class Daemon:
