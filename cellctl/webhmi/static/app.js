@@ -301,6 +301,9 @@ function renderControls(cell) {
   const box = el.querySelector(".decisions");
   const doubt = cell.in_doubt || [];
   box.hidden = doubt.length === 0;
+  const sig = JSON.stringify([doubt, cell.plan?.job, (cell.plan?.view?.tiles || []).length]);
+  if (box.dataset.sig === sig) return;  // drawn already: buttons are not replaced under the operator's pointer
+  box.dataset.sig = sig;
   box.replaceChildren();
   if (doubt.length) {
     box.append(h("b", {}, `${doubt.length} tile(s) in doubt after a stop: decide for each, on the plan or here.`));
