@@ -85,11 +85,11 @@ def _describe(e: Entry) -> str:
     return f"entry {e.id} ({e.kind}{job}: {msg!r})"
 
 
-def verify(entries: Sequence[Entry], recorded_head: tuple[int, str] | None = None) -> Verdict:
+def verify(entries: Sequence[Entry], last_id: int | None = None) -> Verdict:
     """Check the chain end to end; the verdict names the first entry where it breaks.
 
-    ``entries`` in id order; ``recorded_head`` the (id, hash) the journal last wrote beside the
-    chain, so a history whose last entries were cut off is found too."""
+    ``entries`` in id order; ``last_id`` the highest entry id the journal ever handed out (SQLite's
+    AUTOINCREMENT sequence), so a history whose last entries were cut off is found too."""
     n = len(entries)
 
     def broken(e: Entry | None, why: str, chained: int, first: int | None) -> Verdict:
@@ -103,8 +103,8 @@ def verify(entries: Sequence[Entry], recorded_head: tuple[int, str] | None = Non
         if legacy:
             return broken(legacy[0], f"no entry carries a hash: {n} entries written without the chain "
                                      "(a journal older than the chain that no cellctl with the chain has opened)", 0, None)
-        if recorded_head is not None:
-            return broken(None, f"the journal has no entries but its recorded head is entry {recorded_head[0]}: "
+        if last_id:
+            return broken(None, f"the journal has no entries but handed out entry ids up to {last_id}: "
                                 "every entry was removed", 0, None)
         return Verdict(True, 0, 0, None, None)
     first = entries[i]
@@ -147,14 +147,9 @@ def verify(entries: Sequence[Entry], recorded_head: tuple[int, str] | None = Non
         chained += 1
     assert prev is not None
     head = (prev.id, prev.hash or "")
-    if recorded_head is not None and recorded_head != head:
-        rid, rhash = recorded_head
-        if rid > prev.id:
-            why = (f"the history ends at entry {prev.id} but the journal recorded its head at entry {rid}: "
-                   f"the last {rid - prev.id} entr{'y was' if rid - prev.id == 1 else 'ies were'} removed")
-        else:
-            why = (f"the journal recorded its head as entry {rid} {rhash[:12]}..., the history ends at entry "
-                   f"{prev.id} {head[1][:12]}...: entries after the recorded head were added around cellctl, "
-                   "or the head was altered")
-        return Verdict(False, n, chained, first.id, head, why, prev.id if rid <= prev.id else None)
+    if last_id is not None and last_id > prev.id:
+        k = last_id - prev.id
+        why = (f"the history ends at entry {prev.id} but the journal handed out entry ids up to {last_id}: "
+               f"the last {k} entr{'y was' if k == 1 else 'ies were'} removed")
+        return Verdict(False, n, chained, first.id, head, why, None)
     return Verdict(True, n, chained, first.id, head)

@@ -12,7 +12,8 @@ and the next synced commit (the next tile's ``firing``) syncs it along with ever
 
 Every history entry (the events table) carries the SHA-256 of the entry before it and its own
 (cellctl/chain.py), written in the same transaction as the entry, so the durable and the WAL paths
-chain alike; ``meta.chain_head`` keeps the last entry's id and hash. A journal written before the
+chain alike; SQLite's own ``sqlite_sequence`` keeps the highest entry id ever given, so entries cut
+off the end show too. A journal written before the
 chain (schema 1) is migrated when opened: the chain starts at a marked entry that holds a digest of
 every entry before it. `cellctl journal verify` checks the chain end to end.
 """
@@ -189,9 +190,7 @@ class Journal:
         cur = self._db.execute(
             "INSERT INTO events (job_id, ts, kind, message, data, prev_hash, hash) VALUES (?,?,?,?,?,?,?)",
             (ev.job_id, float(ev.ts), ev.kind, ev.message, ev.data, head[1], h))
-        new = (int(cur.lastrowid), h)
-        self._db.execute("INSERT OR REPLACE INTO meta VALUES ('chain_head', ?)", (json.dumps(list(new)),))
-        return new
+        return int(cur.lastrowid), h
 
     def chain_head(self) -> tuple[int, str] | None:
         """(id, hash) of the journal's last entry: what a quality record quotes."""
@@ -404,7 +403,7 @@ def _event_sql(job_id: str | None, ts: float, kind: str, message: str, data: dic
 
 def verify_journal(path: str | Path) -> chain.Verdict:
     """Check a journal file end to end without writing to it: the hash chain over every history
-    entry, its recorded head, each job's stored plan against the hash its history recorded, and
+    entry, the highest entry id SQLite handed out, each job's stored plan against the hash its history recorded, and
     each tile's state in the tiles table against its last state in the history."""
     path = Path(path)
     if not path.is_file():
@@ -421,9 +420,10 @@ def verify_journal(path: str | Path) -> chain.Verdict:
         rows = db.execute(f"SELECT id, job_id, ts, kind, message, data{', prev_hash, hash' if hashed else ''} "
                           "FROM events ORDER BY id").fetchall()
         entries = [chain.Entry(*r) for r in rows]
-        head_row = db.execute("SELECT value FROM meta WHERE key='chain_head'").fetchone()
-        recorded = tuple(json.loads(head_row[0])) if head_row else None
-        verdict = chain.verify(entries, recorded)  # type: ignore[arg-type]
+        # AUTOINCREMENT never hands out an id twice, and sqlite_sequence keeps the highest it gave:
+        # entries cut off the end leave it above the last id
+        seq_row = db.execute("SELECT seq FROM sqlite_sequence WHERE name='events'").fetchone()
+        verdict = chain.verify(entries, int(seq_row[0]) if seq_row else None)
         if not verdict.ok:
             return verdict
         problem = _check_tables(db, entries)

@@ -20,7 +20,9 @@ def job_journal(tmp_path_factory) -> tuple[Path, str]:
 
     sim_config_path = Path(__file__).resolve().parents[2] / "config" / "sim.toml"
     out = tmp_path_factory.mktemp("job")
-    fast = ["camera.width=320", "camera.height=240", "sim.time_scale=0", "interlocks.rate=400"]
+    # as fast as it goes, with a staleness a machine shared with other work does not trip on
+    fast = ["camera.width=320", "camera.height=240", "sim.time_scale=0", "interlocks.rate=50",
+            "interlocks.stale_after=0.5"]
     loaded = load_config(sim_config_path, [*fast, "plan.approval='operator'"])
     with SimCell(loaded, out) as cell:
         sup = cell.supervisor

@@ -85,7 +85,7 @@ def test_the_last_entry_removed_is_found_by_the_recorded_head(journal_copy):
     db.commit()
     db.close()
     v = verify_journal(path)
-    assert not v.ok and f"recorded its head at entry {last}" in v.problem and "last 1 entry was removed" in v.problem
+    assert not v.ok and f"entry ids up to {last}" in v.problem and "last 1 entry was removed" in v.problem
 
 
 def test_two_reordered_entries_are_found_and_named(journal_copy):
