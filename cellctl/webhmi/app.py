@@ -23,7 +23,7 @@ from typing import Any, Callable
 from starlette.applications import Starlette
 from starlette.concurrency import run_in_threadpool
 from starlette.requests import Request
-from starlette.responses import FileResponse, JSONResponse, Response, StreamingResponse
+from starlette.responses import HTMLResponse, JSONResponse, Response, StreamingResponse
 from starlette.routing import Mount, Route
 from starlette.staticfiles import StaticFiles
 
@@ -117,12 +117,25 @@ def _json_body(request: Request, body: bytes) -> dict[str, Any]:
     return obj
 
 
+def _inline_page() -> str:
+    """index.html with its style sheet and script in it: one request before the page can open its
+    event stream, not three (the files stay separate in the package, and /static serves them too)."""
+    html = (STATIC / "index.html").read_text(encoding="utf-8")
+    css = (STATIC / "style.css").read_text(encoding="utf-8")
+    js = (STATIC / "app.js").read_text(encoding="utf-8").replace("</script", "<\\/script")
+    html = html.replace('<link rel="stylesheet" href="/static/style.css">', f"<style>\n{css}</style>")
+    return html.replace('<script src="/static/app.js" defer></script>', "").replace(
+        "</body>", f"<script>\n{js}</script>\n</body>")
+
+
 def create_app(hub: Hub, operators: Operators, *, title: str = "cellctl", timeout: float = 5.0) -> Starlette:
     def err(status: int, message: str) -> JSONResponse:
         return JSONResponse({"ok": False, "error": message}, status_code=status)
 
+    page = _inline_page()
+
     async def index(request: Request) -> Response:
-        return FileResponse(STATIC / "index.html", headers={"Cache-Control": "no-store"})
+        return HTMLResponse(page, headers={"Cache-Control": "no-store"})
 
     async def whoami(request: Request) -> Response:
         op = operators.get(request.cookies.get(COOKIE))

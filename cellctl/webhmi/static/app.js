@@ -283,7 +283,7 @@ function renderProgress(cell) {
     if (spec.notes) job.append(h("div", { class: "notes" }, spec.notes));
   } else job.append("no job loaded");
   const total = p.tiles || 0, done = p.tile || 0;
-  el.querySelector(".fill").style.width = total ? `${(100 * done / total).toFixed(1)}%` : "0";
+  el.querySelector(".fill").style.transform = `scaleX(${total ? (done / total).toFixed(4) : 0})`;  // no layout, no animation
   const counts = p.counts ? Object.entries(p.counts).map(([k, v]) => `${k.replace("_", " ")} ${v}`).join(", ") : "";
   el.querySelector(".ptext").textContent = total
     ? `tile ${done} of ${total}` + (p.eta_s !== undefined && done < total ? ` · ETA ${fmtDur(p.eta_s)}` : "") + (counts ? ` (${counts})` : "")
@@ -472,7 +472,7 @@ function renderEvents(cell) {
   if (drawn && start === 0) { ol.replaceChildren(); start = 0; }  // a new snapshot: draw afresh
   start = Math.max(start, events.length - SHOW_EVENTS);
   for (const e of events.slice(start)) {
-    const li = h("li", { class: e.kind + (e.kind === "command" && !e.ok ? " refused" : "") }, h("span", { class: "time" }, fmtTime(e.ts)), eventText(e));
+    const li = h("li", { class: `ev-${e.kind}` + (e.kind === "command" && !e.ok ? " refused" : "") }, h("span", { class: "time" }, fmtTime(e.ts)), eventText(e));
     li._event = e;
     ol.prepend(li);
   }
