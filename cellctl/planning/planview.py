@@ -50,8 +50,9 @@ def _points(raw: Any, z: float) -> np.ndarray | None:
 
 
 def plan_view(plan: dict[str, Any]) -> dict[str, Any]:
-    """Everything a screen draws of a plan, in mm (x right, y down). Tiles keep their index in the
-    plan's execution order (``seq``) and their id; keep-out zones come from a ``keepouts`` list
+    """Everything a screen draws of a plan, in mm (x right, y down). Each tile keeps its number in
+    the journal (``seq``: the plan's ``number`` where tiles carry one, else the tile's index in
+    execution order), its index (``index``) and its id; keep-out zones come from a ``keepouts`` list
     when the plan has one (each a ring of points, or an object with the ring under one of
     RING_KEYS and an optional ``id``/``name`` and ``reason``)."""
     tiles = [t for t in plan.get("tiles", []) if isinstance(t, dict) and "pose" in t and "waypoint" in t]
@@ -78,7 +79,9 @@ def plan_view(plan: dict[str, Any]) -> dict[str, Any]:
 
         clip = t.get("clip")
         entry = {
-            "seq": seq, "id": t.get("id"), "pass": t.get("pass", 1), "row": t.get("row"), "col": t.get("col"),
+            # the tile's number in the journal: the plan's own `number` where it carries one, else
+            # its place in the plan's execution order
+            "seq": t["number"] if isinstance(t.get("number"), int) else seq, "index": seq, "id": t.get("id"), "pass": t.get("pass", 1), "row": t.get("row"), "col": t.get("col"),
             "poly": proj(ring3(square)), "centre": proj(c)[0],
             "clip": proj(ring3(np.asarray(clip, dtype=float))) if clip else None,
             "area_m2": t.get("area"), "focus_error_m": t.get("focus_error"), "focus_offset_m": t.get("focus_offset"),

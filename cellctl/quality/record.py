@@ -63,9 +63,12 @@ def build_record(rows: JournalRows) -> dict[str, Any]:
 
     # --- tiles: one entry per (tile, pass), in execution order ---------------------------------
     tiles: dict[int, dict[str, Any]] = {}
+    # the journal's tile number: the plan's `number` where its tiles carry one, else the index
+    by_seq = {(t["number"] if isinstance(t.get("number"), int) else i): t
+              for i, t in enumerate(plan_tiles) if isinstance(t, dict)}
     for t in sorted(rows.tiles, key=lambda t: t["seq"]):
         seq = t["seq"]
-        pt = plan_tiles[seq] if seq < len(plan_tiles) and isinstance(plan_tiles[seq], dict) else {}
+        pt = by_seq.get(seq, {})
         tiles[seq] = {"seq": seq, "id": t["tile_id"], "pass": t["pass"], "state": t["state"], "fired": t["fired"],
                       "area_m2": pt.get("area"), "focus_error_m": pt.get("focus_error"),
                       **{k: pt[k] for k in ("number", "recipe", "recipe_id", "layer") if k in pt},

@@ -3,11 +3,12 @@
 "use strict";
 
 // ---- Tile numbering: the ONE place that says which number a tile has ---------------------------
-// The plan view sends each tile with `seq` (its place in the plan's execution order, the index of
-// the job's tile_states) and `id` (the plan's tile id); a plan may add `number`. Change these
-// three functions, and nothing else, when the cell's numbering changes.
+// The plan view sends each tile with `seq` (its number in the journal: the plan's own `number`
+// where tiles carry one, else its place in the plan's execution order; the index of the job's
+// tile_states), `index` and `id` (the plan's tile id). Change these functions, and nothing else,
+// when the cell's numbering changes.
 const Tiles = {
-  key(t) { return t.seq; },                                  // index into cell.tiles.states
+  key(t) { return t.seq; },                                  // index into cell.tiles.states, in_doubt
   number(t) { return t.number !== undefined ? t.number : t.seq; }, // shown on the tile; `decide` takes it
   label(t) { return `#${Tiles.number(t)} ${t.id} (pass ${t.pass})`; },
   byNumber(cell, n) { return (cell.plan?.view?.tiles || []).find(t => Tiles.number(t) === n); },

@@ -51,3 +51,11 @@ def test_keepouts_and_rejected_tiles_are_drawn_when_the_plan_has_them():
 def test_a_plan_without_tiles_gives_an_empty_view():
     v = plan_view({"tiles": []})
     assert v["tiles"] == [] and v["passes"] == 0 and len(v["bounds"]) == 4
+
+
+def test_a_plan_that_numbers_its_tiles_gives_the_number_as_the_journal_seq():
+    plan = _plan()
+    for n, t in enumerate(plan["tiles"], start=1):
+        t["number"] = n
+    v = plan_view(plan)
+    assert [(t["seq"], t["index"], t["number"]) for t in v["tiles"]] == [(1, 0, 1), (2, 1, 2), (3, 2, 3)]
