@@ -131,6 +131,12 @@ def build_record(rows: JournalRows) -> dict[str, Any]:
                 ended = ts
         elif kind == "plan" and "plan_sha256" in d:
             plan_sha = d["plan_sha256"]
+        ref = d.get("tile", d.get("seq"))
+        if kind not in _CORE_KINDS and isinstance(ref, int) and not isinstance(ref, bool) and ref in tiles:
+            # a measurement of its own kind for one tile (e.g. kind standoff, {"tile": 12, "error_m": ...})
+            extra = {k: v for k, v in d.items() if k not in ("tile", "seq")}
+            tiles[ref]["measurements"].append({"ts": round(ts, 3), "kind": kind, **extra})
+            tiles[ref][kind] = extra  # the latest, under its kind
         if kind == "recipe" or ("recipe" in d and "layer" in d) or ("recipe_id" in d and "layer" in d):
             recipes.append({"ts": round(ts, 3), **{k: v for k, v in d.items() if k not in ("seq", "state")}})
         if isinstance(d.get("pass"), int) and kind not in _CORE_KINDS:

@@ -77,6 +77,7 @@ def _rows(**over):
         ev(3, 11.0, "tile", {"seq": 0, "state": "firing", "recipe_id": "R-17"}),
         ev(4, 13.0, "tile", {"seq": 0, "state": "done", "standoff_m": 0.2503, "readback": {"power_w": 79.6}}),
         ev(5, 14.0, "tile", {"seq": 1, "state": "firing"}),
+        ev(5.5, 13.9, "standoff", {"tile": 1, "error_m": -0.0004, "tilt_deg": 0.8, "corrected": False}),
         ev(6, 14.5, "fault", {"cause": "door_closed", "detail": "door opened", "reaction": "hold",
                               "state_before": "Execute", "state_after": "Holding", "tile": 1}),
         ev(7, 14.6, "tile", {"seq": 1, "state": "in_doubt"}),
@@ -106,6 +107,8 @@ def test_fields_a_later_cellctl_writes_appear_where_they_belong():
     assert t0["recipe_id"] == "R-17" and t0["standoff_m"] == 0.2503 and t0["readback"] == {"power_w": 79.6}
     assert t0["laser_on_s"] == 2.0 and t0["firing_at"] == [11.0] and t0["done_at"] == 13.0
     assert t1["laser_on_s"] == 2.0 and t1["interrupted_s"] == 0.6 and len(t1["firing_at"]) == 2
+    assert t1["standoff"] == {"error_m": -0.0004, "tilt_deg": 0.8, "corrected": False}
+    assert t1["measurements"][0]["kind"] == "standoff"
     assert [f["cause"] for f in t1["faults"]] == ["door_closed"] and t1["faults"][0]["reaction"] == "hold"
     assert t1["decisions"] == [{"ts": 20.0, "operator": "anna", "tile": 1, "decision": "refire"}]
     assert t3["state"] == "skipped" and t3["decisions"][0]["decision"] == "skip"
