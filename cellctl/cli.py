@@ -1,4 +1,4 @@
-"""`cellctl` command line: sim | plan | run | ctl | status | config | journal | calibrate | fake."""
+"""`cellctl` command line: sim | plan | run | ctl | status | hmi | report | config | journal | calibrate | fake."""
 
 from __future__ import annotations
 
@@ -109,6 +109,9 @@ def cmd_sim(args: argparse.Namespace) -> int:
     started = time.time() - 1.0  # file times have coarse resolution on some filesystems
     with SimCell(loaded, out, Path(args.journal) if args.journal else None) as cell:
         cell.supervisor.planner.start()  # warm while the cell resets and scans, as the daemon does
+        from cellctl.runtime.quality.write import record_software
+
+        record_software(cell.journal, loaded)  # the job's record names what ran it
         with Progress(TextColumn("[bold]{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total} tiles"),
                       TimeRemainingColumn(), console=console, transient=False) as bar:
             task = bar.add_task("scanning", total=None)
@@ -123,6 +126,10 @@ def cmd_sim(args: argparse.Namespace) -> int:
         report_path = write_report(cell, final, time.perf_counter() - t0)
         report = json.loads(report_path.read_text())
         refused = cell.supervisor.job.rejected if cell.supervisor.job else None
+        if report.get("job"):
+            from cellctl.runtime.quality.write import write_record
+
+            write_record(cell.journal, report["job"], out, out / "plan.png")
     table = Table(title=f"cellctl sim: job {report.get('job')} {final.label}")
     table.add_column("item")
     table.add_column("value", justify="right")
@@ -479,6 +486,10 @@ def build_parser() -> argparse.ArgumentParser:
     pj.add_argument("--out", "-o", default=None, metavar="DIR", help="the journal `cellctl sim --out DIR` wrote")
     pj.add_argument("--limit", type=int, default=30)
     pj.set_defaults(handler=cmd_journal_show)
+    from cellctl.runtime.quality import cli as quality_cli
+
+    quality_cli.register_journal(jsub)
+    quality_cli.register(sub)
 
     p = sub.add_parser("config", help="validate and print a cell config")
     csub = p.add_subparsers(dest="config_command", required=True)
@@ -517,6 +528,10 @@ def build_parser() -> argparse.ArgumentParser:
     from cellctl.tools import calibrate as calibration_cli
 
     calibration_cli.register(sub)
+
+    from cellctl.webhmi import cli as webhmi_cli
+
+    webhmi_cli.register(sub)
 
     p = sub.add_parser("fake", help="run a protocol simulator standalone, or write synthetic captures")
     p.add_argument("name", choices=sorted({*SIM_SERVERS, *FAKE_TOOLS}))

@@ -284,15 +284,28 @@ def local_surface(plan, tile, radius: float = 0.09) -> LocalSurface:
     n = np.asarray(tile.normal, dtype=float)
     T = geometry.frame_from_z_x(np.asarray(tile.waypoint, dtype=float), n, geometry.pose_to_matrix(tile.pose)[:3, 0])
     Ti = geometry.invert(T)
-    w = np.unique(np.round(np.array([t.waypoint for t in plan.tiles], dtype=float), 7), axis=0)
+    radius = max(radius, 2.5 * tile.size)  # big tiles: their neighbours are further away
+    seen: dict[tuple, tuple] = {}
+    for t in plan.tiles:  # every pass repeats the tiles: each waypoint once
+        seen.setdefault(tuple(np.round(t.waypoint, 7)), (t.waypoint, t.normal))
+    w = np.array([v[0] for v in seen.values()], dtype=float)
+    normals = np.array([v[1] for v in seen.values()], dtype=float)
     local = geometry.transform_points(Ti, w)
+    n_local = normals @ Ti[:3, :3].T
     r2 = local[:, 0] ** 2 + local[:, 1] ** 2
-    near = (r2 > 1e-8) & (r2 <= radius * radius)
+    near = (r2 > 1e-8) & (r2 <= radius * radius) & (n_local[:, 2] > 0.2)
     coef = (0.0, 0.0, 0.0)
-    if near.sum() >= 3:
+    if near.any():
+        # the neighbours' heights and their normals' slopes (the beams: mean normals of what each
+        # rasters), so that even three neighbours at a corner pin the curvature down
         x, y, z = local[near, 0], local[near, 1], local[near, 2]
-        A = np.stack([x * x, x * y, y * y], axis=1)
-        sol, *_ = np.linalg.lstsq(A, z, rcond=None)
+        gx, gy = -n_local[near, 0] / n_local[near, 2], -n_local[near, 1] / n_local[near, 2]
+        r = np.sqrt(r2[near])
+        A = np.vstack([np.stack([x * x, x * y, y * y], axis=1),
+                       r[:, None] * np.stack([2 * x, y, np.zeros_like(x)], axis=1),
+                       r[:, None] * np.stack([np.zeros_like(x), x, 2 * y], axis=1)])
+        rhs = np.concatenate([z, r * gx, r * gy])
+        sol, *_ = np.linalg.lstsq(A, rhs, rcond=None)
         coef = tuple(float(v) for v in sol)  # type: ignore[assignment]
     outline = None
     if plan.outline:

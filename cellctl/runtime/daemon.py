@@ -73,6 +73,7 @@ class Daemon:
         self.hmi = None
         self.journal: Journal | None = None
         self._parts_started = False
+        self.records = None  # cellctl.runtime.quality.write.RecordWriter: a job's record when it ends
         self._devices_up = False
 
     def request_stop(self, reason: str) -> None:
@@ -111,11 +112,15 @@ class Daemon:
         return EXIT_UNHEALTHY if why else EXIT_OK
 
     def _start(self) -> None:
+        from cellctl.runtime.quality.write import RecordWriter, record_software
         from cellctl.runtime.supervisor import Supervisor
 
         path = self.loaded.journal_path()
         self.journal = Journal(path)
+        record_software(self.journal, self.loaded)  # what ran the jobs from here on, for their records
         self.supervisor = Supervisor(self.loaded, self.journal, clock=self.parts.clock, shared=self.parts.shared)
+        sup = self.supervisor
+        self.records = RecordWriter(self.journal, lambda job: sup.jobs.out_dir if sup.jobs.flat_out else sup.jobs.out_dir / job)
         self.supervisor.subscribe(self._on_supervisor)
         self._parts_started = True
         self.parts.start(self.supervisor)
@@ -131,6 +136,10 @@ class Daemon:
     def _on_supervisor(self, kind: str, data: dict) -> None:
         if kind in ("state", "progress") or (kind == "event" and data.get("command") == "mode"):
             self._status_dirty.set()  # sent from the main loop: no socket work on supervisor threads
+        if kind == "state" and data.get("state") in ("Complete", "Stopped", "Aborted") and self.records is not None:
+            job = self.supervisor.job if self.supervisor is not None else None
+            if job is not None:
+                self.records.job_ended(job.id)  # written on its own thread if the job has ended
 
     def _status_text(self) -> str:
         sup = self.supervisor
@@ -198,6 +207,9 @@ class Daemon:
         if self._parts_started:
             _step("cell parts stop", self.parts.stop)
             self._parts_started = False
+        if self.records is not None:
+            _step("quality records", self.records.close)
+            self.records = None
         if self.journal is not None:
             _step("journal close", self.journal.close)
         _log.info("cellctl stopped", reason=reason)

@@ -12,6 +12,8 @@ from cellctl.core.errors import CommandRefused, PlanError
 from cellctl.core.vocab import JobKind, Refusal
 
 Pixel = Annotated[int, Field(ge=0, le=100_000)]
+Text100 = Annotated[str, Field(min_length=1, max_length=100)]
+QUALITY_FIELDS = ("work_order", "part_serial", "notes")
 Path = Annotated[str, Field(min_length=1, max_length=4096)]
 
 
@@ -28,6 +30,10 @@ class JobSpec(BaseModel):
     prompts: tuple[Annotated[list[Pixel], Field(min_length=2, max_length=2)], ...] | None = Field(
         None, max_length=64, description="one [u, v] prompt pixel per capture; default the config's prompt")
     plan: Path | None = Field(None, description="a plan.json to execute instead of scanning and planning")
+    # the part's quality record (cellctl/quality): which work order, which part, what the operator noted
+    work_order: Text100 | None = None
+    part_serial: Text100 | None = None
+    notes: Annotated[str, Field(min_length=1, max_length=4000)] | None = None
     keepouts: tuple[dict[str, Any], ...] = Field(
         (), max_length=256, description="zones the beam never enters: {\"capture\": N, \"pixels\": [[u, v], ...]} "
         "or {\"frame\": \"base\", \"points\": [[x, y, z], ...]} (docs/planning.md)")
@@ -38,6 +44,9 @@ class JobSpec(BaseModel):
         """JSON has lists where the model keeps tuples (strict mode takes no list for a tuple)."""
         if isinstance(data, dict):
             data = dict(data)
+            for key in QUALITY_FIELDS:  # text as typed, without its outer spaces
+                if isinstance(data.get(key), str):
+                    data[key] = data[key].strip() or None
             for key in ("captures", "keepouts"):
                 if isinstance(data.get(key), list):
                     data[key] = tuple(data[key])

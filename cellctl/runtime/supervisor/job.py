@@ -93,6 +93,10 @@ class JobRunner:
 
     # --- load and reopen ---------------------------------------------------------------------------------
     def load(self, spec: JobSpec) -> str:
+        missing = [k for k in self.ctx.config.job.require if not getattr(spec, k)]
+        if missing and spec.kind == JobKind.STRIP:
+            raise CommandRefused(f"Load refused: job.{missing[0]} is required on this cell ([job] require)",
+                                 Refusal.INVALID)
         for c in spec.captures:
             if not self._resolve(c).exists():
                 raise CommandRefused(f"Load refused: capture {c!r} does not exist", Refusal.NOT_FOUND)

@@ -11,8 +11,10 @@ from cellctl.calibration.standoff import (
     StandoffWatch,
     check_tile,
     correct,
+    expected_on_local,
     expected_on_plane,
     expected_on_surface,
+    local_surface,
     stuck_sensors,
 )
 from cellctl.core import geometry
@@ -207,3 +209,23 @@ def test_the_plan_alone_expects_what_the_surface_model_does(cell):
     assert worst < 0.00005, worst
     # the tangent plane alone is off by the bend's sag at the spots
     assert worst_plane > 10 * worst and worst_plane > 0.0001
+
+
+@pytest.mark.parametrize("tile_size", [0.05, 0.09])
+def test_the_plan_alone_expects_what_the_model_expects_even_with_few_neighbours(tile_size):
+    """After a restart the standoff check has only plan.json: a tile's neighbourhood fitted from its
+    neighbours' waypoints and beams must expect the sensors' distances the surface model does, also
+    at a corner tile of a plan of big tiles, with three neighbours."""
+    from fakes.scenes import make_scene
+
+    config = load_config(None, [f"laser.tile_size={tile_size}", "plan.overlap=0.003"]).config
+    surface = make_scene("bent_coupon").surface_model()
+    plan = plan_surface(surface, PlanParams.from_config(config))
+    geom = SensorGeometry.from_config(config.distance_sensors)
+    worst = 0.0
+    for t in plan.tiles:
+        T = geometry.pose_to_matrix(t.pose) @ geometry.invert(config.T_flange_laser)
+        a = np.array(expected_on_surface(surface, geom, T), dtype=float)
+        b = np.array(expected_on_local(local_surface(plan, t), geom, T), dtype=float)
+        worst = max(worst, float(np.nanmax(np.abs(a - b))))
+    assert worst < 0.0002, worst  # well inside the 1.5 mm touch-up limit
