@@ -146,7 +146,7 @@ def test_a_job_from_the_page_through_a_crash_and_an_in_doubt_tile(daemons, hmi, 
     assert record["job"]["work_order"] == "WO-4711" and record["operators"] == ["anna"]
     assert record["decisions"] == [{"ts": record["decisions"][0]["ts"], "operator": "anna", "tile": seq,
                                     "decision": "refire"}]
-    tile = record["tiles"][seq]
+    [tile] = [t for t in record["tiles"] if t["seq"] == seq]
     assert tile["state"] == "done" and tile["fired"] == 2 and tile["decisions"][0]["decision"] == "refire"
     assert len(record["software"]) == 2, "both daemon starts are named"
     assert cell.stop() == 0
