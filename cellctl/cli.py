@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import getpass
 import json
 import os
 import sys
@@ -13,6 +12,10 @@ from datetime import UTC
 from pathlib import Path
 
 from cellctl.core.errors import CellError
+from cellctl.tools.client import add_client_args as _add_client_args
+from cellctl.tools.client import client as _client
+from cellctl.tools.client import login_name as _login_name
+from cellctl.tools.client import pick_cell as _pick_cell
 
 Handler = Callable[[argparse.Namespace], int]
 
@@ -342,41 +345,6 @@ def cmd_run(args: argparse.Namespace) -> int:
     loaded = _load(args)
     log.configure(args.log_level or loaded.config.log.level, loaded.config.log.format)
     return Daemon(loaded, parts=parts_for(loaded)).run()
-
-
-def _add_client_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--cell", default=os.environ.get("CELLCTL_CELL"),
-                   help="cell id (default: $CELLCTL_CELL, else the one cell on the network)")
-    p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
-                   help="Zenoh endpoint of a cell or router (default tcp/127.0.0.1:7447; repeatable)")
-    p.add_argument("--zenoh-config", type=Path, default=os.environ.get("CELLCTL_ZENOH_CONFIG") or None,
-                   help="Zenoh JSON5 file with this client's credentials and TLS (default: $CELLCTL_ZENOH_CONFIG)")
-    p.add_argument("--mode", choices=["client", "peer"], default=None, help="Zenoh mode (default: client)")
-    p.add_argument("--timeout", type=float, default=5.0, help="seconds to wait for a reply (default 5)")
-
-
-def _client(args: argparse.Namespace):
-    from cellctl.runtime.hmi.client import HmiClient
-
-    return HmiClient.connect(args.connect or None, mode=args.mode, zenoh_config=args.zenoh_config, timeout=args.timeout)
-
-
-def _login_name() -> str:
-    try:
-        return getpass.getuser()
-    except (KeyError, OSError):
-        return "cellctl"
-
-
-def _pick_cell(client, wanted: str | None) -> str:
-    if wanted:
-        return wanted
-    cells = client.cells()
-    if len(cells) == 1:
-        return cells[0]
-    if not cells:
-        raise CellError("no cell is alive on this network (see --connect, --zenoh-config)")
-    raise CellError(f"{len(cells)} cells on this network ({', '.join(cells)}): pick one with --cell")
 
 
 def _command_args(command: str, pairs: list[str], body: str | None) -> dict:

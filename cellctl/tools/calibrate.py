@@ -130,6 +130,93 @@ def cmd_marks(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_on_cell(args: argparse.Namespace) -> int:
+    """`cellctl calibrate camera|laser` without --from: run the calibration on a running cell, under
+    its supervision (the cell lists the poses or marks; they run once approved here or on the HMI)."""
+    import json
+    import time
+
+    from cellctl.core.errors import CellError
+    from cellctl.tools.client import client as _client
+    from cellctl.tools.client import pick_cell as _pick_cell
+
+    kind = f"calibrate_{args.calibrate_command}"
+    with _client(args) as client:
+        cell = _pick_cell(client, args.cell)
+
+        def status() -> dict:
+            replies = client.status(cell)
+            if not replies:
+                raise CellError(f"cell {cell}: no status reply (is `cellctl run` running?)")
+            return replies[0]
+
+        def command(name: str, **body) -> dict:
+            reply = client.command(cell, name, body, args.operator)
+            if not reply.get("ok"):
+                raise CellError(f"{name}: {reply.get('error')}")
+            return reply
+
+        if status()["state"] in ("Stopped", "Complete"):
+            command("reset")
+        deadline = time.monotonic() + 30
+        while status()["state"] != "Idle":
+            if time.monotonic() > deadline:
+                raise CellError(f"cell {cell} did not reach Idle (state {status()['state']})")
+            time.sleep(0.2)
+        job = command("load", job={"name": f"{args.calibrate_command} calibration", "kind": kind})["job"]
+        command("start")
+        print(f"job {job}: {kind} on cell {cell}, planning the run ...")
+        deadline = time.monotonic() + args.wait
+        while True:
+            st = status()
+            phase = st["progress"].get("phase")
+            if phase == "approval":
+                break
+            if st["state"] in ("Stopped", "Aborted", "Held") or time.monotonic() > deadline:
+                raise CellError(f"the run did not reach approval: state {st['state']}, phase {phase}"
+                                + (f": {st.get('rejected')}" if st.get("rejected") else ""))
+            time.sleep(0.3)
+        run = st.get("run") or {}
+        for line in run.get("poses", []) or [f"{run.get('marks', '?')} marks (plan.png on the cell)"]:
+            print(line)
+        if not args.yes:
+            answer = input("approve this run? [y/N] ").strip().lower()
+            if answer not in ("y", "yes"):
+                command("reject", reason="not approved at the command line")
+                print("rejected")
+                return 1
+        command("approve")
+        while True:
+            st = status()
+            if st["state"] in ("Complete", "Stopped", "Aborted", "Held"):
+                break
+            time.sleep(0.5)
+        if st["state"] != "Complete" or not st.get("result"):
+            raise CellError(f"the run ended {st['state']}" + (f": {st.get('rejected')}" if st.get("rejected") else "")
+                            + (f"; last fault: {st.get('last_fault')}" if st.get("last_fault") else ""))
+        print(json.dumps(st["result"], indent=2))
+        print("point frames.calibration at the file to use it")
+    return 0
+
+
+def _on_cell_args(p: argparse.ArgumentParser) -> None:
+    from cellctl.tools.client import add_client_args as _add_client_args
+    from cellctl.tools.client import login_name as _login_name
+
+    _add_client_args(p)
+    p.add_argument("--operator", default=_login_name(), help="operator name the cell's journal records")
+    p.add_argument("--yes", action="store_true", help="approve the listed run without asking")
+    p.add_argument("--wait", type=float, default=300.0, help="seconds to wait for the run's plan")
+
+
+def _camera_or_cell(args: argparse.Namespace) -> int:
+    return cmd_camera(args) if args.source else cmd_on_cell(args)
+
+
+def _laser_or_cell(args: argparse.Namespace) -> int:
+    return cmd_laser(args) if args.source else cmd_on_cell(args)
+
+
 def register(subparsers) -> None:
     p = subparsers.add_parser("calibrate", help="solve a recorded camera or laser calibration session")
     sub = p.add_subparsers(dest="calibrate_command", required=True)
@@ -137,16 +224,20 @@ def register(subparsers) -> None:
                         description="Each subfolder of --from is a capture folder (color.png, depth.png, camera.json) "
                                     "whose camera.json carries the robot's T_base_flange instead of T_base_camera.")
     _config_args(pc)
-    pc.add_argument("--from", dest="source", required=True, type=Path, help="folder of calibration capture folders")
+    pc.add_argument("--from", dest="source", default=None, type=Path,
+                    help="folder of calibration capture folders to solve offline (without it: run on the cell)")
     pc.add_argument("--out", default=None, help="where to write camera-calibration.json (default: calibration.out_dir)")
-    pc.set_defaults(handler=cmd_camera)
+    _on_cell_args(pc)
+    pc.set_defaults(handler=_camera_or_cell)
     pl = sub.add_parser("laser", help="focal length and T_flange_laser from a recorded mark session",
                         description="--from holds before/ and after/ capture folders of the coupon and marks.json "
                                     "(the fired marks), as the laser calibration run records them.")
     _config_args(pl)
-    pl.add_argument("--from", dest="source", required=True, type=Path, help="the recorded laser calibration session")
+    pl.add_argument("--from", dest="source", default=None, type=Path,
+                    help="the recorded laser calibration session to solve offline (without it: run on the cell)")
     pl.add_argument("--out", default=None, help="where to write laser-calibration.json (default: calibration.out_dir)")
-    pl.set_defaults(handler=cmd_laser)
+    _on_cell_args(pl)
+    pl.set_defaults(handler=_laser_or_cell)
     pp = sub.add_parser("poses", help="list the hand-eye calibration poses for approval")
     _config_args(pp)
     pp.add_argument("--count", type=int, default=None, help="how many (default: calibration.camera.poses)")
