@@ -81,6 +81,7 @@ class Operator(StrEnum):
     EXCLUDE = "exclude"  # edits of a plan waiting for approval: leave tiles out,
     KEEPOUT = "keepout"  # add or remove keep-out zones (the job plans again),
     REPLAN = "replan"  # or plan again from the same captures
+    REREGISTER = "reregister"  # the part was re-clamped or bumped: rescan and move the remaining tiles with it
 
     @property
     def packml(self) -> Command | None:
@@ -114,6 +115,7 @@ class Cause(StrEnum):
     CAMERA_TIMEOUT = "camera_timeout"
     STANDOFF = "standoff"  # the distance sensors put the part beyond the touch-up limits of the plan
     DISTANCE_SENSOR = "distance_sensor"  # the distance sensors could not be read, or one is stuck
+    REGISTRATION = "registration"  # a rescan of a re-clamped part did not register to the job's plan
     INTERNAL_ERROR = "internal_error"  # a bug caught and made safe: always an abort
 
 
@@ -161,6 +163,7 @@ DEFAULT_REACTIONS: dict[Cause, Reaction] = {
     Cause.CAMERA_TIMEOUT: Reaction.HOLD,
     Cause.STANDOFF: Reaction.HOLD,
     Cause.DISTANCE_SENSOR: Reaction.HOLD,
+    Cause.REGISTRATION: Reaction.HOLD,
 }
 """What a trip does unless the config says otherwise; internal errors always abort."""
 
@@ -182,6 +185,7 @@ class Phase(StrEnum):
     SCAN = "scan"
     PLAN = "plan"
     APPROVAL = "approval"
+    REGISTER = "register"  # a re-clamped part rescanned and registered to the job's plan
     DECISIONS = "decisions"  # tiles in doubt wait for the operator
     TILES = "tiles"
     CALIBRATE = "calibrate"  # a calibration run solves what it captured

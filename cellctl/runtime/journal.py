@@ -283,6 +283,16 @@ class Journal:
                                      {"plan_sha256": hashlib.sha256(plan_text.encode()).hexdigest()}))
         self._write(statements, durable=True)
 
+    def update_plan(self, job_id: str, plan: dict[str, Any], message: str, data: dict[str, Any] | None = None) -> None:
+        """Replace the job's plan with one of the same tiles (moved with a re-clamped part, say),
+        keeping every tile's state and history; the entry carries the new plan's SHA-256."""
+        now = time.time()
+        plan_text = json.dumps(plan)
+        self._write([("UPDATE jobs SET plan=?, updated=? WHERE id=?", (plan_text, now, job_id)),
+                     _event_sql(job_id, now, "plan", message,
+                                {**(data or {}), "plan_sha256": hashlib.sha256(plan_text.encode()).hexdigest()})],
+                    durable=True)
+
     def store_report(self, job_id: str, report: dict[str, Any]) -> None:
         self._write([("UPDATE jobs SET report=?, updated=? WHERE id=?", (json.dumps(report), time.time(), job_id))])
 

@@ -35,6 +35,26 @@ class PlanRequest:
 
 
 @dataclass(frozen=True)
+class ReregisterRequest:
+    """A rescan of a job's part (re-clamped, or bumped) to register to the job's plan."""
+
+    captures: list
+    config: Any
+    prompts: list
+    plan: Any  # cellctl.planning.plan.Plan
+    done: frozenset  # (tile id, pass) of the tiles done or skipped: they stay where they were
+
+    def run(self) -> tuple[Any, Any, Any]:
+        """(the plan with the remaining tiles moved with the part, the registration, the new surface)."""
+        from cellctl.calibration.reregister import move_tiles, register_plan
+        from cellctl.perception.pipeline import perceive
+
+        surface = perceive(self.captures, self.config.perception, self.prompts).surface
+        reg = register_plan(self.plan, surface)
+        return move_tiles(self.plan, reg, set(self.done)), reg, surface
+
+
+@dataclass(frozen=True)
 class PlanResult:
     plan: Any  # cellctl.planning.plan.Plan
     surface: Any  # cellctl.perception.surface.Surface
@@ -78,7 +98,7 @@ def _serve(conn, log_args: dict) -> None:
         if req is None:
             return
         try:
-            conn.send(("ok", plan_job(req)))
+            conn.send(("ok", req.run() if isinstance(req, ReregisterRequest) else plan_job(req)))
         except CellError as exc:
             conn.send(("refused", exc))
         except Exception as exc:  # report, never die silently: the daemon decides
@@ -108,7 +128,7 @@ class PlanWorker:
                 child.close()
                 self._conn = parent
 
-    def run(self, req: PlanRequest, keep_going: Callable[[], bool], timeout: float = 600.0) -> PlanResult:
+    def run(self, req: PlanRequest | ReregisterRequest, keep_going: Callable[[], bool], timeout: float = 600.0) -> Any:
         """Plan in the worker; ``keep_going`` is polled, and a False kills the worker."""
         self.start()
         conn = self._conn

@@ -51,6 +51,7 @@ class Load(_Strict):
 class Resume(_Strict):
     operator: Operator
     job: str = Field(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_-]+$", description="a job id from the journal")
+    reregister: bool = Field(False, description="the part was re-clamped: rescan and move the remaining tiles with it")
 
 
 class Reject(_Strict):
@@ -101,6 +102,7 @@ SCHEMAS: dict[str, type[_Strict]] = {
     "exclude": Exclude,
     "keepout": Keepout,
     "replan": Plain,
+    "reregister": Plain,
 }
 assert set(SCHEMAS) == set(COMMANDS)
 

@@ -41,6 +41,7 @@ class Commands:
             Operator.EXCLUDE: lambda a, op: jobs.exclude(_numbers(a), op, _revision(a)),
             Operator.KEEPOUT: lambda a, op: jobs.edit_keepouts(list(a.get("add") or []), _indexes(a), op),
             Operator.REPLAN: lambda a, op: jobs.request_replan(f"asked by {op}"),
+            Operator.REREGISTER: lambda a, op: self._reregister(op),
         }
 
     def _job_id(self) -> str | None:
@@ -164,7 +165,13 @@ class Commands:
             raise CommandRefused(f"Resume refused: {exc}", Refusal.NOT_FOUND) from None
         if not reopened:
             raise CommandRefused(f"Resume refused: job {job_id} is a calibration run: start a new one", Refusal.STATE)
+        if args.get("reregister"):
+            self.jobs.ask_reregister("resume")
         return f"job {job_id} reopened at phase {self.jobs.job.phase}"
+
+    def _reregister(self, operator: str) -> str:
+        self._require_state("Reregister", LOADABLE | {State.HELD, State.SUSPENDED})
+        return self.jobs.ask_reregister(operator)
 
     def _decide(self, args: dict) -> str:
         job = self.jobs.job

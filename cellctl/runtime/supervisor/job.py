@@ -48,6 +48,7 @@ class JobRun:
     run: dict | None = None  # a calibration run's poses or marks, as the operator approves them
     fired_poses: dict[int, tuple] = field(default_factory=dict)  # tile number -> the pose it fired from
     result: dict | None = None  # what a calibration run wrote
+    reregister: bool = False  # rescan before the next tile and move the remaining tiles with the part
     phase: Phase = Phase.LOADED
     phase_times: dict[str, float] = field(default_factory=dict)
     started: float | None = None
@@ -200,7 +201,10 @@ class JobRunner:
                 if job.captures is None:  # reopened after a restart: the captures are gone
                     job.captures = self.timed(Phase.SCAN, self._scan)
                 self.timed(Phase.PLAN, lambda: self._plan(job.captures))
-        self.timed(Phase.TILES, lambda: self.tiles.run(job, job.ledger, self._tile_done))
+        reregister = lambda: self.timed(Phase.REGISTER, self._reregister)  # noqa: E731
+        if job.reregister:
+            reregister()
+        self.timed(Phase.TILES, lambda: self.tiles.run(job, job.ledger, self._tile_done, reregister=reregister))
         self._checkpoint()
         self.ctx.machine.state_complete(State.EXECUTE)
 
@@ -374,6 +378,54 @@ class JobRunner:
     def await_approval_of_run(self, job: JobRun) -> None:
         if not job.approved:
             self.timed(Phase.APPROVAL, self._await_approval)
+
+    def ask_reregister(self, operator: str) -> str:
+        job = self.job
+        if job is None or job.plan is None or job.spec.kind != JobKind.STRIP:
+            raise CommandRefused("Reregister refused: no job with a plan is loaded", Refusal.NO_JOB)
+        if job.phase == Phase.COMPLETE:
+            raise CommandRefused("Reregister refused: the job is complete", Refusal.STATE)
+        job.reregister = True
+        self.ctx.journal.event(job.id, Event.NOTE, f"{operator}: rescan and re-register the part before the next tile",
+                               {"operator": operator}, durable=True)
+        return "the part is rescanned and registered before the next tile"
+
+    def _reregister(self) -> None:
+        """The part was re-clamped or bumped: rescan with the job's views, register the new scan to
+        the job's plan and move the tiles not yet done with it (done ones stay as they were)."""
+        from cellctl.core.errors import CellError
+        from cellctl.runtime.plan_worker import Interrupted as PlanningInterrupted
+        from cellctl.runtime.plan_worker import ReregisterRequest
+
+        job = self.job
+        assert job is not None and job.plan is not None
+        captures = self._scan()
+        self._checkpoint()
+        done = frozenset((t.tile_id, t.pass_) for t in job.ledger.tiles() if t.state in (TileState.DONE, TileState.SKIPPED))
+        prompts = list(job.spec.prompts) if job.spec.prompts else [self.ctx.config.camera.prompt] * len(captures)
+        req = ReregisterRequest(captures=list(captures), config=self.ctx.config, prompts=prompts, plan=job.plan, done=done)
+        machine, shutdown = self.ctx.machine, self.ctx.shutdown
+        going = lambda: not shutdown.is_set() and machine.state not in (  # noqa: E731
+            State.STOPPING, State.STOPPED, State.ABORTING, State.ABORTED)
+        try:
+            moved, reg, surface = self.planner.run(req, going)
+        except PlanningInterrupted:
+            raise Interrupted("re-registration interrupted") from None
+        except CellError as exc:
+            raise Fault(Cause.REGISTRATION, str(exc)) from None
+        for number, t in enumerate(moved.tiles, start=1):
+            if (t.id, t.pass_) in done:
+                continue
+            why = self.ctx.devices.robot.check_reachable(t.pose)
+            if why:
+                raise Fault(Cause.REGISTRATION, f"re-registration: tile #{number} ({t.id}) is unreachable where the "
+                                                f"part now lies: {why}")
+        job.plan, job.surface, job.reregister, job.captures = moved, surface, False, list(captures)
+        figures = reg.journal()
+        self.ctx.journal.update_plan(job.id, moved.to_json(), f"part re-registered: moved {figures['moved_m'] * 1000:.1f} mm, "
+                                     f"turned {figures['turned_deg']:.2f} deg; {len(moved.tiles) - len(done)} tiles moved",
+                                     {"reregistration": figures})
+        self.ctx.emit("plan", {"job": job.id, "plan": moved.to_json(), "files": job.plan_files})
 
     def job_dir(self) -> Path:
         assert self.job is not None

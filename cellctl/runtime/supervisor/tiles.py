@@ -41,7 +41,8 @@ class TileExecutor:
         self.current: int | None = None  # the tile being moved to, fired or finished, by its number
 
     # --- the tile loop ------------------------------------------------------------------------------
-    def run(self, job, ledger: TileLedger, on_done: Callable[[float], None], standoff: bool = True) -> None:
+    def run(self, job, ledger: TileLedger, on_done: Callable[[float], None], standoff: bool = True,
+            reregister: Callable[[], None] | None = None) -> None:
         """Every tile not done or skipped, in order; tiles in doubt wait for the operator. Without
         ``standoff`` (calibration marks, fired at standoffs around focus on purpose) the distance
         sensors are not asked."""
@@ -57,6 +58,9 @@ class TileExecutor:
                 continue
             while True:
                 self._checkpoint()
+                if reregister is not None and job.reregister:  # asked while held: the part moved
+                    reregister()
+                    tiles = job.plan.tiles
                 if not safety.permit:
                     safety.set_permit(True)
                 state = ledger.state(rec.seq)
