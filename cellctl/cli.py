@@ -260,12 +260,15 @@ def _add_client_args(p: argparse.ArgumentParser) -> None:
                    help="Zenoh JSON5 file with this client's credentials and TLS (default: $CELLCTL_ZENOH_CONFIG)")
     p.add_argument("--mode", choices=["client", "peer"], default=None, help="Zenoh mode (default: client)")
     p.add_argument("--timeout", type=float, default=5.0, help="seconds to wait for a reply (default 5)")
+    p.add_argument("--connect-timeout", type=float, default=1.0,
+                   help="seconds to reach the cell's endpoint before giving up (default 1)")
 
 
 def _client(args: argparse.Namespace):
     from cellctl.hmi.client import HmiClient
 
-    return HmiClient.connect(args.connect or None, mode=args.mode, zenoh_config=args.zenoh_config, timeout=args.timeout)
+    return HmiClient.connect(args.connect or None, mode=args.mode, zenoh_config=args.zenoh_config, timeout=args.timeout,
+                             connect_timeout=args.connect_timeout, cell=args.cell)
 
 
 def _login_name() -> str:
@@ -282,7 +285,9 @@ def _pick_cell(client, wanted: str | None) -> str:
     if len(cells) == 1:
         return cells[0]
     if not cells:
-        raise CellError("no cell is alive on this network (see --connect, --zenoh-config)")
+        from cellctl.hmi.client import RUN_HINT
+
+        raise CellError(f"no cell is alive on the network at {client.where}: {RUN_HINT} (or pick one with --cell)")
     raise CellError(f"{len(cells)} cells on this network ({', '.join(cells)}): pick one with --cell")
 
 
@@ -321,7 +326,10 @@ def cmd_status(args: argparse.Namespace) -> int:
         replies = client.status(args.cell)
         if not args.watch:
             if not replies:
-                raise CellError(f"no reply from {'cell ' + args.cell if args.cell else 'any cell'} within {args.timeout:g} s")
+                from cellctl.hmi.client import RUN_HINT
+
+                raise CellError(f"no reply from {'cell ' + args.cell if args.cell else 'any cell'} at {client.where} "
+                                f"within {args.timeout:g} s: {RUN_HINT}")
             print(json.dumps(replies[0] if args.cell else replies, indent=2, default=str))
             return 0
         inbox: queue.Queue = queue.Queue()

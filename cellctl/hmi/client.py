@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import queue
+import re
 import time
 from pathlib import Path
 from typing import Any, Callable
@@ -20,6 +21,27 @@ class NoReply(CellError):
     """Nobody answered: the cell is not on this network, or the ACL dropped the request."""
 
 
+CONNECT_TIMEOUT = 1.0  # seconds to open the session: a loopback or LAN cell answers in milliseconds
+RUN_HINT = "is `cellctl run` running?"
+
+
+def zenoh_error(exc: BaseException) -> str:
+    """Zenoh's error text for a person: first line, without the Rust source location it ends with."""
+    text = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+    return re.sub(r"\s+at \S+\.rs:\d+\.?$", "", text).rstrip(". ")
+
+
+def endpoints_of(conf: zenoh.Config) -> list[str]:
+    """The endpoints a client config connects to, for messages."""
+    try:
+        value = json.loads(conf.get_json("connect/endpoints"))
+    except (zenoh.ZError, ValueError):
+        return []
+    if isinstance(value, dict):  # mode-dependent: {"router": [...], "peer": [...], "client": [...]}
+        value = [e for v in value.values() for e in (v or [])]
+    return [str(e) for e in value or []]
+
+
 def _decode(payload: zenoh.ZBytes) -> dict[str, Any]:
     raw = payload.to_bytes()
     try:
@@ -30,21 +52,26 @@ def _decode(payload: zenoh.ZBytes) -> dict[str, Any]:
 
 
 class HmiClient:
-    def __init__(self, conf: zenoh.Config, timeout: float = 5.0, where: str = ""):
+    def __init__(self, conf: zenoh.Config, timeout: float = 5.0, where: str = "", cell: str | None = None):
         self.timeout = timeout
+        self.where = where or ", ".join(endpoints_of(conf)) or "the configured endpoints"
         try:
             self.session = zenoh.open(conf)
         except zenoh.ZError as exc:
-            raise CellError(f"cannot reach the cell network{f' at {where}' if where else ''}: "
-                            f"{str(exc).splitlines()[0]}") from None
+            raise CellError(_unreachable(cell, self.where, exc)) from None
         self._decls: list[Any] = []
 
     @classmethod
     def connect(cls, connect: list[str] | None = None, *, mode: str | None = None,
-                zenoh_config: Path | None = None, timeout: float = 5.0) -> "HmiClient":
-        where = ", ".join(connect) if connect else (str(zenoh_config) if zenoh_config else "tcp/127.0.0.1:7447")
-        return cls(client_config(connect, mode=mode, zenoh_config=zenoh_config, timeout=min(timeout, 5.0)),
-                   timeout, where)
+                zenoh_config: Path | None = None, timeout: float = 5.0,
+                connect_timeout: float = CONNECT_TIMEOUT, cell: str | None = None) -> "HmiClient":
+        """A session with the cell network; CellError in one line, within ``connect_timeout``, naming
+        the cell and the endpoint when nothing answers there."""
+        conf = client_config(connect, mode=mode, zenoh_config=zenoh_config, timeout=min(connect_timeout, timeout))
+        where = ", ".join(connect) if connect else ", ".join(endpoints_of(conf)) or str(zenoh_config)
+        if zenoh_config is not None:
+            where += f" ({zenoh_config})"
+        return cls(conf, timeout, where, cell)
 
     def close(self) -> None:
         for d in self._decls:
@@ -162,3 +189,11 @@ class Publications:
             except queue.Empty:
                 self.seen += new
                 return new
+
+
+def _unreachable(cell: str | None, where: str, exc: BaseException) -> str:
+    who = f"cell {cell}" if cell else "the cell network"
+    text = zenoh_error(exc)
+    if "Unable to connect" in text:  # nothing listens there, or it did not answer in time
+        return f"cannot reach {who} at {where}: nothing answered; {RUN_HINT}"
+    return f"cannot reach {who} at {where}: {text}"

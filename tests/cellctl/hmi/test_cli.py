@@ -2,6 +2,7 @@
 
 import json
 import threading
+import time
 
 from cellctl.cli import main
 from cellctl.machine import State
@@ -39,10 +40,31 @@ def test_ctl_prints_the_reply_and_exits_nonzero_on_refusal(hmi_cell, capsys):
         assert "no reply from cellctl/sim-9/cmd/reset" in capsys.readouterr().err
 
 
-def test_ctl_with_nothing_listening_fails_in_one_line(free_port, capsys):
-    assert main(["ctl", "--connect", f"tcp/127.0.0.1:{free_port()}", "--timeout", "0.5", "reset"]) == 2
-    err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and err[0].startswith("cellctl: error: cannot reach the cell network at tcp/127.0.0.1:")
+def test_ctl_and_status_with_no_daemon_answer_at_once_in_one_line(free_port, capsys):
+    """No `cellctl run`: within about 2 s, one line naming the cell and the endpoint, and no
+    Zenoh internals (it used to wait 6 s and print a Rust source path)."""
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    for argv, who in ((["ctl", "--connect", ep, "--cell", "sim-1", "reset"], "cell sim-1"),
+                      (["status", "--connect", ep], "the cell network")):
+        t0 = time.monotonic()
+        assert main(argv) == 2
+        took = time.monotonic() - t0
+        err = capsys.readouterr().err.strip().splitlines()
+        assert err == [f"cellctl: error: cannot reach {who} at {ep}: nothing answered; is `cellctl run` running?"]
+        assert took < 2.0, f"{argv[0]} took {took:.1f} s"
+
+
+def test_cellctl_status_as_a_process_with_no_daemon(free_port):
+    import subprocess
+    import sys
+
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    p = subprocess.run([sys.executable, "-m", "cellctl", "status", "--connect", ep, "--cell", "bay3-cell1"],
+                       capture_output=True, text=True, timeout=60)
+    assert p.returncode == 2 and p.stdout == ""
+    assert p.stderr.splitlines() == [
+        f"cellctl: error: cannot reach cell bay3-cell1 at {ep}: nothing answered; is `cellctl run` running?"]
+    assert ".rs" not in p.stderr
 
 
 def test_status_and_watch(hmi_cell, capsys):

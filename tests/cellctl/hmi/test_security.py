@@ -2,8 +2,6 @@
 the ones config/zenoh-cell.example.json5 ships, read through Zenoh itself."""
 
 import json
-import shutil
-import subprocess
 import time
 from pathlib import Path
 
@@ -46,14 +44,15 @@ def client_conf(endpoint, user=None, password=None, mode="client", tls: dict | N
 
 
 def test_password_and_acl(hmi_cell, tmp_path, users, free_port):
-    """Without TLS (tcp), the example's access control and a password dictionary."""
+    """Without TLS (tcp), the example's access control and a password dictionary (a locked-down cell,
+    hmi.require_access_control, refuses plain tcp: see below)."""
     zconf = tmp_path / "zenoh.json5"
     zconf.write_text(json.dumps({
         "mode": "peer", "scouting": {"multicast": {"enabled": False}},
         "transport": {"auth": {"usrpwd": {"dictionary_file": str(users)}}},
         "access_control": example_acl(),
     }))
-    with hmi_cell(f"hmi.zenoh_config='{zconf}'", "hmi.require_access_control=true") as (cell, server, ep):
+    with hmi_cell(f"hmi.zenoh_config='{zconf}'") as (cell, server, ep):
         for user, password in (("hmi-1", "wrong"), ("nobody", "x"), (None, None)):
             with pytest.raises(Exception, match="cannot reach the cell network|Unable to connect"):
                 HmiClient(client_conf(ep, user, password, timeout=0.5))
@@ -81,67 +80,59 @@ def test_password_and_acl(hmi_cell, tmp_path, users, free_port):
         assert operators == ["anna", "anna"], "mallory's command never reached the supervisor"
 
 
-def _openssl(*args, cwd):
-    subprocess.run(["openssl", *args], cwd=cwd, check=True, capture_output=True, timeout=60)
+def test_the_example_config_locks_the_cell_down_with_tls_and_passwords(sim_cell, locked_zenoh_file, principal):
+    from cellctl.hmi.server import HmiServer
+
+    zconf, ep = locked_zenoh_file()
+    with sim_cell(f"hmi.zenoh_config='{zconf}'", f"hmi.listen=['{ep}']", "hmi.require_access_control=true") as cell:
+        server = HmiServer.from_config(cell.supervisor, cell.loaded)
+        server.start()
+        try:
+            with HmiClient(principal("hmi-1", ep)) as hmi, HmiClient(principal("monitor-1", ep), timeout=1.0) as monitor:
+                assert hmi.command("sim-1", "reset", operator="anna")["ok"]
+                assert monitor.status("sim-1")[0]["cell"] == "sim-1"
+                with pytest.raises(NoReply):
+                    monitor.command("sim-1", "abort", operator="mallory")
+            refused = {
+                "right password, no client certificate": principal("hmi-1", ep, cert="", timeout=0.5),
+                "certificate of another CA": principal("hmi-1", ep, cert="rogue", timeout=0.5),
+                "certificate, wrong password": principal("hmi-1", ep, password="guess", timeout=0.5),
+                "plain tcp": client_conf(ep.replace("tls/", "tcp/"), "hmi-1", "hmi-1-secret", timeout=0.5),
+            }
+            for why, conf in refused.items():
+                with pytest.raises(Exception, match="cannot reach the cell network|Unable to connect"):
+                    HmiClient(conf)
+                    pytest.fail(f"connected with {why}")
+            assert cell.supervisor.machine.state == State.IDLE
+            assert [e.data["operator"] for e in cell.journal.events(None) if e.kind == "command"] == ["anna"]
+        finally:
+            server.close()
 
 
-@pytest.fixture(scope="module")
-def pki(tmp_path_factory):
-    """A plant CA with certificates for the cell and two principals, and a rogue CA's certificate."""
-    if shutil.which("openssl") is None:
-        pytest.skip("openssl is not installed")
-    d = tmp_path_factory.mktemp("pki")
-    for ca in ("plant-ca", "rogue-ca"):
-        _openssl("req", "-x509", "-newkey", "rsa:2048", "-nodes", "-keyout", f"{ca}.key", "-out", f"{ca}.pem",
-                 "-days", "2", "-subj", f"/CN={ca}", cwd=d)
-    (d / "san.ext").write_text("subjectAltName=IP:127.0.0.1,DNS:localhost\n")
-    for name, ca in (("cell", "plant-ca"), ("hmi-1", "plant-ca"), ("monitor-1", "plant-ca"), ("rogue", "rogue-ca")):
-        _openssl("req", "-newkey", "rsa:2048", "-nodes", "-keyout", f"{name}.key", "-out", f"{name}.csr",
-                 "-subj", f"/CN={name}", cwd=d)
-        _openssl("x509", "-req", "-in", f"{name}.csr", "-CA", f"{ca}.pem", "-CAkey", f"{ca}.key", "-CAcreateserial",
-                 "-out", f"{name}.pem", "-days", "2", "-extfile", "san.ext", cwd=d)
-    return d
-
-
-def test_the_example_config_locks_the_cell_down_with_tls_and_passwords(hmi_cell, tmp_path, users, pki, free_port):
-    etc = tmp_path / "etc"
-    (etc / "tls").mkdir(parents=True)
-    for f in ("plant-ca.pem", "cell.key", "cell.pem"):
-        shutil.copy(pki / f, etc / "tls" / f)
-    shutil.copy(users, etc / "zenoh-users.txt")
-    zconf = tmp_path / "zenoh.json5"
-    zconf.write_text(EXAMPLE.read_text().replace("/etc/cellctl", str(etc)))
-    ep = f"tls/127.0.0.1:{free_port()}"
-
-    def tls(name, ca="plant-ca"):
-        return {"root_ca_certificate": str(pki / f"{ca}.pem"), "connect_private_key": str(pki / f"{name}.key"),
-                "connect_certificate": str(pki / f"{name}.pem"), "verify_name_on_connect": True,
-                "enable_mtls": True}
-
-    with hmi_cell(f"hmi.zenoh_config='{zconf}'", f"hmi.listen=['{ep}']", "hmi.require_access_control=true") as (cell, _, _):
-        with HmiClient(client_conf(ep, "hmi-1", USERS["hmi-1"], tls=tls("hmi-1"))) as hmi, \
-                HmiClient(client_conf(ep, "monitor-1", USERS["monitor-1"], tls=tls("monitor-1")), timeout=1.0) as monitor:
-            assert hmi.command("sim-1", "reset", operator="anna")["ok"]
-            assert monitor.status("sim-1")[0]["cell"] == "sim-1"
-            with pytest.raises(NoReply):
-                monitor.command("sim-1", "abort", operator="mallory")
-        refused = {
-            "right password, no client certificate": client_conf(
-                ep, "hmi-1", USERS["hmi-1"], tls={"root_ca_certificate": str(pki / "plant-ca.pem"), "enable_mtls": True},
-                timeout=0.5),
-            "certificate of another CA": client_conf(ep, "hmi-1", USERS["hmi-1"], tls=tls("rogue", "rogue-ca"), timeout=0.5),
-            "certificate, wrong password": client_conf(ep, "hmi-1", "guess", tls=tls("hmi-1"), timeout=0.5),
-            "plain tcp": client_conf(ep.replace("tls/", "tcp/"), "hmi-1", USERS["hmi-1"], timeout=0.5),
-        }
-        for why, conf in refused.items():
-            with pytest.raises(Exception, match="cannot reach the cell network|Unable to connect"):
-                HmiClient(conf)
-                pytest.fail(f"connected with {why}")
-        assert cell.supervisor.machine.state == State.IDLE
-        assert [e.data["operator"] for e in cell.journal.events(None) if e.kind == "command"] == ["anna"]
+def test_a_locked_down_cell_refuses_a_plain_tcp_listener(sim_config_path, locked_zenoh_file):
+    """An explicit [hmi] listen overrides the Zenoh file's endpoints: on a locked-down cell a plain
+    tcp one is refused, naming the key that set it (issue 12, item 19)."""
+    zconf, ep = locked_zenoh_file()
+    base = [f"hmi.zenoh_config='{zconf}'", "hmi.require_access_control=true"]
+    with pytest.raises(ConfigError, match=r"^\[hmi\] listen in .*sim.toml: hmi.require_access_control is set but the "
+                                          r"cell would listen on tcp \(tcp/127.0.0.1:7447\)"):
+        daemon_config(load_config(sim_config_path, base))  # sim.toml's listen = ["tcp/127.0.0.1:7447"]
+    conf, _ = daemon_config(load_config(sim_config_path, [*base, f"hmi.listen=['{ep}']"]))
+    assert json.loads(conf.get_json("listen/endpoints")) == [ep]
+    with pytest.raises(ConfigError, match="would connect on tcp"):
+        daemon_config(load_config(sim_config_path, [*base, f"hmi.listen=['{ep}']", "hmi.connect=['tcp/10.0.0.9:7447']"]))
+    # the file's own endpoints are checked too, and so is Zenoh's default (tcp on every interface)
+    text = zconf.read_text()
+    zconf.write_text(text.replace(f'"{ep}"', '"tcp/127.0.0.1:7447"'))
+    with pytest.raises(ConfigError, match=f"{zconf} listen/endpoints: .* would listen on tcp"):
+        daemon_config(load_config(CONFIG / "cell.example.toml", [f"hmi.zenoh_config='{zconf}'"]))
+    zconf.write_text(text.replace(f'listen: {{ endpoints: ["{ep}"] }},', ""))
+    with pytest.raises(ConfigError, match=r"listen/endpoints \(Zenoh's default\): .* tcp \(tcp/\[::\]:0\)"):
+        daemon_config(load_config(CONFIG / "cell.example.toml", [f"hmi.zenoh_config='{zconf}'"]))
 
 
 LOCKED = {"access_control": example_acl(), "transport": {"auth": {"usrpwd": {"dictionary_file": "/x"}}}}
+TLS_LISTEN = "hmi.listen=['tls/127.0.0.1:7447']"
 
 
 @pytest.mark.parametrize("doc,overrides,expected", [
@@ -154,7 +145,8 @@ LOCKED = {"access_control": example_acl(), "transport": {"auth": {"usrpwd": {"di
 def test_require_access_control_refuses_an_open_config(tmp_path, sim_config_path, doc, overrides, expected):
     path = tmp_path / "z.json5"
     path.write_text(json.dumps(doc))
-    loaded = load_config(sim_config_path, [f"hmi.zenoh_config='{path}'", "hmi.require_access_control=true", *overrides])
+    loaded = load_config(sim_config_path, [f"hmi.zenoh_config='{path}'", "hmi.require_access_control=true", TLS_LISTEN,
+                                           *overrides])
     if expected is None:
         daemon_config(loaded)
         return
