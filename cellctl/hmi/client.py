@@ -21,6 +21,7 @@ class NoReply(CellError):
     """Nobody answered: the cell is not on this network, or the ACL dropped the request."""
 
 
+MIN_MAX_PAYLOAD = 1024  # the smallest hmi.max_payload a cell can have: smaller commands need no size check
 CONNECT_TIMEOUT = 1.0  # seconds to open the session: a loopback or LAN cell answers in milliseconds
 RUN_HINT = "is `cellctl run` running?"
 
@@ -60,6 +61,7 @@ class HmiClient:
         except zenoh.ZError as exc:
             raise CellError(_unreachable(cell, self.where, exc)) from None
         self._decls: list[Any] = []
+        self._limits: dict[str, dict[str, int] | None] = {}  # cell -> its schema's payload limits
 
     @classmethod
     def connect(cls, connect: list[str] | None = None, *, mode: str | None = None,
@@ -96,6 +98,8 @@ class HmiClient:
             if r.ok is not None:
                 out.append({**_decode(r.ok.payload), "_key": str(r.ok.key_expr)})
             elif r.err is not None:
+                if r.err.payload.to_bytes() == b"Timeout":
+                    continue  # Zenoh's own end of the wait, not an answer from anyone
                 out.append(_decode(r.err.payload))
         return out
 
@@ -103,16 +107,38 @@ class HmiClient:
         """The one reply to a query addressed to one cell; NoReply when nobody answered."""
         replies = self.replies(selector, payload, timeout)
         if not replies:
-            raise NoReply(f"no reply from {selector} within {timeout or self.timeout:g} s: no such cell on this "
-                          "network, or its access control does not let this principal send that")
+            why = "no such cell on this network, or its access control does not let this principal send that"
+            if payload is not None and len(payload) > MIN_MAX_PAYLOAD:
+                why = (f"a payload of {len(payload)} bytes may be over what the cell's transport takes in one "
+                       "message (its schema's max_message): Zenoh drops such a query unanswered; or " + why)
+            raise NoReply(f"no reply from {selector} within {timeout or self.timeout:g} s: {why}")
         reply = replies[0]
         reply.pop("_key", None)
         return reply
 
     def command(self, cell: str, name: str, args: dict | None = None, operator: str = "cellctl",
                 timeout: float | None = None) -> dict:
-        body = {**(args or {}), "operator": operator}
-        return self.request(CellKeys(cell).cmd(name), json.dumps(body).encode(), timeout)
+        """The cell's reply to one command; a payload over the cell's ``max_payload`` is refused here,
+        unsent, in the cell's words (one larger than its transport takes would get no reply at all)."""
+        body = json.dumps({**(args or {}), "operator": operator}).encode()
+        limits = self.limits(cell, timeout) if len(body) > MIN_MAX_PAYLOAD else None
+        if limits and len(body) > limits["max_payload"]:
+            return {"cell": cell, "command": name, "ok": False, "sent": False,
+                    "error": f"{name}: payload of {len(body)} bytes is over the limit of {limits['max_payload']} "
+                             "bytes (the cell's hmi.max_payload); not sent"}
+        return self.request(CellKeys(cell).cmd(name), body, timeout)
+
+    def limits(self, cell: str, timeout: float | None = None) -> dict[str, int] | None:
+        """The cell's ``max_payload`` and ``max_message`` from its schema (asked once), or None."""
+        if cell not in self._limits:
+            try:
+                schema = self.request(CellKeys(cell).schema, timeout=timeout)
+            except CellError:
+                schema = {}
+            self._limits[cell] = ({"max_payload": int(schema["max_payload"]),
+                                   "max_message": int(schema.get("max_message") or 0)}
+                                  if schema.get("ok") and "max_payload" in schema else None)
+        return self._limits[cell]
 
     def status(self, cell: str | None = None, timeout: float | None = None) -> list[dict]:
         """The status of one cell, or of every cell that answers."""

@@ -24,6 +24,7 @@ import zenoh
 
 from cellctl import log
 from cellctl.hmi.keys import COMMANDS, CellKeys
+from cellctl.hmi.ratelog import Throttled
 from cellctl.hmi.schema import MAX_PAYLOAD, PayloadError, json_schemas, parse_command
 from cellctl.journal import JournalError
 from cellctl.machine import State
@@ -36,6 +37,8 @@ PNG = zenoh.Encoding.IMAGE_PNG
 WAIT_STATES = frozenset({State.STOPPED, State.IDLE, State.HELD, State.SUSPENDED, State.COMPLETE, State.ABORTED})
 _TICK = object()
 STUCK_AFTER = 10.0  # seconds one request may hold the worker before the daemon counts as hung
+REFUSALS_LOGGED = 10  # refused requests logged one by one per REFUSAL_INTERVAL; the rest are counted
+REFUSAL_INTERVAL = 60.0  # seconds
 
 
 def dumps(obj: Any) -> bytes:
@@ -49,10 +52,16 @@ def _is_wildcard(key: str) -> bool:
 class HmiServer:
     def __init__(self, supervisor, conf: zenoh.Config, *, max_payload: int = MAX_PAYLOAD,
                  progress_rate: float = 4.0, source: str = "", max_queued: int = 256):
+        from cellctl.hmi.zconfig import max_message_size
+
         self.sup = supervisor
         self.conf = conf
         self.keys = CellKeys(supervisor.config.cell.id)
         self.max_payload = max_payload
+        self.max_message = max_message_size(conf)  # a larger query never reaches the cell: no reply
+        # one warning per refused request would let a misbehaving HMI fill the disk
+        self.refusals = Throttled(_log.warning, "HMI requests refused and not logged one by one",
+                                  burst=REFUSALS_LOGGED, interval=REFUSAL_INTERVAL)
         self.progress_period = 1.0 / progress_rate
         self.source = source  # where the Zenoh config came from, for messages
         self.session: zenoh.Session | None = None
@@ -188,6 +197,7 @@ class HmiServer:
             if payload is not None and len(payload) > self.max_payload:
                 reply = {"ok": False, "error": f"{name}: payload of {len(payload)} bytes is over the limit of "
                                                f"{self.max_payload} bytes"}
+                self.refusals("HMI command refused", command=name, error=reply["error"])
             elif not self._accepting:
                 reply = {"ok": False, "error": f"{name} refused: cellctl is shutting down"}
             else:
@@ -195,7 +205,7 @@ class HmiServer:
                     operator, args = parse_command(name, payload.to_bytes() if payload is not None else None,
                                                    self.max_payload)
                 except PayloadError as exc:
-                    _log.warning("HMI command rejected", command=name, error=str(exc))
+                    self.refusals("HMI command refused", command=name, error=str(exc)[:300])
                     reply = {"ok": False, "error": str(exc)}
                 else:
                     reply = self.sup.run_command(name, args, operator)
@@ -211,13 +221,19 @@ class HmiServer:
         if name in COMMANDS:
             return  # its own queryable answers
         if _is_wildcard(key):
+            self.refusals("HMI command refused", key=key[:200], error="wildcard command key")
             self._reply_err(query, f"{key}: commands go to one exact key, e.g. {self.keys.cmd('start')}; nothing was done")
             return
+        self.refusals("HMI command refused", key=key[:200], error="unknown command")
         self._reply(query, key, {"ok": False, "error": f"unknown command {name!r}; known: {', '.join(sorted(COMMANDS))}",
                                  "state": self.sup.machine.state.label})
 
     def _status(self, query: zenoh.Query) -> None:
-        self._reply(query, self.keys.status, {"ok": True, **self.sup.status(), "ts": time.time()})
+        self._reply(query, self.keys.status, {"ok": True, **self.sup.status(), "hmi": self.counts(), "ts": time.time()})
+
+    def counts(self) -> dict[str, int]:
+        """What the HMI side refused or dropped since start (for status and the logs)."""
+        return {"refused": self.refusals.total, "publications_dropped": self.dropped}
 
     def _plan(self, query: zenoh.Query) -> None:
         job = self.sup.job
@@ -281,7 +297,8 @@ class HmiServer:
         })
 
     def _schema(self, query: zenoh.Query) -> None:
-        self._reply(query, self.keys.schema, {"ok": True, "max_payload": self.max_payload, "commands": json_schemas()})
+        self._reply(query, self.keys.schema, {"ok": True, "max_payload": self.max_payload, "max_message": self.max_message,
+                                              "commands": json_schemas()})
 
     # --- publications ----------------------------------------------------------------------------
     def _on_supervisor(self, kind: str, data: dict) -> None:
@@ -305,6 +322,7 @@ class HmiServer:
                 item = _TICK
             if item is None:
                 return
+            self.refusals.tick()  # a flood's summary line is written when its minute is over
             try:
                 if item is _TICK or item[0] == "progress":
                     # read here, not taken from the item: one thread reading the journal in turn

@@ -203,3 +203,60 @@ def test_a_flood_gets_busy_replies_at_once_and_the_worker_goes_on(sim_cell, free
         finally:
             release.set()
             server.close()
+
+
+def test_an_oversized_command_gets_a_refusal_and_the_limits_agree(hmi_cell, client, capsys):
+    """Issue 12, item 16: a payload of 1 MiB or more used to get no reply at all."""
+    import pytest
+
+    from cellctl.cli import main
+    from cellctl.hmi.client import NoReply
+
+    with hmi_cell() as (cell, server, ep), client(ep) as c:
+        schema = c.request(K.schema)
+        assert (schema["max_payload"], schema["max_message"]) == (65536, 1 << 20), "what the cell says it takes"
+        pad = b'{"operator": "a", "pad": "%s"}'
+        # over max_payload but within the transport's limit: the cell's own refusal
+        reply = c.request(K.cmd("load"), pad % (b"x" * 500_000))
+        assert reply["error"] == "load: payload of 500028 bytes is over the limit of 65536 bytes"
+        # over the transport's limit the query never reaches the cell: Zenoh drops it, no reply at all
+        huge = pad % (b"x" * schema["max_message"])
+        assert c.replies(K.cmd("load"), huge, timeout=1.0) == []
+        with pytest.raises(NoReply, match="over what the cell's transport takes in one message"):
+            c.request(K.cmd("load"), huge, timeout=1.0)
+        # so the client checks the size first: refused at once, unsent, in the cell's words
+        t0 = time.monotonic()
+        args = {"job": {"name": "x" * 2_000_000}}
+        size = len(json.dumps({**args, "operator": "anna"}).encode())
+        reply = c.command("sim-1", "load", args, operator="anna")
+        assert time.monotonic() - t0 < 1.0
+        assert reply == {"cell": "sim-1", "command": "load", "ok": False, "sent": False,
+                         "error": f"load: payload of {size} bytes is over the limit of 65536 bytes "
+                                  "(the cell's hmi.max_payload); not sent"}
+        capsys.readouterr()
+        assert main(["ctl", "--connect", ep, "--operator", "anna", "--json", json.dumps(args), "load"]) == 1
+        out = capsys.readouterr().out
+        assert f'"error": "load: payload of {size} bytes is over the limit of 65536 bytes' in out
+        # small commands need no size check, and the link took no harm
+        assert c.command("sim-1", "reset", operator="anna")["ok"]
+        assert [d["command"] for d in commands_in_journal(cell)] == ["reset"]
+
+
+def test_refused_requests_are_counted_and_logged_a_few_times_a_minute(hmi_cell, client):
+    """Issue 12, item 17: each refused payload wrote one warning, without a limit."""
+    from structlog.testing import capture_logs
+
+    from cellctl.hmi.server import REFUSALS_LOGGED
+
+    with hmi_cell() as (cell, server, ep), client(ep) as c, capture_logs() as logs:
+        n = 3 * REFUSALS_LOGGED
+        for i in range(n):
+            payload = b"not json %d" % i if i % 3 else b'{"operator": "a", "pad": "' + b"x" * 70_000 + b'"}'
+            assert c.request(K.cmd("start"), payload)["ok"] is False
+        assert c.request(K.cmd("launch"), b'{"operator": "a"}')["error"].startswith("unknown command 'launch'")
+        status = c.status("sim-1")[0]
+        assert status["hmi"] == {"refused": n + 1, "publications_dropped": 0}
+        lines = [e for e in logs if e["event"] == "HMI command refused"]
+        assert len(lines) == REFUSALS_LOGGED, f"{len(lines)} lines for {n + 1} refusals"
+        assert lines[0]["error"].startswith("start: payload of 70028 bytes is over the limit")
+        assert server.refusals.total == n + 1
