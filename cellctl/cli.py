@@ -71,6 +71,10 @@ def cmd_sim(args: argparse.Namespace) -> int:
     console = Console(stderr=False)
     t0 = time.perf_counter()
     with SimCell(loaded, out, Path(args.journal) if args.journal else None) as cell:
+        if cell.servers:
+            from fakes.servers import device_urls
+
+            console.print("simulators: " + ", ".join(f"{k} {v}" for k, v in device_urls(cell.servers).items()))
         with Progress(TextColumn("[bold]{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total} tiles"),
                       TimeRemainingColumn(), console=console, transient=False) as bar:
             task = bar.add_task("scanning", total=None)

@@ -82,15 +82,17 @@ class Daemon:
         return EXIT_UNHEALTHY if why else EXIT_OK
 
     def _start(self) -> None:
-        from cellctl.sim import is_simulated, start_servers
+        from cellctl.sim import is_simulated, start_simulators
         from cellctl.supervisor import Supervisor
 
         path = self.loaded.journal_path()
         self.journal = Journal(path)
         time_scale = self.config.sim.time_scale if is_simulated(self.loaded) else 1.0
-        self.supervisor = Supervisor(self.loaded, self.journal, time_scale=time_scale, shared={})
+        shared: dict[str, Any] = {}
+        self.servers, self.loaded = start_simulators(self.loaded, shared)  # before the drivers open
+        self.config = self.loaded.config
+        self.supervisor = Supervisor(self.loaded, self.journal, time_scale=time_scale, shared=shared)
         self.supervisor.subscribe(self._on_supervisor)
-        self.servers = start_servers(self.supervisor)
         self.supervisor.start()
         self.supervisor.planner.start()  # warm the planner worker while the cell waits for a job
         self._devices_up = True

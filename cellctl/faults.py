@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import importlib
 import json
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -104,6 +105,9 @@ class FaultSpec(BaseModel):
                                  "joined by '+'")
         return self
 
+    def delay_or(self, default: float) -> float:
+        return self.delay if self.delay is not None else default
+
     def trigger(self) -> str:
         if self.at is not None:
             return f"at {self.at:g} s"
@@ -147,6 +151,11 @@ class _Triggered:
         self.armed = False  # injected (or the kill scheduled)
         self.handled = False
         self.result: dict[str, Any] = {"fault": index, "kind": spec.kind, "trigger": spec.trigger()}
+        # daemon_kill at a tile: the shot and tile it caught, and the event that lets the daemon's
+        # fire() call return once the kill is done (it is held until then: see FaultRun._on_fire)
+        self.shot: Any = None
+        self.seq: int | None = None
+        self.killed = threading.Event()
 
 
 class FaultRun:
@@ -176,6 +185,7 @@ class FaultRun:
         self.t_start = 0.0
         self.stop_after: _Triggered | None = None  # a fault whose recovery is "none"
         self.records: dict[int, list[dict]] = {}  # daemon start number -> its fault records
+        self._events_after = 0  # the last journal event id the run has looked at
 
     def real(self, sim_seconds: float) -> float:
         return sim_seconds * self.scale
@@ -192,6 +202,7 @@ class FaultRun:
         self.world = importlib.import_module("fakes.world").SimWorld.of(ctx)
         self.laser = self.devices.laser
         server = WorldServer({k: getattr(self.devices, k) for k in DEVICE_KINDS})
+        server.on_call = self._on_device_call
         server.start()
         self.daemon = SimDaemon(server, self.loaded.path, self.overrides, self.out, self.journal_path,
                                 self.out / "daemon-output.log")
@@ -287,7 +298,6 @@ class FaultRun:
             if f.spec.at is not None:
                 self._arm(f, self.t_start, self.real(f.spec.at))
         deadline = time.monotonic() + timeout
-        seen_shots = 0
         unexpected = 0
         while time.monotonic() < deadline:
             st = self.status()
@@ -296,19 +306,12 @@ class FaultRun:
                 self.command("approve")
             if self.poses is None and phase in ("approval", "tiles", "decisions"):
                 self.poses = self.daemon.call("poses")
-            # triggers
-            shots = self.laser.shots
-            if self.poses is not None:
-                for shot in shots[seen_shots:]:
-                    seq = self.shot_tile(shot)
-                    for f in self.faults:
-                        if not f.armed and f.spec.at_tile is not None and f.spec.at_tile == seq:
-                            delay = self.real(f.spec.delay if f.spec.delay is not None else 0.25 * self.config.laser.tile_time)
-                            self._arm(f, shot.start, delay)
-                seen_shots = len(shots)
-            for f in self.faults:
-                if not f.armed and f.spec.phase is not None and phase == f.spec.phase:
-                    self._arm(f, time.monotonic(), self.real(f.spec.delay or 0.0))
+            # phase triggers, from the journal: a phase entered and left between two looks counts
+            for entered in self._phases_entered():
+                for f in self.faults:
+                    if not f.armed and f.spec.phase == entered:
+                        self._arm(f, time.monotonic(), self.real(f.spec.delay_or(0.0)))
+            # (tile triggers are armed by _on_fire, at the tile's fire() call)
             # handling, in the order the faults began
             now = time.monotonic()
             due = sorted((f for f in self.faults if f.armed and not f.handled and f.t0 is not None and f.t0 <= now),
@@ -336,6 +339,47 @@ class FaultRun:
             time.sleep(0.002)
         self.problems.append(f"the run did not finish within {timeout:g} s")
         return self.status()["state"]
+
+    def _phases_entered(self) -> list[str]:
+        events = self.daemon.call("events", after=self._events_after, kinds=["phase", "job"])
+        if events:
+            self._events_after = events[-1][0]
+        return [message.split(" ", 1)[1] for _, _, kind, message, _ in events if kind == "phase"]
+
+    def _on_device_call(self, kind: str, method: str, result: tuple[str, Any]) -> None:
+        """On the world server's thread, after each device call of the daemon, before its reply."""
+        if kind == "laser" and method == "fire" and result[0] == "ok":
+            self._on_fire()
+
+    def _on_fire(self) -> None:
+        """A tile's emission has just started (the fake laser's fire() returned, the daemon waits for
+        the reply): arm the faults triggered at this tile, from this instant. A daemon_kill is done
+        while the call is held, so the daemon is killed with the tile firing whatever the load."""
+        shot = self.laser.shots[-1] if self.laser.shots else None
+        if shot is None:
+            return
+        if self.poses is None:
+            self.poses = self.daemon.call("poses")
+        seq = self.shot_tile(shot)
+        if seq is None:
+            return
+        default = 0.25 * self.config.laser.tile_time
+        for f in self.faults:
+            if f.armed or f.spec.at_tile != seq:
+                continue
+            delay = self.real(f.spec.delay_or(default))
+            if f.spec.kind != "daemon_kill":
+                self._arm(f, shot.start, delay)
+                continue
+            f.shot, f.seq = shot, seq
+            wait = shot.start + delay - time.monotonic()
+            if wait > 0:
+                time.sleep(wait)
+            f.t0 = time.monotonic()  # due now: the run's loop kills the daemon
+            f.armed = True
+            if not f.killed.wait(max(30.0, self._reaction_timeout())):
+                self.problems.append(f"fault #{f.index} daemon_kill: the run did not kill the daemon while "
+                                     f"tile #{seq} fired")
 
     def _last_decide(self) -> str:
         handled = [f for f in self.faults if f.handled]
@@ -487,21 +531,28 @@ class FaultRun:
     def _handle_kill(self, f: _Triggered) -> None:
         r = f.result
         self.laser.emitting()
-        shot = self._active_shot(time.monotonic())
-        seq = self.shot_tile(shot) if shot is not None else None
+        if f.shot is not None:  # at a tile: caught in its fire() call, which is held until the kill
+            shot, seq = f.shot, f.seq
+        else:  # at a time or a phase: whatever fires then, if anything
+            shot = self._active_shot(time.monotonic())
+            seq = self.shot_tile(shot) if shot is not None else None
         moving = self.devices.robot.truth()[1]
         pid = self.daemon.pid
-        t_kill = self.daemon.kill()
+        try:
+            t_kill = self.daemon.kill()
+        finally:
+            f.killed.set()
         f.t0 = t_kill
         r["at_s"] = round(t_kill - self.t_start, 4)
         r["pid_killed"] = pid
-        r["emitting_at_trigger"] = shot is not None
+        self.laser.emitting()  # the fake updates lazily: looking makes it notice a tile that ended
+        r["emitting_at_trigger"] = shot is not None and (shot.end is None or shot.end > t_kill)
         r["tile_at_trigger"] = seq
         self.say(f"fault #{f.index} daemon_kill: SIGKILL pid {pid} at {t_kill - self.t_start:.3f} s"
                  + (f" while tile #{seq} was firing" if seq is not None else ""))
         if shot is not None:
             end = self._wait_shot_end(shot, 5.0)
-            r["to_emission_off_ms"] = _ms(end - t_kill) if end is not None else None
+            r["to_emission_off_ms"] = _ms(max(0.0, end - t_kill)) if end is not None else None
             r["emission_off_by"] = "the tile ended" if shot.completed else "the PLC (heartbeat lost)"
         deadline = time.monotonic() + 5.0
         while moving and self.devices.robot.truth()[1] and time.monotonic() < deadline:

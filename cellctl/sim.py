@@ -28,21 +28,29 @@ class SimCell:
     """The simulated cell around one supervisor: protocol servers, devices, journal."""
 
     def __init__(self, loaded: LoadedConfig, out_dir: Path, journal_path: Path | None = None):
-        self.loaded = loaded
+        """Starts the protocol simulators the config lists (each where it is free) and points the
+        drivers at them: ``self.loaded`` is the config as run, with those device URLs."""
         self.out_dir = out_dir
         out_dir.mkdir(parents=True, exist_ok=True)
-        self.journal = Journal(journal_path or out_dir / "journal.sqlite")
         self.shared: dict[str, Any] = {}
-        self.supervisor = Supervisor(loaded, self.journal, out_dir=out_dir, flat_out=True,
-                                     time_scale=loaded.config.sim.time_scale, shared=self.shared)
-        self.servers: list[Any] = []
+        self.servers, self.loaded = start_simulators(loaded, self.shared)
+        try:
+            self.journal = Journal(journal_path or out_dir / "journal.sqlite")
+            try:
+                self.supervisor = Supervisor(self.loaded, self.journal, out_dir=out_dir, flat_out=True,
+                                             time_scale=loaded.config.sim.time_scale, shared=self.shared)
+            except BaseException:
+                self.journal.close()
+                raise
+        except BaseException:
+            stop_servers(self.servers)
+            raise
 
     def world(self):
         return importlib.import_module("fakes.world").SimWorld.of(self.supervisor.ctx)
 
     def __enter__(self) -> "SimCell":
         try:
-            self.servers = start_servers(self.supervisor)
             self.supervisor.start()
         except BaseException:
             self.close()
@@ -70,13 +78,37 @@ class SimCell:
         return self.supervisor.wait_until(predicate, timeout)
 
 
-def start_servers(supervisor: Supervisor) -> list[Any]:
-    """Start the protocol simulators the config lists under ``sim.servers``, in the supervisor's
-    simulated world, so its real drivers talk to them (`cellctl sim` and `cellctl run`)."""
-    if not supervisor.config.sim.servers:
-        return []
-    world = importlib.import_module("fakes.world").SimWorld.of(supervisor.ctx)
-    return importlib.import_module("fakes.servers").start_servers(supervisor.config, world)
+def start_simulators(loaded: LoadedConfig, shared: dict[str, Any]) -> tuple[list[Any], LoadedConfig]:
+    """Start the protocol simulators the config lists under ``sim.servers`` in the simulated world
+    kept in ``shared`` (`cellctl sim` and `cellctl run`), before the drivers are opened. Each
+    listens where it is free (the UR emulator on a loopback address 127.0.0.x of its own, see
+    fakes/placement.py), so several simulated cells and test runs share one machine; returns them
+    and the config with the device URLs that reach them, for the Supervisor (with the same
+    ``shared``)."""
+    if not loaded.config.sim.servers:
+        return [], loaded
+    from drivers.registry import DriverContext
+
+    world = importlib.import_module("fakes.world").SimWorld.of(DriverContext(loaded.config, loaded.base_dir, shared))
+    servers_mod = importlib.import_module("fakes.servers")
+    servers = servers_mod.start_servers(loaded.config, world, place=True)
+    try:
+        urls = servers_mod.device_urls(servers)
+        _log.info("simulators listening", **urls)
+        return servers, with_device_urls(loaded, urls)
+    except BaseException:
+        servers_mod.stop_servers(servers)
+        raise
+
+
+def with_device_urls(loaded: LoadedConfig, urls: dict[str, str]) -> LoadedConfig:
+    """``loaded`` with some ``devices`` URLs replaced (same schemes: the driver options stay valid)."""
+    if not urls:
+        return loaded
+    config = loaded.config
+    devices = config.devices.model_copy(update=urls)
+    raw = {**loaded.raw, "devices": {**loaded.raw.get("devices", {}), **urls}}
+    return LoadedConfig(config.model_copy(update={"devices": devices}), loaded.path, raw)
 
 
 def stop_servers(servers: list[Any]) -> None:

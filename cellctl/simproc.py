@@ -57,6 +57,10 @@ class WorldServer:
         self.control_pid: int | None = None
         self._control_ready = threading.Event()
         self.calls = 0
+        # called as on_call(kind, method, result) on the serving thread after each device call and
+        # before its reply goes back, so a fault run can act at a device event (a tile's fire())
+        # while the daemon waits on that call, whatever the machine's load
+        self.on_call: Any = None
 
     def start(self) -> None:
         s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
@@ -139,7 +143,14 @@ class WorldServer:
                     self._control_ready.set()
                     return
                 _, kind, method, args, kwargs = msg
-                conn.send(self._call(kind, method, args, kwargs))
+                result = self._call(kind, method, args, kwargs)
+                hook = self.on_call
+                if hook is not None:
+                    try:
+                        hook(kind, method, result)
+                    except Exception:  # a broken observer must not take the device away
+                        _log.exception("simulated cell: device call observer failed", call=f"{kind}.{method}")
+                conn.send(result)
         except (EOFError, OSError):
             pass  # the child went away (killed, or closed its link)
         finally:
@@ -398,7 +409,10 @@ def _control_op(sup, journal, op: str, kw: dict) -> Any:
         return sup.report()
     if op == "events":
         job = sup.job
-        return [(e.ts, e.kind, e.message, e.data) for e in journal.events(job.id if job else None)]
+        kinds = kw.get("kinds")
+        return [(e.id, e.ts, e.kind, e.message, e.data) for e in journal.events(job.id if job else None,
+                                                                               after=kw.get("after", 0))
+                if kinds is None or e.kind in kinds]
     if op == "flush":
         return sup.flush()
     raise CellError(f"unknown control operation {op!r}")

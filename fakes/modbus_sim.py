@@ -386,6 +386,10 @@ class ModbusCellSimulator:
         u = self._units[kind]
         return f"modbus-tcp://{u.host}:{self._listener_of(kind).port}?unit={u.unit}"
 
+    def urls(self) -> dict[str, str]:
+        """Device kind -> driver URL, for the kinds this simulator serves (after ``start()``)."""
+        return {kind: self.url(kind) for kind in self._units}
+
     def _listener_of(self, kind: str) -> _Listener:
         return next(x for x in self._listeners if self._units[kind] in x.units)
 

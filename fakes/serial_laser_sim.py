@@ -63,6 +63,7 @@ class SerialLaserSimulator:
             self.options = SerialLaserOptions()
             path = DEFAULT_LINK
         self.path = Path(link or path)
+        self._url = str(config.devices.laser_source) if url.scheme == "serial" else f"serial://{DEFAULT_LINK}"
         self.faults = Faults(world.clock, "laser_source", SERIAL_FAULTS)
         self._lock = threading.Lock()
         self._matchers = {name: _matcher(cmd) for name, cmd in self.options.commands}
@@ -93,6 +94,12 @@ class SerialLaserSimulator:
         with self._lock:
             self._update()
             return self._emission
+
+    def urls(self) -> dict[str, str]:
+        """The driver URL of the pty's link: the config's, with this path."""
+        from fakes.placement import with_path
+
+        return {"laser_source": with_path(self._url, self.path)}
 
     # --- lifecycle -----------------------------------------------------------------------------------
     def start(self) -> None:

@@ -34,24 +34,70 @@ def _load(target: str) -> Any:
     return getattr(importlib.import_module(module), attr)
 
 
-def start_servers(config: "CellConfig", world: "SimWorld") -> list[Any]:
-    """Start the simulators the config lists, in order; on failure stop those already started."""
+def start_servers(config: "CellConfig", world: "SimWorld", *, place: bool = False) -> list[Any]:
+    """Start the simulators the config lists; on failure stop those already started.
+
+    ``place=False``: each listens where the config's device URLs say. ``place=True`` (a simulated
+    cell: `cellctl sim`, `cellctl run`): each listens where it is free (fakes/placement.py): the UR
+    emulator on a loopback address of its own, the Modbus simulator on a free port of that address,
+    the laser source's pty in a private folder; ``device_urls(servers)`` says where."""
     started: list[Any] = []
     try:
-        for name in config.sim.servers:
-            server = _load(SIM_SERVERS[name])(config, world)
+        names = list(config.sim.servers)
+        if place:
+            names.sort(key=lambda n: n != "robot")  # the robot first: its address is the cell's
+        host = "127.0.0.1"
+        for name in names:
+            placed = _placed(config, name, host, started) if place else config
+            kw = {"host": _url_host(config.devices.robot)} if name == "robot" and not place else {}
+            server = _load(SIM_SERVERS[name])(placed, world, **kw)
             server.start()
             world.register(f"server:{name}", server)
             started.append(server)
+            if place and name == "robot":
+                host = server.host
     except BaseException:
         stop_servers(started)
         raise
     return started
 
 
+def _url_host(url: str) -> str:
+    from urllib.parse import urlsplit
+
+    if not str(url).startswith("ur-rtde://"):
+        return "127.0.0.1"
+    return urlsplit(str(url)).hostname or "127.0.0.1"
+
+
+def _placed(config: "CellConfig", name: str, host: str, started: list[Any]) -> "CellConfig":
+    """``config`` with the URLs of simulator ``name``'s devices pointing where it is to listen."""
+    from fakes.placement import PrivateFolder, with_host, with_path
+
+    d = config.devices
+    if name == "robot":
+        return config  # its settings say host "auto"; the URL is read back once it listens
+    if name == "plc":
+        update = {k: with_host(str(getattr(d, k)), host, 0) for k in ("enclosure", "laser")
+                  if str(getattr(d, k)).startswith("modbus-tcp://")}
+    else:  # "laser": the source's pty, linked in a folder of this cell's own
+        folder = PrivateFolder()
+        started.insert(0, folder)  # stopped last
+        url = str(d.laser_source) if str(d.laser_source).startswith("serial://") else "serial:///laser?baud=57600"
+        update = {"laser_source": with_path(url, folder.path / "laser")}
+    return config.model_copy(update={"devices": d.model_copy(update=update)})
+
+
 def stop_servers(servers: list[Any]) -> None:
     for server in reversed(servers):
         server.stop()
+
+
+def device_urls(servers: list[Any]) -> dict[str, str]:
+    """Device kind -> the driver URL that reaches its simulator."""
+    from fakes.placement import device_urls as urls
+
+    return urls(servers)
 
 
 def run_standalone(name: str, argv: list[str]) -> int:

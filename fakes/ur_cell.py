@@ -27,12 +27,15 @@ def ur_config(overrides: tuple[str, ...] | list[str] = (), host: str = "127.0.0.
 
 class URCell:
     """Emulator started and the driver constructed (and, unless ``connect=False``, connected);
-    ``close()`` closes the driver and stops the emulator. Keyword arguments are emulator
-    ``Settings`` (``unlock_delay``, ``home_q``, ...)."""
+    ``close()`` closes the driver and stops the emulator. The emulator takes a free loopback
+    address of its own unless ``host`` names one; the driver's URL is set to it. Keyword arguments
+    are emulator ``Settings`` (``unlock_delay``, ``home_q``, ...)."""
 
-    def __init__(self, *overrides: str, host: str = "127.0.0.1", connect: bool = True,
+    def __init__(self, *overrides: str, host: str = "auto", connect: bool = True,
                  time_scale: float = TIME_SCALE, **emulator: Any) -> None:
-        self.loaded = ur_config(overrides, host, time_scale)
+        self._overrides = overrides
+        self._time_scale = time_scale
+        self.loaded = ur_config(overrides, "127.0.0.1" if host == "auto" else host, time_scale)
         self.config = self.loaded.config
         self.ctx = DriverContext(self.config, base_dir=self.loaded.base_dir)
         self.world = SimWorld.of(self.ctx)
@@ -48,6 +51,11 @@ class URCell:
         try:
             self.emulator = URControllerEmulator(self.config, self.world, host=self.host, **self._emulator_settings)
             self.emulator.start()
+            if self.emulator.host != self.host:  # chosen free: the driver is told where
+                self.host = self.emulator.host
+                self.loaded = ur_config(self._overrides, self.host, self._time_scale)
+                self.config = self.loaded.config
+                self.ctx = DriverContext(self.config, base_dir=self.loaded.base_dir, shared=self.ctx.shared)
             self.robot = open_device("robot", self.ctx)
             if self._connect:
                 self.robot.connect()

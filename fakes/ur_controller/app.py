@@ -41,7 +41,7 @@ def serve_child(settings: Settings) -> int:
         out.write(json.dumps({"ready": False, "error": f"cannot listen on {settings.host}: {exc}"}) + "\n")
         out.flush()
         return 1
-    out.write(json.dumps({"ready": True}) + "\n")
+    out.write(json.dumps({"ready": True, "host": settings.host}) + "\n")
     out.flush()
     try:
         loop.run()
@@ -57,7 +57,8 @@ def main(argv: list[str] | None = None) -> int:
         "that the real ur-rtde client connects to. Runs until SIGINT or SIGTERM.",
     )
     parser.add_argument("--config", "-c", type=Path, default=None, help="cell config (default: the simulated cell)")
-    parser.add_argument("--host", default=None, help="address to listen on (default 127.0.0.1)")
+    parser.add_argument("--host", default=None,
+                        help="address to listen on (default 127.0.0.1); auto: a free loopback address 127.0.0.x")
     parser.add_argument("--arm", choices=["UR10e", "UR5e"], default=None)
     parser.add_argument("--rate", type=float, default=None, help="control and RTDE rate in Hz (default 500)")
     parser.add_argument("--time-scale", type=float, default=None, help="real s per simulated s (default: sim.time_scale)")
@@ -75,7 +76,7 @@ def main(argv: list[str] | None = None) -> int:
 
     loaded = load_config(args.config)
     overrides = {k: v for k, v in {
-        "host": args.host, "arm": args.arm, "rate": args.rate, "time_scale": args.time_scale,
+        "host": args.host or "127.0.0.1", "arm": args.arm, "rate": args.rate, "time_scale": args.time_scale,
         "unlock_delay": args.unlock_delay,
     }.items() if v is not None}
     settings = settings_from_config(loaded.config, **overrides)
@@ -92,7 +93,7 @@ def main(argv: list[str] | None = None) -> int:
         stop["now"] = True
 
     old = {sig: signal.signal(sig, _stop) for sig in (signal.SIGINT, signal.SIGTERM)}
-    print(f"emulated {settings.arm} controller on {settings.host}: RTDE {settings.rtde_port}, dashboard "
+    print(f"emulated {settings.arm} controller on {settings.host} (ur-rtde://{settings.host}): RTDE {settings.rtde_port}, dashboard "
           f"{settings.dashboard_port}, scripts {', '.join(map(str, settings.script_ports))}; Ctrl-C stops", file=sys.stderr)
     try:
         loop.run(lambda: stop["now"])

@@ -54,9 +54,10 @@ class _ForwardingFaults(Faults):
 
 
 class URControllerEmulator:
-    """An emulated UR e-Series controller listening on 127.0.0.1 (RTDE 30004, dashboard 29999,
-    script ports 30001-30003). Keyword arguments override ``Settings`` fields (``host``, ``arm``,
-    ``rate``, ``unlock_delay``, ``home_q``, ...)."""
+    """An emulated UR e-Series controller (RTDE 30004, dashboard 29999, script ports 30001-30003)
+    on a free loopback address of its own (``host`` once started; ``host="127.0.0.5"`` asks for
+    one). Keyword arguments override ``Settings`` fields (``host``, ``arm``, ``rate``,
+    ``unlock_delay``, ``home_q``, ...)."""
 
     def __init__(self, config: "CellConfig", world: "SimWorld", **overrides: Any):
         self.config = config
@@ -66,6 +67,26 @@ class URControllerEmulator:
         self._proc: subprocess.Popen[str] | None = None
         self._lock = threading.Lock()
         self._ids = 0
+        self._host: str | None = None
+
+    @property
+    def host(self) -> str:
+        """The address it listens on (chosen when it started, for ``host="auto"``)."""
+        if self._host is None:
+            raise CellError("emulated UR controller: not started, no address yet")
+        return self._host
+
+    def url(self, kind: str = "robot") -> str:
+        """The driver URL that reaches it: the config's ``devices.robot`` with this host."""
+        from fakes.placement import with_host
+
+        if kind != "robot":
+            raise KeyError(kind)
+        url = str(self.config.devices.robot)
+        return with_host(url if url.startswith("ur-rtde://") else "ur-rtde://127.0.0.1", self.host)
+
+    def urls(self) -> dict[str, str]:
+        return {"robot": self.url()}
 
     @property
     def running(self) -> bool:
@@ -85,6 +106,7 @@ class URControllerEmulator:
         if not hello.get("ready"):
             self.stop()
             raise CellError(f"emulated UR controller did not start: {hello.get('error', hello)}")
+        self._host = hello.get("host") or self.settings.host
 
     def stop(self, timeout: float = 5.0) -> None:
         proc = self._proc
@@ -109,6 +131,7 @@ class URControllerEmulator:
                     except OSError:
                         pass
             self._proc = None
+            self._host = None
 
     def inject(self, kind: str, at: float = 0.0, duration: float | None = None) -> None:
         self.faults.inject(kind, at=at, duration=duration)

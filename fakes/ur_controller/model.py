@@ -69,7 +69,10 @@ REMOTE_REFUSED = "Command is not allowed due to safety reasons"  # assumption: l
 class Settings:
     """Everything that makes one emulated controller; JSON-serialisable for the child process."""
 
-    host: str = "127.0.0.1"
+    # "auto": a free loopback address 127.0.0.x of its own (x from 10), so several emulated
+    # controllers (two simulated cells, the tests, `cellctl fake robot`) run side by side although
+    # ur-rtde always connects to the same ports; an address: that one only
+    host: str = "auto"
     rtde_port: int = 30004
     dashboard_port: int = 29999
     script_ports: tuple[int, ...] = (30001, 30002, 30003)

@@ -8,7 +8,9 @@ client gets its output recipes at the frequency it asked for (rounded to a divis
 
 from __future__ import annotations
 
+import errno
 import json
+import random
 import selectors
 import socket
 import struct
@@ -18,6 +20,16 @@ from typing import Any, Callable, TextIO
 from cellctl.log import get as get_logger
 from fakes.ur_controller import protocol as p
 from fakes.ur_controller.model import Controller, Settings
+
+AUTO_FIRST = 10  # 127.0.0.1-9 are left to addresses people and tests choose themselves
+
+
+def loopback_candidates() -> list[str]:
+    """127.0.0.10 ... 127.0.0.254 (all loopback on Linux), from a random start so that emulators
+    started at the same moment rarely try the same address first; the bind decides."""
+    hosts = [f"127.0.0.{x}" for x in range(AUTO_FIRST, 255)]
+    start = random.SystemRandom().randrange(len(hosts))
+    return hosts[start:] + hosts[:start]
 
 log = get_logger(__name__)
 
@@ -244,6 +256,29 @@ class Loop:
 
     # --- sockets ---------------------------------------------------------------------------------
     def bind(self) -> None:
+        """Listen on every port at ``settings.host``; for "auto", at the first loopback address
+        (from a random start) where all of them are free, written back to ``settings.host``."""
+        s = self.settings
+        try:
+            if s.host != "auto":
+                self._bind_all(s.host)
+                return
+            for host in loopback_candidates():
+                try:
+                    self._bind_all(host)
+                except OSError as exc:
+                    if exc.errno not in (errno.EADDRINUSE, errno.EADDRNOTAVAIL):
+                        raise
+                    continue
+                s.host = host
+                return
+            raise OSError(errno.EADDRINUSE, f"no loopback address 127.0.0.{AUTO_FIRST}-254 has ports {s.rtde_port}, "
+                                            f"{s.dashboard_port} and {', '.join(map(str, s.script_ports))} free")
+        except OSError:
+            self.close()
+            raise
+
+    def _bind_all(self, host: str) -> None:
         s = self.settings
         ports = [(s.rtde_port, "rtde"), (s.dashboard_port, "dashboard")] + [(port, "script") for port in s.script_ports]
         try:
@@ -251,12 +286,18 @@ class Loop:
                 ls = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
                 self.listeners.append(ls)
                 ls.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-                ls.bind((s.host, port))
+                ls.bind((host, port))
                 ls.listen(8)
                 ls.setblocking(False)
                 self.sel.register(ls, selectors.EVENT_READ, ("listen", kind, port))
         except OSError:
-            self.close()
+            for ls in self.listeners:
+                try:
+                    self.sel.unregister(ls)
+                except (KeyError, ValueError):
+                    pass
+                ls.close()
+            self.listeners.clear()
             raise
 
     def close(self) -> None:

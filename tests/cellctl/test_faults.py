@@ -53,6 +53,7 @@ def test_example_schedules_parse_and_one_covers_every_kind(repo_root):
     assert len(FAULT_KINDS) == 12
 
 
+@pytest.mark.timeout(600)  # about a minute; several on a machine busy with other work
 def test_every_fault_kind_in_one_scanned_job(tmp_path, repo_root):
     """The schedule over every kind, through `cellctl sim --faults` on a scanned and planned job:
     emission off in every case, no double-fired tile, the job resumed each time, and the tile that

@@ -1,27 +1,19 @@
 """The simulated cell through the real drivers: Modbus TCP and serial against protocol simulators."""
 
-import socket
+import json
+import subprocess
+import sys
 import time
+
+import pytest
 
 from cellctl.machine import State
 from cellctl.sim import run_job
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def test_whole_job_through_the_real_drivers(sim_cell, repo_root, tmp_path):
-    port = free_port()
-    link = tmp_path / "laser-tty"
-    overrides = [
-        f"devices.enclosure='modbus-tcp://127.0.0.1:{port}?unit=1'",
-        f"devices.laser='modbus-tcp://127.0.0.1:{port}?unit=2'",
-        f"devices.laser_source='serial://{link}?baud=57600'",
-    ]
-    with sim_cell(*overrides, config=repo_root / "config" / "sim-protocol.toml") as cell:
+def test_whole_job_through_the_real_drivers(sim_cell, repo_root):
+    # the simulators listen where they are free; the drivers are pointed there (cellctl/sim.py)
+    with sim_cell(config=repo_root / "config" / "sim-protocol.toml") as cell:
         from drivers.modbus_enclosure import ModbusEnclosure
         from drivers.modbus_scanhead import ModbusScanHead
         from drivers.serial_laser import SerialLaserSource
@@ -36,15 +28,8 @@ def test_whole_job_through_the_real_drivers(sim_cell, repo_root, tmp_path):
         assert not d.laser.read_state().emitting
 
 
-def test_protective_stop_through_ur_rtde_holds_the_job_and_unhold_finishes_it(sim_cell, repo_root, tmp_path):
-    port = free_port()
-    overrides = [
-        f"devices.enclosure='modbus-tcp://127.0.0.1:{port}?unit=1'",
-        f"devices.laser='modbus-tcp://127.0.0.1:{port}?unit=2'",
-        f"devices.laser_source='serial://{tmp_path / 'tty'}?baud=57600'",
-        "sim.time_scale=0.01",
-    ]
-    with sim_cell(*overrides, config=repo_root / "config" / "sim-protocol.toml") as cell:
+def test_protective_stop_through_ur_rtde_holds_the_job_and_unhold_finishes_it(sim_cell, repo_root):
+    with sim_cell("sim.time_scale=0.01", config=repo_root / "config" / "sim-protocol.toml") as cell:
         sup = cell.supervisor
         cell.command("reset")
         assert cell.wait(lambda s: s == State.IDLE, 20)
@@ -70,3 +55,51 @@ def test_protective_stop_through_ur_rtde_holds_the_job_and_unhold_finishes_it(si
         assert sup.machine.state == State.COMPLETE, sup.progress()
         counts = cell.journal.tile_counts(sup.job.id)
         assert counts.get("done", 0) + counts.get("skipped", 0) == len(sup.job.plan.tiles)
+
+
+def test_two_simulated_cells_take_addresses_of_their_own(repo_root, tmp_path):
+    """Each simulated cell's UR emulator, Modbus simulator and pty are its own (issue 12, item 13)."""
+    from cellctl.config import load_config
+    from cellctl.sim import start_simulators, stop_servers
+    from drivers.registry import DriverContext, open_device
+
+    loaded = load_config(repo_root / "config" / "sim-protocol.toml")
+    cells = []
+    try:
+        for _ in range(2):
+            shared: dict = {}
+            servers, placed = start_simulators(loaded, shared)
+            cells.append((servers, placed, shared))
+        (_, a, _), (_, b, _) = cells
+        for kind in ("robot", "enclosure", "laser", "laser_source"):
+            ua, ub = getattr(a.config.devices, kind), getattr(b.config.devices, kind)
+            assert ua != ub, kind
+            assert ua.split(":")[0] == getattr(loaded.config.devices, kind).split(":")[0], "scheme kept"
+        assert a.config.devices.enclosure.endswith("?unit=1") and a.config.devices.laser_source.endswith("?baud=57600")
+        for _, placed, shared in cells:  # each cell's drivers reach their own simulators
+            enclosure = open_device("enclosure", DriverContext(placed.config, placed.base_dir, shared))
+            enclosure.connect()
+            try:
+                assert enclosure.read_interlocks().inputs["door_closed"]
+            finally:
+                enclosure.close()
+    finally:
+        for servers, _, _ in cells:
+            stop_servers(servers)
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(900)
+def test_two_protocol_level_sim_jobs_side_by_side_both_complete(repo_root, tmp_path):
+    """Two `cellctl sim --config config/sim-protocol.toml` at once (about a minute each on a
+    busy 2-core machine, so slow)."""
+    procs = [subprocess.Popen([sys.executable, "-m", "cellctl", "sim", "--config", str(repo_root / "config" / "sim-protocol.toml"),
+                               "--out", str(tmp_path / name), "--timeout", "600"],
+                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+             for name in ("a", "b")]
+    outs = [p.communicate(timeout=900)[0] for p in procs]
+    for name, p, out in zip(("a", "b"), procs, outs):
+        report = json.loads((tmp_path / name / "report.json").read_text())
+        assert (p.returncode, report["final_state"]) == (0, "Complete"), out[-2000:]
+    robots = [next(line for line in out.splitlines() if line.startswith("simulators:")) for out in outs]
+    assert robots[0] != robots[1]

@@ -177,9 +177,14 @@ def test_a_protective_stop_mid_move_is_reported_and_recover_waits_out_the_unlock
     robot, emu = ur_cell(unlock_delay=2.0)  # simulated seconds: 0.5 s here
     start = robot.read_state().tcp_pose
     target = offset(start, dy=0.3)
-    emu.inject("robot_protective_stop", at=0.5)
-    with pytest.raises(DeviceFault, match="protective stop"):
-        robot.move_to(target, speed=0.1)
+    stop_mid_move = threading.Thread(target=lambda: (  # on the event, not on a time: holds on a busy host
+        wait_until(lambda: emu.state()["moving"], 10, what="the move to start"), emu.inject("robot_protective_stop")))
+    stop_mid_move.start()
+    try:
+        with pytest.raises(DeviceFault, match="protective stop"):
+            robot.move_to(target, speed=0.1)
+    finally:
+        stop_mid_move.join()
     s = wait_until(lambda: (lambda s: s if not s.moving else None)(robot.read_state()), 2, what="the arm to stop")
     assert s.protective_stop and s.safety == "protective_stop"
     assert emu.state()["runtime_state"] == "STOPPED"
@@ -354,9 +359,10 @@ def test_remote_control_is_checked_at_connect_and_before_moves(ur_cell):
 
 
 def test_urrtde_itself_refuses_a_non_loopback_controller_in_local_control(ur_cell):
-    # 127.0.0.2 is loopback to the kernel but not to ur-rtde, which only skips its remote-control
-    # check for "localhost", "127.0.0.1" and its CI address
-    robot, emu = ur_cell("driver.robot.require_remote_control=false", host="127.0.0.2", connect=False)
+    # the emulator's own address (127.0.0.x, x >= 10) is loopback to the kernel but not to ur-rtde,
+    # which only skips its remote-control check for "localhost", "127.0.0.1" and its CI address
+    robot, emu = ur_cell("driver.robot.require_remote_control=false", connect=False)
+    assert emu.host != "127.0.0.1"
     emu.inject("not_remote", duration=40.0)
     with pytest.raises(DeviceFault, match="ur-rtde: ur_rtde: Please enable remote control"):
         robot.connect()

@@ -269,7 +269,7 @@ def rtde_recv(s: socket.socket) -> tuple[bytes, bytes]:
 
 
 def test_rtde_setup_replies_and_data_packages(emulator):
-    with socket.create_connection(("127.0.0.1", 30004), timeout=2) as s:
+    with socket.create_connection((emulator.host, 30004), timeout=2) as s:
         rtde_send(s, b"V", struct.pack(">H", 2))
         assert rtde_recv(s) == (b"V", b"\x01")
         rtde_send(s, b"v")
@@ -302,8 +302,8 @@ def test_rtde_setup_replies_and_data_packages(emulator):
 
 
 def test_rtde_inputs_owned_by_one_client_are_in_use_for_another(emulator):
-    with socket.create_connection(("127.0.0.1", 30004), timeout=2) as a, \
-            socket.create_connection(("127.0.0.1", 30004), timeout=2) as b:
+    with socket.create_connection((emulator.host, 30004), timeout=2) as a, \
+            socket.create_connection((emulator.host, 30004), timeout=2) as b:
         for s in (a, b):
             rtde_send(s, b"V", struct.pack(">H", 2))
             rtde_recv(s)
@@ -321,7 +321,7 @@ def test_rtde_inputs_owned_by_one_client_are_in_use_for_another(emulator):
 
 
 def test_dashboard_replies_and_remote_control_fault(emulator):
-    with socket.create_connection(("127.0.0.1", 29999), timeout=2) as s:
+    with socket.create_connection((emulator.host, 29999), timeout=2) as s:
         f = s.makefile("rw", newline="\n")
         assert f.readline().startswith("Connected: Universal Robots Dashboard Server")
 
@@ -343,23 +343,23 @@ def test_dashboard_replies_and_remote_control_fault(emulator):
 
 
 def test_link_down_closes_every_connection_and_refuses_new_ones(emulator):
-    s = socket.create_connection(("127.0.0.1", 29999), timeout=2)
+    s = socket.create_connection((emulator.host, 29999), timeout=2)
     try:
         s.recv(100)
         emulator.inject("robot_link_down", duration=0.5)
         time.sleep(0.05)
         assert s.recv(100) == b"", "the controller closed the session"
-        with socket.create_connection(("127.0.0.1", 29999), timeout=2) as t:
+        with socket.create_connection((emulator.host, 29999), timeout=2) as t:
             assert t.recv(100) == b"", "new sessions are dropped while the link is down"
         time.sleep(0.5)
-        with socket.create_connection(("127.0.0.1", 29999), timeout=2) as t:
+        with socket.create_connection((emulator.host, 29999), timeout=2) as t:
             assert t.recv(100).startswith(b"Connected")
     finally:
         s.close()
 
 
 def test_a_silent_link_keeps_sessions_open_and_delivers_late(emulator):
-    with socket.create_connection(("127.0.0.1", 29999), timeout=2) as s:
+    with socket.create_connection((emulator.host, 29999), timeout=2) as s:
         assert s.recv(100).startswith(b"Connected")
         emulator.inject("robot_link_silent", duration=0.4)
         time.sleep(0.05)
@@ -372,7 +372,7 @@ def test_a_silent_link_keeps_sessions_open_and_delivers_late(emulator):
 
 
 def test_only_urrtdes_control_script_runs(emulator):
-    with socket.create_connection(("127.0.0.1", 30002), timeout=2) as s:
+    with socket.create_connection((emulator.host, 30002), timeout=2) as s:
         s.sendall(b"def other():\n  textmsg(\"hi\")\nend\n")
         time.sleep(0.1)
     state = emulator.state()
@@ -382,7 +382,7 @@ def test_only_urrtdes_control_script_runs(emulator):
 
 def test_real_rtde_receive_with_its_default_variables(emulator):
     rtde_receive = pytest.importorskip("rtde_receive")
-    r = rtde_receive.RTDEReceiveInterface("127.0.0.1")
+    r = rtde_receive.RTDEReceiveInterface(emulator.host)
     try:
         time.sleep(0.05)
         assert r.getRobotMode() == 7 and r.getSafetyMode() == 1
@@ -394,37 +394,45 @@ def test_real_rtde_receive_with_its_default_variables(emulator):
         del r
 
 
-def test_stop_is_idempotent_and_start_reports_a_busy_port():
+def test_each_emulator_takes_a_free_loopback_address_of_its_own():
+    """ur-rtde always connects to the same ports: two emulators (two simulated cells, two test
+    runs, `cellctl fake robot`) run side by side on different loopback addresses."""
     loaded = load_config(None, [])
     ctx = DriverContext(loaded.config, base_dir=loaded.base_dir)
-    blocker = socket.socket()
-    blocker.bind(("127.0.0.4", 30004))
-    blocker.listen(1)
+    a = URControllerEmulator(loaded.config, SimWorld.of(ctx))
+    b = URControllerEmulator(loaded.config, SimWorld.of(ctx))
+    a.start()
     try:
-        emu = URControllerEmulator(loaded.config, SimWorld.of(ctx), host="127.0.0.4")
-        with pytest.raises(Exception, match="cannot listen"):
-            emu.start()
-        emu.stop()
-        emu.stop()
+        b.start()
+        try:
+            assert a.host != b.host and {a.host, b.host} <= {f"127.0.0.{x}" for x in range(10, 255)}
+            assert a.url() == f"ur-rtde://{a.host}"
+            for emu in (a, b):
+                with socket.create_connection((emu.host, 29999), timeout=2) as s:
+                    assert s.recv(100).startswith(b"Connected")
+            # an address asked for explicitly is that one or none: the port is busy, it says so
+            c = URControllerEmulator(loaded.config, SimWorld.of(ctx), host=a.host)
+            with pytest.raises(Exception, match=f"cannot listen on {a.host}"):
+                c.start()
+            c.stop()
+            c.stop()
+        finally:
+            b.stop()
     finally:
-        blocker.close()
+        a.stop()
+        a.stop()
 
 
 def test_cellctl_fake_robot_runs_in_the_foreground_until_sigint():
     env = dict(os.environ)
-    proc = subprocess.Popen([sys.executable, "-m", "cellctl", "fake", "robot", "--host", "127.0.0.3", "--log-level", "warning"],
-                            stderr=subprocess.PIPE, env=env)
+    proc = subprocess.Popen([sys.executable, "-m", "cellctl", "fake", "robot", "--host", "auto", "--log-level", "warning"],
+                            stderr=subprocess.PIPE, env=env, text=True)
     try:
-        deadline = time.monotonic() + 20
-        while True:
-            try:
-                with socket.create_connection(("127.0.0.3", 29999), timeout=1) as s:
-                    assert s.recv(100).startswith(b"Connected")
-                break
-            except OSError:
-                assert proc.poll() is None, proc.stderr.read().decode()
-                assert time.monotonic() < deadline
-                time.sleep(0.1)
+        line = proc.stderr.readline()
+        host = line.split(" controller on ", 1)[1].split(" ", 1)[0] if " controller on " in line else None
+        assert host and host.startswith("127.0.0."), line
+        with socket.create_connection((host, 29999), timeout=5) as s:
+            assert s.recv(100).startswith(b"Connected")
         proc.send_signal(signal.SIGINT)
         assert proc.wait(10) == 0
     finally:
@@ -437,12 +445,16 @@ def test_cellctl_fake_robot_runs_in_the_foreground_until_sigint():
 def test_sim_servers_start_the_emulator_and_the_world_routes_its_faults():
     pytest.importorskip("rtde_control")
     from drivers.registry import open_device
-    from fakes.servers import start_servers, stop_servers
+    from fakes.servers import stop_servers
+
+    from cellctl.sim import start_simulators
 
     loaded = load_config(None, ['sim.servers=["robot"]', 'devices.robot="ur-rtde://127.0.0.1"', "sim.time_scale=0.25"])
-    ctx = DriverContext(loaded.config, base_dir=loaded.base_dir)
+    shared: dict = {}
+    servers, placed = start_simulators(loaded, shared)  # the emulator where it is free, the URL pointing there
+    ctx = DriverContext(placed.config, base_dir=placed.base_dir, shared=shared)
     world = SimWorld.of(ctx)
-    servers = start_servers(loaded.config, world)
+    assert placed.config.devices.robot == f"ur-rtde://{servers[0].host}" != loaded.config.devices.robot
     robot = open_device("robot", ctx)
     try:
         robot.connect()
