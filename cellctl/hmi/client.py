@@ -13,7 +13,7 @@ from typing import Any, Callable
 import zenoh
 
 from cellctl.hmi.keys import ALL_CELLS, CellKeys, cell_of
-from cellctl.hmi.zconfig import client_config
+from cellctl.hmi.zconfig import client_config, endpoints
 from drivers.base import CellError
 
 
@@ -35,12 +35,9 @@ def zenoh_error(exc: BaseException) -> str:
 def endpoints_of(conf: zenoh.Config) -> list[str]:
     """The endpoints a client config connects to, for messages."""
     try:
-        value = json.loads(conf.get_json("connect/endpoints"))
+        return endpoints(conf, "connect")
     except (zenoh.ZError, ValueError):
         return []
-    if isinstance(value, dict):  # mode-dependent: {"router": [...], "peer": [...], "client": [...]}
-        value = [e for v in value.values() for e in (v or [])]
-    return [str(e) for e in value or []]
 
 
 def _decode(payload: zenoh.ZBytes) -> dict[str, Any]:
@@ -59,7 +56,7 @@ class HmiClient:
         try:
             self.session = zenoh.open(conf)
         except zenoh.ZError as exc:
-            raise CellError(_unreachable(cell, self.where, exc)) from None
+            raise CellError(_unreachable(cell, self.where, exc, _has_credentials(conf))) from None
         self._decls: list[Any] = []
         self._limits: dict[str, dict[str, int] | None] = {}  # cell -> its schema's payload limits
 
@@ -217,9 +214,19 @@ class Publications:
                 return new
 
 
-def _unreachable(cell: str | None, where: str, exc: BaseException) -> str:
+def _has_credentials(conf: zenoh.Config) -> bool:
+    try:
+        usrpwd = json.loads(conf.get_json("transport/auth/usrpwd")) or {}
+        tls = json.loads(conf.get_json("transport/link/tls")) or {}
+    except (zenoh.ZError, ValueError):
+        return False
+    return bool(usrpwd.get("user") or tls.get("connect_certificate"))
+
+
+def _unreachable(cell: str | None, where: str, exc: BaseException, credentials: bool = False) -> str:
     who = f"cell {cell}" if cell else "the cell network"
     text = zenoh_error(exc)
-    if "Unable to connect" in text:  # nothing listens there, or it did not answer in time
-        return f"cannot reach {who} at {where}: nothing answered; {RUN_HINT}"
+    if "Unable to connect" in text:  # nothing listens there, it did not answer in time, or it refused us
+        refused = " or it refused this client's certificate or password;" if credentials else ""
+        return f"cannot reach {who} at {where}: nothing answered;{refused} {RUN_HINT}"
     return f"cannot reach {who} at {where}: {text}"
