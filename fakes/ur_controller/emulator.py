@@ -92,7 +92,9 @@ class URControllerEmulator:
     def running(self) -> bool:
         return self._proc is not None and self._proc.poll() is None
 
-    def start(self, timeout: float = 20.0) -> None:
+    def start(self, timeout: float = 60.0) -> None:
+        """Start the child and wait for it to listen (a busy machine can take tens of seconds to
+        import numpy in a new interpreter: the limit is generous, a child that fails says so at once)."""
         if self._proc is not None:
             return
         cmd = [sys.executable, "-m", "fakes.ur_controller", "--child", "--settings", json.dumps(self.settings.to_json()),

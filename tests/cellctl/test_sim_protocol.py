@@ -11,6 +11,7 @@ from cellctl.machine import State
 from cellctl.sim import run_job
 
 
+@pytest.mark.timeout(600)  # about 40 s; minutes on a machine busy with other work
 def test_whole_job_through_the_real_drivers(sim_cell, repo_root):
     # the simulators listen where they are free; the drivers are pointed there (cellctl/sim.py)
     with sim_cell(config=repo_root / "config" / "sim-protocol.toml") as cell:
@@ -28,6 +29,7 @@ def test_whole_job_through_the_real_drivers(sim_cell, repo_root):
         assert not d.laser.read_state().emitting
 
 
+@pytest.mark.timeout(600)
 def test_protective_stop_through_ur_rtde_holds_the_job_and_unhold_finishes_it(sim_cell, repo_root):
     with sim_cell("sim.time_scale=0.01", config=repo_root / "config" / "sim-protocol.toml") as cell:
         sup = cell.supervisor

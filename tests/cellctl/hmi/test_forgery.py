@@ -97,6 +97,7 @@ def test_no_principal_can_speak_in_a_cells_name(sim_cell, locked_zenoh_file, pri
         server.start()
         sessions: list[zenoh.Session] = []
         decls: list = []
+        victim: Victim | None = None
         try:
             victim_session = zenoh.open(principal("hmi-2", ep))
             sessions.append(victim_session)
@@ -145,7 +146,8 @@ def test_no_principal_can_speak_in_a_cells_name(sim_cell, locked_zenoh_file, pri
                     d.undeclare()
                 except zenoh.ZError:
                     pass
-            victim.close() if "victim" in locals() else None
+            if victim is not None:
+                victim.close()
             for s in sessions:
                 s.close()
             server.close()
