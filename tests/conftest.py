@@ -79,9 +79,7 @@ def sim_config_path(repo_root: Path) -> Path:
     return repo_root / "config" / "sim.toml"
 
 
-# interlocks.stale_after: the real cell's 0.1 s (config/sim.toml allows 0.3 s for simulators sharing
-# the cores): the safety and supervisor tests reason about the real cell's timing
-FAST = ["camera.width=320", "camera.height=240", "sim.time_scale=0", "interlocks.rate=400", "interlocks.stale_after=0.1"]
+FAST = ["camera.width=320", "camera.height=240", "sim.time_scale=0", "interlocks.rate=400"]
 
 
 @pytest.fixture

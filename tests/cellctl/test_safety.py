@@ -14,6 +14,14 @@ from fakes.polling import wait_for
 
 
 @pytest.fixture
+def sim_cell(sim_cell):
+    """The simulated cell with the real cell's staleness limit (0.1 s, config/cell.example.toml;
+    config/sim.toml allows 0.3 s for simulators sharing the cores): these tests reason about the
+    supervisor's timing on a real cell."""
+    return lambda *overrides, **kw: sim_cell("interlocks.stale_after=0.1", *overrides, **kw)
+
+
+@pytest.fixture
 def grid(tmp_path):
     return str(write_grid_plan(tmp_path / "grid.json", 2, 4))
 

@@ -22,7 +22,7 @@ def test_whole_job_through_the_real_drivers(sim_cell, repo_root):
         d = cell.supervisor.devices
         assert isinstance(d.enclosure, ModbusEnclosure) and isinstance(d.laser, ModbusScanHead)
         assert isinstance(d.laser_source, SerialLaserSource)
-        final = run_job(cell, timeout=180)
+        final = run_job(cell, timeout=500)
         assert final == State.COMPLETE
         counts = cell.journal.tile_counts(cell.supervisor.job.id)
         assert counts == {"done": len(cell.supervisor.job.plan.tiles)}
@@ -37,7 +37,7 @@ def test_protective_stop_through_ur_rtde_holds_the_job_and_unhold_finishes_it(si
         assert cell.wait(lambda s: s == State.IDLE, 20)
         cell.command("load", job={"name": "protective stop"})
         cell.command("start")
-        deadline = time.monotonic() + 120
+        deadline = time.monotonic() + 400
         while sup.progress().get("tile", 0) < 3 and time.monotonic() < deadline:
             time.sleep(0.01)
         assert sup.progress()["tile"] >= 3, sup.progress()

@@ -2,10 +2,19 @@
 
 import time
 
+import pytest
 
 from cellctl.machine import State
 from cellctl.sim import run_job
 from fakes.polling import wait_for
+
+
+@pytest.fixture
+def sim_cell(sim_cell):
+    """The simulated cell with the real cell's staleness limit (0.1 s, config/cell.example.toml;
+    config/sim.toml allows 0.3 s for simulators sharing the cores): these tests reason about the
+    supervisor's timing on a real cell."""
+    return lambda *overrides, **kw: sim_cell("interlocks.stale_after=0.1", *overrides, **kw)
 
 
 def test_whole_job_on_fakes(sim_cell):
@@ -117,7 +126,7 @@ def test_start_refused_without_job_and_with_door_open(sim_cell):
         assert sup.run_command("start")["error"] == "Start refused: no job loaded (load a job first)"
         cell.command("load", job={"name": "x"})
         cell.world().inject("door_open")
-        time.sleep(0.05)
+        assert wait_for(lambda: "door_closed" in sup.monitor.conditions, 5), "the monitor sees the door open"
         reply = sup.run_command("start")
         assert not reply["ok"] and "door_closed" in reply["error"]
         assert sup.machine.state == State.IDLE
