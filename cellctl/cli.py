@@ -115,6 +115,10 @@ def cmd_sim(args: argparse.Namespace) -> int:
         from cellctl.runtime.quality.write import record_software
 
         record_software(cell.journal, loaded)  # the job's record names what ran it
+        if cell.parts.servers:
+            from fakes.servers import device_urls
+
+            console.print("simulators: " + ", ".join(f"{k} {v}" for k, v in device_urls(cell.parts.servers).items()))
         with Progress(TextColumn("[bold]{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total} tiles"),
                       TimeRemainingColumn(), console=console, transient=False) as bar:
             task = bar.add_task("scanning", total=None)
@@ -382,7 +386,10 @@ def cmd_status(args: argparse.Namespace) -> int:
         replies = client.status(args.cell)
         if not args.watch:
             if not replies:
-                raise CellError(f"no reply from {'cell ' + args.cell if args.cell else 'any cell'} within {args.timeout:g} s")
+                from cellctl.runtime.hmi.client import RUN_HINT
+
+                raise CellError(f"no reply from {'cell ' + args.cell if args.cell else 'any cell'} at {client.where} "
+                                f"within {args.timeout:g} s: {RUN_HINT}")
             print(json.dumps(replies[0] if args.cell else replies, indent=2, default=str))
             return 0
         inbox: queue.Queue = queue.Queue()

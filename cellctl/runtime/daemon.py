@@ -39,7 +39,8 @@ class CellParts(Protocol):
     shared: dict
     clock: Clock
 
-    def start(self, supervisor) -> None: ...
+    def start(self, loaded: LoadedConfig) -> LoadedConfig:
+        """Before the drivers open; returns the config to run with (a simulator's device URLs)."""
 
     def stop(self) -> None: ...
 
@@ -51,8 +52,8 @@ class RealParts:
     def __init__(self) -> None:
         self.shared = {}
 
-    def start(self, supervisor) -> None:
-        pass
+    def start(self, loaded: LoadedConfig) -> LoadedConfig:
+        return loaded
 
     def stop(self) -> None:
         pass
@@ -118,12 +119,13 @@ class Daemon:
         path = self.loaded.journal_path()
         self.journal = Journal(path)
         record_software(self.journal, self.loaded)  # what ran the jobs from here on, for their records
+        self._parts_started = True
+        self.loaded = self.parts.start(self.loaded)  # before the drivers open: simulators may move their URLs
+        self.config = self.loaded.config
         self.supervisor = Supervisor(self.loaded, self.journal, clock=self.parts.clock, shared=self.parts.shared)
         sup = self.supervisor
         self.records = RecordWriter(self.journal, lambda job: sup.jobs.out_dir if sup.jobs.flat_out else sup.jobs.out_dir / job)
         self.supervisor.subscribe(self._on_supervisor)
-        self._parts_started = True
-        self.parts.start(self.supervisor)
         self.supervisor.start()
         self.supervisor.planner.start()  # warm the planner worker while the cell waits for a job
         self._devices_up = True

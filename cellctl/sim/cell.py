@@ -27,20 +27,29 @@ class SimCell:
     """The simulated cell around one supervisor: its world and clock, protocol servers, journal."""
 
     def __init__(self, loaded: LoadedConfig, out_dir: Path, journal_path: Path | None = None):
-        self.loaded = loaded
+        """Starts the protocol simulators the config lists (each where it is free) and points the
+        drivers at them: ``self.loaded`` is the config as run, with those device URLs."""
         self.out_dir = out_dir
         out_dir.mkdir(parents=True, exist_ok=True)
-        self.journal = Journal(journal_path or out_dir / "journal.sqlite")
         self.parts = SimulatedParts(loaded)
-        self.supervisor = Supervisor(loaded, self.journal, out_dir=out_dir, flat_out=True, clock=self.parts.clock,
-                                     shared=self.parts.shared)
+        self.loaded = self.parts.start(loaded)  # the simulators first, each where it is free
+        try:
+            self.journal = Journal(journal_path or out_dir / "journal.sqlite")
+            try:
+                self.supervisor = Supervisor(self.loaded, self.journal, out_dir=out_dir, flat_out=True,
+                                             clock=self.parts.clock, shared=self.parts.shared)
+            except BaseException:
+                self.journal.close()
+                raise
+        except BaseException:
+            self.parts.stop()
+            raise
 
     def world(self):
         return self.parts.world
 
     def __enter__(self) -> SimCell:
         try:
-            self.parts.start(self.supervisor)
             self.supervisor.start()
         except BaseException:
             self.close()

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import queue
+import re
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -14,11 +15,30 @@ import zenoh
 
 from cellctl.core.errors import CellError
 from cellctl.runtime.hmi.keys import ALL_CELLS, CellKeys, cell_of
-from cellctl.runtime.hmi.zconfig import client_config
+from cellctl.runtime.hmi.zconfig import client_config, endpoints
 
 
 class NoReply(CellError):
     """Nobody answered: the cell is not on this network, or the ACL dropped the request."""
+
+
+MIN_MAX_PAYLOAD = 1024  # the smallest hmi.max_payload a cell can have: smaller commands need no size check
+CONNECT_TIMEOUT = 1.0  # seconds to open the session: a loopback or LAN cell answers in milliseconds
+RUN_HINT = "is `cellctl run` running?"
+
+
+def zenoh_error(exc: BaseException) -> str:
+    """Zenoh's error text for a person: first line, without the Rust source location it ends with."""
+    text = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+    return re.sub(r"\s+at \S+\.rs:\d+\.?$", "", text).rstrip(". ")
+
+
+def endpoints_of(conf: zenoh.Config) -> list[str]:
+    """The endpoints a client config connects to, for messages."""
+    try:
+        return endpoints(conf, "connect")
+    except (zenoh.ZError, ValueError):
+        return []
 
 
 def _decode(payload: zenoh.ZBytes) -> dict[str, Any]:
@@ -31,21 +51,27 @@ def _decode(payload: zenoh.ZBytes) -> dict[str, Any]:
 
 
 class HmiClient:
-    def __init__(self, conf: zenoh.Config, timeout: float = 5.0, where: str = ""):
+    def __init__(self, conf: zenoh.Config, timeout: float = 5.0, where: str = "", cell: str | None = None):
         self.timeout = timeout
+        self.where = where or ", ".join(endpoints_of(conf)) or "the configured endpoints"
         try:
             self.session = zenoh.open(conf)
         except zenoh.ZError as exc:
-            raise CellError(f"cannot reach the cell network{f' at {where}' if where else ''}: "
-                            f"{str(exc).splitlines()[0]}") from None
+            raise CellError(_unreachable(cell, self.where, exc, _has_credentials(conf))) from None
         self._decls: list[Any] = []
+        self._limits: dict[str, dict[str, int] | None] = {}  # cell -> its schema's payload limits
 
     @classmethod
     def connect(cls, connect: list[str] | None = None, *, mode: str | None = None,
-                zenoh_config: Path | None = None, timeout: float = 5.0) -> "HmiClient":
-        where = ", ".join(connect) if connect else (str(zenoh_config) if zenoh_config else "tcp/127.0.0.1:7447")
-        return cls(client_config(connect, mode=mode, zenoh_config=zenoh_config, timeout=min(timeout, 5.0)),
-                   timeout, where)
+                zenoh_config: Path | None = None, timeout: float = 5.0,
+                connect_timeout: float = CONNECT_TIMEOUT, cell: str | None = None) -> "HmiClient":
+        """A session with the cell network; CellError in one line, within ``connect_timeout``, naming
+        the cell and the endpoint when nothing answers there."""
+        conf = client_config(connect, mode=mode, zenoh_config=zenoh_config, timeout=min(connect_timeout, timeout))
+        where = ", ".join(connect) if connect else ", ".join(endpoints_of(conf)) or str(zenoh_config)
+        if zenoh_config is not None:
+            where += f" ({zenoh_config})"
+        return cls(conf, timeout, where, cell)
 
     def close(self) -> None:
         for d in self._decls:
@@ -70,6 +96,8 @@ class HmiClient:
             if r.ok is not None:
                 out.append({**_decode(r.ok.payload), "_key": str(r.ok.key_expr)})
             elif r.err is not None:
+                if r.err.payload.to_bytes() == b"Timeout":
+                    continue  # Zenoh's own end of the wait, not an answer from anyone
                 out.append(_decode(r.err.payload))
         return out
 
@@ -77,16 +105,38 @@ class HmiClient:
         """The one reply to a query addressed to one cell; NoReply when nobody answered."""
         replies = self.replies(selector, payload, timeout)
         if not replies:
-            raise NoReply(f"no reply from {selector} within {timeout or self.timeout:g} s: no such cell on this "
-                          "network, or its access control does not let this principal send that")
+            why = "no such cell on this network, or its access control does not let this principal send that"
+            if payload is not None and len(payload) > MIN_MAX_PAYLOAD:
+                why = (f"a payload of {len(payload)} bytes may be over what the cell's transport takes in one "
+                       "message (its schema's max_message): Zenoh drops such a query unanswered; or " + why)
+            raise NoReply(f"no reply from {selector} within {timeout or self.timeout:g} s: {why}")
         reply = replies[0]
         reply.pop("_key", None)
         return reply
 
     def command(self, cell: str, name: str, args: dict | None = None, operator: str = "cellctl",
                 timeout: float | None = None) -> dict:
-        body = {**(args or {}), "operator": operator}
-        return self.request(CellKeys(cell).cmd(name), json.dumps(body).encode(), timeout)
+        """The cell's reply to one command; a payload over the cell's ``max_payload`` is refused here,
+        unsent, in the cell's words (one larger than its transport takes would get no reply at all)."""
+        body = json.dumps({**(args or {}), "operator": operator}).encode()
+        limits = self.limits(cell, timeout) if len(body) > MIN_MAX_PAYLOAD else None
+        if limits and len(body) > limits["max_payload"]:
+            return {"cell": cell, "command": name, "ok": False, "sent": False,
+                    "error": f"{name}: payload of {len(body)} bytes is over the limit of {limits['max_payload']} "
+                             "bytes (the cell's hmi.max_payload); not sent"}
+        return self.request(CellKeys(cell).cmd(name), body, timeout)
+
+    def limits(self, cell: str, timeout: float | None = None) -> dict[str, int] | None:
+        """The cell's ``max_payload`` and ``max_message`` from its schema (asked once), or None."""
+        if cell not in self._limits:
+            try:
+                schema = self.request(CellKeys(cell).schema, timeout=timeout)
+            except CellError:
+                schema = {}
+            self._limits[cell] = ({"max_payload": int(schema["max_payload"]),
+                                   "max_message": int(schema.get("max_message") or 0)}
+                                  if schema.get("ok") and "max_payload" in schema else None)
+        return self._limits[cell]
 
     def status(self, cell: str | None = None, timeout: float | None = None) -> list[dict]:
         """The status of one cell, or of every cell that answers."""
@@ -167,3 +217,21 @@ class Publications:
             except queue.Empty:
                 self.seen += new
                 return new
+
+
+def _has_credentials(conf: zenoh.Config) -> bool:
+    try:
+        usrpwd = json.loads(conf.get_json("transport/auth/usrpwd")) or {}
+        tls = json.loads(conf.get_json("transport/link/tls")) or {}
+    except (zenoh.ZError, ValueError):
+        return False
+    return bool(usrpwd.get("user") or tls.get("connect_certificate"))
+
+
+def _unreachable(cell: str | None, where: str, exc: BaseException, credentials: bool = False) -> str:
+    who = f"cell {cell}" if cell else "the cell network"
+    text = zenoh_error(exc)
+    if "Unable to connect" in text:  # nothing listens there, it did not answer in time, or it refused us
+        refused = " or it refused this client's certificate or password;" if credentials else ""
+        return f"cannot reach {who} at {where}: nothing answered;{refused} {RUN_HINT}"
+    return f"cannot reach {who} at {where}: {text}"

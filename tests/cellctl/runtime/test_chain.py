@@ -6,8 +6,8 @@ from __future__ import annotations
 import json
 import sqlite3
 
-from cellctl.runtime import chain
 from cellctl.cli import main
+from cellctl.runtime import chain
 from cellctl.runtime.journal import Journal, verify_journal
 
 
