@@ -190,7 +190,7 @@ class Supervisor:
             "plan_files": self.job.plan_files if self.job else {},
             "plan_revision": self.job.revision if self.job and self.job.plan else None,
             "keepouts": list(self.job.keepouts) if self.job else [],
-            "kind": str(self.job.spec.kind) if self.job else None,
+            "job_kind": str(self.job.spec.kind) if self.job else None,
             "run": self.job.run if self.job else None,  # a calibration run's poses or marks, for approval
             "result": self.job.result if self.job else None,  # what a calibration run wrote
             "rejected": self.job.rejected if self.job else None,

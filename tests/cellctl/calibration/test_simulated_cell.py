@@ -32,7 +32,7 @@ def test_the_fake_camera_shows_the_board_from_its_true_pose_over_the_part():
 
 
 def test_a_cell_without_distance_sensors_reads_none():
-    config = load_config(None).config
+    config = load_config(None, ['devices.distance_sensors="none://"']).config
     assert config.devices.distance_sensors == "none://"
     dev = open_device("distance_sensors", DriverContext(config))
     dev.connect()

@@ -15,7 +15,7 @@ def test_required_fields_are_refused_at_load_naming_the_missing_one(sim_cell):
         assert cell.wait(lambda s: s == State.IDLE, 10)
         r = sup.run_command("load", {"job": {"name": "flap", "work_order": "WO-9"}}, "anna")
         assert r == {"ok": False, "error": "Load refused: job.part_serial is required on this cell ([job] require)",
-                     "state": "Idle"}
+                     "code": "invalid", "state": "Idle"}
         r = sup.run_command("load", {"job": {"name": "flap", "work_order": "WO-9", "part_serial": " SN-1 ",
                                              "notes": "two\\nlines"}}, "anna")
         assert r["ok"], r
@@ -29,8 +29,9 @@ def test_a_cell_without_requirements_loads_without_them(sim_cell):
         assert cell.wait(lambda s: s == State.IDLE, 10)
         r = cell.supervisor.run_command("load", {"job": {"name": "flap"}}, "anna")
         assert r["ok"] and "work_order" not in cell.journal.job(r["job"]).spec
-        r = cell.supervisor.run_command("load", {"job": {"name": "flap", "part_serial": ""}}, "anna")
-        assert r["error"] == "job.part_serial: must be non-empty text of at most 100 characters"
+        # an HMI form's empty field is no field: blank text is taken as not given
+        r = cell.supervisor.run_command("load", {"job": {"name": "flap", "part_serial": "  "}}, "anna")
+        assert r["ok"] and "part_serial" not in cell.journal.job(r["job"]).spec
 
 
 def test_the_zenoh_schema_takes_the_fields_and_limits_them():

@@ -45,7 +45,7 @@ import shutil
 import subprocess
 from pathlib import Path
 
-EXAMPLE = Path(__file__).resolve().parents[3] / "config" / "zenoh-cell.example.json5"
+EXAMPLE = Path(__file__).resolve().parents[4] / "config" / "zenoh-cell.example.json5"
 PRINCIPALS = ("cell", "hmi-1", "hmi-2", "monitor-1", "scada", "bay3-cell2")
 PASSWORDS = {name: f"{name}-secret" for name in PRINCIPALS if name != "cell"}
 

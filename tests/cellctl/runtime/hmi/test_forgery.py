@@ -194,4 +194,4 @@ def test_the_lock_down_check_refuses_rules_that_let_peers_forge(tmp_path, sim_co
 def locked_example():
     from pathlib import Path
 
-    return Path(__file__).resolve().parents[3] / "config" / "zenoh-cell.example.json5"
+    return Path(__file__).resolve().parents[4] / "config" / "zenoh-cell.example.json5"

@@ -29,7 +29,8 @@ def test_valid_payloads_give_operator_and_supervisor_args():
     assert ok("decide", {"operator": "bo", "tile": 3, "decision": "skip"}) == ("bo", {"tile": 3, "decision": "skip"})
     assert ok("mode", {"operator": "bo", "mode": "maintenance"}) == ("bo", {"mode": "maintenance"})
     assert ok("reject", {"operator": "bo"})[1] == {"reason": "rejected by the operator"}
-    assert ok("resume", {"operator": "bo", "job": "J20261201-101010-ab12"})[1] == {"job": "J20261201-101010-ab12"}
+    assert ok("resume", {"operator": "bo", "job": "J20261201-101010-ab12"})[1] == {"job": "J20261201-101010-ab12",
+                                                                             "reregister": False}
     assert ok("start", {"operator": "Anna Müller"})[0] == "Anna Müller"
 
 
