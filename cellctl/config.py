@@ -8,15 +8,16 @@ from __future__ import annotations
 
 import copy
 import os
+import re
 import tomllib
 from pathlib import Path
 from typing import Any, Iterable, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, ValidationInfo, field_validator, model_validator
 
 from cellctl import geometry
-from drivers.base import ConfigError
+from drivers.base import ConfigError, LaserRecipe
 
 
 class Section(BaseModel):
@@ -192,6 +193,7 @@ DEFAULT_REACTIONS: dict[str, str] = {
     "laser_timeout": "abort",
     "move_timeout": "abort",
     "camera_timeout": "hold",
+    "recipe_mismatch": "abort",
 }
 
 
@@ -216,12 +218,28 @@ class JournalSection(Section):
     path: str = "journal.sqlite"  # relative paths live in the state directory
 
 
+class SimCoatingSection(Section):
+    """How the simulated part's paint varies (fakes/coating.py): seeded, so a run can be repeated."""
+
+    thickness_variation: float = Field(0.08, ge=0, le=0.5)  # relative standard deviation, smooth over the part
+    correlation: float = Field(0.03, gt=0)  # metres: length scale of that variation
+    patches: int = Field(5, ge=0, le=200)  # thicker spots per layer (repairs, runs)
+    patch_extra: float = Field(0.6, ge=0, le=5)  # relative extra thickness at a patch's centre
+    patch_radius: float = Field(0.012, gt=0)  # metres (Gaussian sigma)
+    edge_extra: float = Field(0.3, ge=0, le=5)  # relative extra thickness along the part's edges
+    edge_width: float = Field(0.004, gt=0)  # metres
+    weak_spots: int = Field(4, ge=0, le=200)  # under-ablated patches per layer (harder paint)
+    weak_efficiency: float = Field(0.65, gt=0, le=1)  # ablation efficiency at a weak spot's centre
+    seed: int | None = None  # default: sim.seed
+
+
 class SimSection(Section):
     time_scale: float = Field(1.0, ge=0)  # 0 = no waiting at all, 0.1 = ten times faster
     scene: str = "bent_coupon"
     depth_noise: float = Field(0.0005, ge=0)  # metres, standard deviation
     seed: int = 0
     servers: tuple[Literal["plc", "laser", "robot"], ...] = ()  # protocol simulators `cellctl sim` starts
+    coating: SimCoatingSection = SimCoatingSection()  # the paint on scenes that carry a coating
 
 
 class LogSection(Section):
@@ -259,6 +277,136 @@ class HmiSection(Section):
         return self
 
 
+# --- laser process: limits, recipes, coating stacks, inspection -----------------------------------
+
+RGB = tuple[int, int, int]
+_NAME = r"^[A-Za-z0-9_.-]{1,64}$"
+
+
+def _rgb(v: Any) -> Any:
+    if not (isinstance(v, (list, tuple)) and len(v) == 3):
+        raise ValueError(f"must be an sRGB colour [r, g, b] with 0-255 integers, got {v!r}")
+    for c in v:
+        if isinstance(c, bool) or not isinstance(c, int) or not 0 <= c <= 255:
+            raise ValueError(f"must be an sRGB colour [r, g, b] with 0-255 integers, got {list(v)!r}")
+    return tuple(v)
+
+
+class LaserLimitsSection(Section):
+    """What the laser source and the scan head accept, from their data sheets: every recipe is
+    checked against these at load, so a recipe the hardware cannot run is refused before a job."""
+
+    nominal_power: float = Field(100.0, gt=0)  # W at power = 1 (the source's rating)
+    power_min: float = Field(0.05, ge=0, le=1)  # fraction of nominal; below it the source is not stable
+    power_max: float = Field(1.0, gt=0, le=1)
+    prf_min: float = Field(1.0e3, gt=0)  # Hz, pulse repetition frequency
+    prf_max: float = Field(4.0e6, gt=0)
+    pulse_duration_min: float = Field(2e-9, gt=0)  # s
+    pulse_duration_max: float = Field(500e-9, gt=0)
+    pulse_energy_max: float = Field(1.5e-3, gt=0)  # J: power * nominal_power / prf may not exceed it
+    scan_speed_min: float = Field(0.01, gt=0)  # m/s on the part, the scan head's
+    scan_speed_max: float = Field(10.0, gt=0)
+    line_pitch_min: float = Field(5e-6, gt=0)  # m, hatch
+    line_pitch_max: float = Field(0.001, gt=0)
+    passes_max: int = Field(20, ge=1)  # raster passes per tile
+
+    @model_validator(mode="after")
+    def _ordered(self) -> "LaserLimitsSection":
+        for lo, hi in (("power_min", "power_max"), ("prf_min", "prf_max"), ("pulse_duration_min", "pulse_duration_max"),
+                       ("scan_speed_min", "scan_speed_max"), ("line_pitch_min", "line_pitch_max")):
+            if getattr(self, lo) > getattr(self, hi):
+                raise ValueError(f"{lo} ({getattr(self, lo):g}) exceeds {hi} ({getattr(self, hi):g})")
+        return self
+
+    def problem(self, name: str, r: "Recipe") -> str | None:
+        """Why recipe ``name`` is past a limit (naming the recipe and the field), or None."""
+        rid = f"recipes.{name} (version {r.version})"
+        for fld, unit in (("power", "of nominal"), ("prf", "Hz"), ("pulse_duration", "s"), ("scan_speed", "m/s"),
+                          ("line_pitch", "m")):
+            v, lo, hi = getattr(r, fld), getattr(self, f"{fld}_min"), getattr(self, f"{fld}_max")
+            if v < lo:
+                return f"{rid}: {fld} {v:g} {unit} is below laser_limits.{fld}_min {lo:g} {unit}"
+            if v > hi:
+                return f"{rid}: {fld} {v:g} {unit} is above laser_limits.{fld}_max {hi:g} {unit}"
+        if r.passes > self.passes_max:
+            return f"{rid}: passes {r.passes} is above laser_limits.passes_max {self.passes_max}"
+        energy = r.power * self.nominal_power / r.prf
+        if energy > self.pulse_energy_max:
+            return (f"{rid}: prf {r.prf:g} Hz at power {r.power:g} makes {energy * 1e3:.3g} mJ pulses, above "
+                    f"laser_limits.pulse_energy_max {self.pulse_energy_max * 1e3:g} mJ")
+        return None
+
+
+class Recipe(Section):
+    """A named, versioned laser parameter set (the table's key is its name)."""
+
+    version: int = Field(ge=1)  # raise it whenever a value changes: the journal records name@version
+    description: str = ""
+    power: float = Field(gt=0, le=1)  # fraction of the source's nominal power
+    prf: float = Field(gt=0)  # pulse repetition frequency, Hz
+    pulse_duration: float = Field(gt=0)  # s
+    scan_speed: float = Field(gt=0)  # m/s on the part
+    line_pitch: float = Field(gt=0)  # hatch: metres between raster lines
+    hatch_angle: float = Field(0.0, ge=-180, le=180)  # degrees from the tile's x axis
+    passes: int = Field(1, ge=1)  # raster passes per tile
+
+    def laser_recipe(self, name: str) -> LaserRecipe:
+        return LaserRecipe(name=name, version=self.version, power=self.power, prf=self.prf,
+                           pulse_duration=self.pulse_duration, scan_speed=self.scan_speed,
+                           line_pitch=self.line_pitch, hatch_angle=self.hatch_angle, passes=self.passes)
+
+
+class StackLayer(Section):
+    name: str = Field(pattern=_NAME)
+    recipe: str  # a key of [recipes]
+    color: RGB  # sRGB 0-255 as the cell's camera sees the layer head-on under the cell's light
+
+    _c = field_validator("color", mode="before")(_rgb)
+
+
+class CoatingStack(Section):
+    """The layers a job strips, top first, and what is under the last of them."""
+
+    description: str = ""
+    layers: tuple[StackLayer, ...] = Field(min_length=1)
+    substrate_color: RGB | None = None  # default inspect.substrate_color (e.g. a conversion coat to keep)
+
+    _c = field_validator("substrate_color", mode="before")(lambda v: None if v is None else _rgb(v))
+
+    @field_validator("layers")
+    @classmethod
+    def _unique(cls, v: tuple[StackLayer, ...]) -> tuple[StackLayer, ...]:
+        names = [layer.name for layer in v]
+        dup = sorted({n for n in names if names.count(n) > 1})
+        if dup:
+            raise ValueError(f"layer {dup[0]!r} appears twice")
+        return v
+
+
+class InspectSection(Section):
+    """After each pass: rescan, classify every surface point by colour, rework what remains."""
+
+    enabled: bool = True  # false: each layer gets one pass over the whole plan and no inspection
+    substrate_color: RGB = (172, 175, 180)  # sRGB of what is under the last layer (bare aluminium)
+    color_margin: float = Field(6.0, ge=0, le=50)  # CIELAB delta E: a point counts as paint unless it is
+                                                    # this much nearer the layer below
+    max_delta_e: float = Field(35.0, gt=0)  # farther than this from every reference: unknown (counts as paint)
+    min_area: float = Field(4e-6, ge=0)  # m^2: residue regions smaller than this are ignored
+    margin: float = Field(0.002, ge=0, le=0.05)  # m: the band around residue the rework also rasters
+    max_rework_passes: int = Field(3, ge=0, le=20)  # rework passes per layer after its first pass
+    texel: float = Field(0.001, ge=0.0002, le=0.01)  # m: the residue map's cell on the surface
+    max_view_angle: float = Field(70.0, gt=0, lt=90)  # degrees: points seen more obliquely are not judged
+    depth_tolerance: float = Field(0.004, gt=0)  # m: a pixel this far off the surface model sees something else
+    learn_from_before: bool = True  # refine the references and shading from the part's own first scan
+
+    _c = field_validator("substrate_color", mode="before")(_rgb)
+
+
+class ProcessSection(Section):
+    stack: str | None = None  # the coating stack a job strips when it names none; unset: one pass at laser.power
+    recipes_file: str | None = None  # more [recipes.*] and [stacks.*] tables, relative to this config file
+
+
 class CellConfig(Section):
     cell: CellSection
     devices: DevicesSection
@@ -275,6 +423,64 @@ class CellConfig(Section):
     sim: SimSection = SimSection()
     log: LogSection = LogSection()
     hmi: HmiSection = HmiSection()
+    laser_limits: LaserLimitsSection = LaserLimitsSection()
+    inspect: InspectSection = InspectSection()
+    recipes: dict[str, Recipe] = Field(default_factory=dict)
+    stacks: dict[str, CoatingStack] = Field(default_factory=dict)
+    process: ProcessSection = ProcessSection()
+
+    @field_validator("recipes")
+    @classmethod
+    def _recipes_within_limits(cls, v: dict[str, Recipe], info: ValidationInfo) -> dict[str, Recipe]:
+        limits = info.data.get("laser_limits")
+        for name, r in v.items():
+            if not _name_ok(name):
+                raise ValueError(f"recipe name {name!r} must be 1-64 letters, digits, '_', '-' or '.'")
+            why = limits.problem(name, r) if limits is not None else None
+            if why:
+                raise ValueError(why)
+        return v
+
+    @field_validator("stacks")
+    @classmethod
+    def _stacks_resolve(cls, v: dict[str, CoatingStack], info: ValidationInfo) -> dict[str, CoatingStack]:
+        recipes, inspect = info.data.get("recipes"), info.data.get("inspect")
+        if recipes is None or inspect is None:
+            return v
+        from cellctl.inspection.color import delta_e, srgb_to_lab
+
+        for name, st in v.items():
+            if not _name_ok(name):
+                raise ValueError(f"stack name {name!r} must be 1-64 letters, digits, '_', '-' or '.'")
+            for i, layer in enumerate(st.layers):
+                if layer.recipe not in recipes:
+                    known = ", ".join(sorted(recipes)) or "none"
+                    raise ValueError(f"stacks.{name}.layers[{i}] ({layer.name}): no recipe named {layer.recipe!r}; "
+                                     f"known: {known}")
+            named = [(layer.name, layer.color) for layer in st.layers]
+            named.append(("substrate", st.substrate_color or inspect.substrate_color))
+            need = 2.0 * inspect.color_margin
+            for i in range(len(named)):
+                for j in range(i + 1, len(named)):
+                    d = float(delta_e(srgb_to_lab(named[i][1]), srgb_to_lab(named[j][1])))
+                    if d < need:
+                        raise ValueError(
+                            f"stacks.{name}: {named[i][0]} {list(named[i][1])} and {named[j][0]} {list(named[j][1])} "
+                            f"are only delta E {d:.1f} apart; inspection needs at least 2 x inspect.color_margin "
+                            f"= {need:g} to tell them apart")
+        return v
+
+    @model_validator(mode="after")
+    def _stack_known(self) -> "CellConfig":
+        if self.process.stack is not None and self.process.stack not in self.stacks:
+            known = ", ".join(sorted(self.stacks)) or "none"
+            raise ValueError(f"process.stack: no stack named {self.process.stack!r}; known: {known}")
+        return self
+
+    def stack_recipes(self, stack: str) -> list[LaserRecipe]:
+        """The recipe of each layer of ``stack``, top layer first."""
+        st = self.stacks[stack]
+        return [self.recipes[layer.recipe].laser_recipe(layer.recipe) for layer in st.layers]
 
     @field_validator("driver")
     @classmethod
@@ -317,6 +523,10 @@ class CellConfig(Section):
     @property
     def up(self) -> np.ndarray:
         return np.asarray(self.frames.up, dtype=float)
+
+
+def _name_ok(name: str) -> bool:
+    return re.fullmatch(_NAME, name) is not None
 
 
 # --- loading --------------------------------------------------------------------------------------
@@ -366,6 +576,9 @@ def _describe(value: Any) -> str:
     return text if len(text) <= 60 else text[:57] + "..."
 
 
+_KEYED = re.compile(r"^[a-z_]+(\.[A-Za-z0-9_.\[\]-]+)+: ")
+
+
 def format_error(err: dict[str, Any]) -> str:
     """One pydantic error as 'key.path: what was expected, got X'."""
     loc = ".".join(str(p) for p in err["loc"] if not str(p).startswith("function-")) or "(top level)"
@@ -400,7 +613,11 @@ def format_error(err: dict[str, Any]) -> str:
     if kind in {"too_short", "too_long"}:
         return f"{loc}: {err['msg'].lower()}"
     if kind == "value_error":
-        return f"{loc}: {str(ctx.get('error', err['msg']))}"
+        msg = str(ctx.get("error", err["msg"]))
+        # a validator over a whole table that names the deeper key itself (recipes.x: ..., process.stack: ...)
+        if msg.startswith(f"{loc}.") or (loc == "(top level)" and _KEYED.match(msg)):
+            return msg
+        return f"{loc}: {msg}"
     return f"{loc}: {err['msg']}, got {_describe(got)}"
 
 
@@ -450,11 +667,41 @@ class LoadedConfig:
         return state_dir / p
 
 
+RECIPE_TABLES = ("recipes", "stacks")
+
+
+def merge_recipes_file(raw: dict[str, Any], path: Path) -> tuple[dict[str, Any], str]:
+    """``raw`` with the [recipes] and [stacks] of ``process.recipes_file`` added (a shop keeps its
+    approved recipes in one file for every cell), and the source to name in errors."""
+    name = (raw.get("process") or {}).get("recipes_file") if isinstance(raw.get("process"), dict) else None
+    if not isinstance(name, str) or not name:
+        return raw, str(path)
+    f = Path(os.path.expanduser(name))
+    if not f.is_absolute():
+        f = path.resolve().parent / f
+    extra = read_toml(f)
+    unknown = sorted(set(extra) - set(RECIPE_TABLES))
+    if unknown:
+        raise ConfigError(f"{f}: {unknown[0]}: unknown table; a recipes file holds only [recipes.*] and [stacks.*]")
+    merged = copy.deepcopy(raw)
+    for table in RECIPE_TABLES:
+        items = extra.get(table, {})
+        if not isinstance(items, dict):
+            raise ConfigError(f"{f}: {table}: must be a table of named tables")
+        own = merged.setdefault(table, {})
+        twice = sorted(set(own) & set(items))
+        if twice:
+            raise ConfigError(f"{path}: {table}.{twice[0]} is defined here and in {f}: keep one")
+        own.update(copy.deepcopy(items))
+    return merged, f"{path} (with {f})"
+
+
 def load_config(path: str | Path | None = None, overrides: Iterable[str] = ()) -> LoadedConfig:
     """Read, override and validate a cell config, including the chosen drivers' own options."""
     p = Path(path) if path is not None else default_config_path()
     raw = apply_overrides(read_toml(p), overrides)
-    config = validate(raw, str(p))
+    raw, source = merge_recipes_file(raw, p)
+    config = validate(raw, source)
     from drivers import registry  # late: the registry imports this module's types
 
     registry.validate_driver_options(config, str(p))

@@ -70,6 +70,8 @@ FAULT_KINDS: dict[str, FaultKind] = {
     "robot_link_down": FaultKind("robot", "robot_link_down", ("device_link",), True),
     "camera_timeout": FaultKind("camera", "camera_timeout", ("camera_timeout",), False),
     "move_stall": FaultKind("robot", "move_stall", ("move_timeout",), True),
+    # the source reports back a power set-point and repetition rate other than those written
+    "recipe_mismatch": FaultKind("laser_source", "recipe_mismatch", ("recipe_mismatch",), True),
     "daemon_kill": FaultKind("process", "", (), False),
 }
 

@@ -7,6 +7,7 @@ by the interlock monitor while the job thread is inside another call, so drivers
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, field
 from typing import Mapping, Protocol, Sequence, runtime_checkable
 
@@ -45,6 +46,19 @@ class DeviceFault(DeviceError):
 
 class ProtocolError(DeviceError):
     """The device answered something the driver did not expect; the message quotes it."""
+
+
+class RecipeMismatch(DeviceFault):
+    """A device reported back a laser parameter other than the one written: it must not arm.
+    ``field`` names the recipe field, ``written`` and ``read_back`` its two values (SI units)."""
+
+    def __init__(self, message: str, *, device: str = "", recipe: str = "", field: str = "",
+                 written: float | None = None, read_back: float | None = None):
+        super().__init__(message, device=device)
+        self.recipe = recipe
+        self.field = field
+        self.written = written
+        self.read_back = read_back
 
 
 class Unreachable(CellError):
@@ -146,6 +160,72 @@ class TilePattern:
         return float(abs(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1))) / 2.0)
 
 
+SOURCE_RECIPE_FIELDS: tuple[str, ...] = ("power", "prf", "pulse_duration")
+"""The recipe fields the laser source holds."""
+HEAD_RECIPE_FIELDS: tuple[str, ...] = ("scan_speed", "line_pitch", "hatch_angle", "passes")
+"""The recipe fields the scan head holds."""
+RECIPE_UNITS: Mapping[str, str] = {"power": "of nominal", "prf": "Hz", "pulse_duration": "s", "scan_speed": "m/s",
+                                   "line_pitch": "m", "hatch_angle": "deg", "passes": "passes"}
+
+
+@dataclass(frozen=True)
+class LaserRecipe:
+    """One approved laser process: a named, versioned parameter set, written to the source and the
+    scan head before a layer and read back before either may arm."""
+
+    name: str
+    version: int
+    power: float  # fraction of the source's nominal power, 0..1
+    prf: float  # pulse repetition frequency, Hz
+    pulse_duration: float  # seconds
+    scan_speed: float  # galvo marking speed on the part, m/s
+    line_pitch: float  # hatch: distance between raster lines, m
+    hatch_angle: float  # raster line direction from the tile's x axis, degrees
+    passes: int = 1  # raster passes over each tile
+
+    @property
+    def id(self) -> str:
+        """What the journal records per tile: name@version."""
+        return f"{self.name}@{self.version}"
+
+    def dose(self, nominal_power: float) -> float:
+        """Energy per area one raster pass deposits, J/m^2 (power over speed times pitch)."""
+        return self.power * nominal_power / (self.scan_speed * self.line_pitch)
+
+    def values(self, fields: Sequence[str]) -> dict[str, float]:
+        return {f: float(getattr(self, f)) for f in fields}
+
+
+@dataclass(frozen=True)
+class RecipeReadback:
+    """What a device reported holding after a recipe was written to it (SI units, by field)."""
+
+    device: str  # "laser" (scan head) or "laser_source"
+    recipe: str  # the recipe's id, name@version
+    values: Mapping[str, float]
+    timestamp: float
+
+    def to_dict(self) -> dict[str, object]:
+        return {"device": self.device, "recipe": self.recipe, "values": dict(self.values)}
+
+
+def check_readback(recipe: LaserRecipe, read_back: Mapping[str, float], *, device: str,
+                   rel_tol: float = 0.001, abs_tol: Mapping[str, float] | None = None) -> RecipeReadback:
+    """The read-back as a record, or RecipeMismatch naming the first field that differs from the
+    recipe by more than ``rel_tol`` (a fraction of the value) plus the field's ``abs_tol``."""
+    abs_tol = abs_tol or {}
+    for name, got in read_back.items():
+        want = float(getattr(recipe, name))
+        tol = rel_tol * abs(want) + abs_tol.get(name, 0.0)
+        if not np.isfinite(got) or abs(float(got) - want) > tol:
+            unit = RECIPE_UNITS.get(name, "")
+            raise RecipeMismatch(
+                f"recipe {recipe.id}: {name} written as {want:g} {unit} was read back as {float(got):g} {unit}; "
+                "refusing to arm", device=device, recipe=recipe.id, field=name, written=want, read_back=float(got))
+    return RecipeReadback(device=device, recipe=recipe.id, values={k: float(v) for k, v in read_back.items()},
+                          timestamp=time.monotonic())
+
+
 @dataclass(frozen=True)
 class CameraIntrinsics:
     width: int
@@ -225,6 +305,11 @@ class Laser(Device, Protocol):
 
     def reset_fault(self) -> None: ...
 
+    def write_recipe(self, recipe: LaserRecipe) -> RecipeReadback:
+        """Write the scan-head fields of ``recipe`` (HEAD_RECIPE_FIELDS), read back what the head
+        holds, and return it. A read-back that differs raises RecipeMismatch, and ``arm`` then
+        refuses until a recipe reads back right; never called while a tile fires."""
+
 
 @runtime_checkable
 class LaserSource(Device, Protocol):
@@ -240,6 +325,11 @@ class LaserSource(Device, Protocol):
     def aiming_beam(self, on: bool) -> None: ...
 
     def read_state(self) -> SourceState: ...
+
+    def write_recipe(self, recipe: LaserRecipe) -> RecipeReadback:
+        """Write the source fields of ``recipe`` (SOURCE_RECIPE_FIELDS), read them back and return
+        them. A read-back that differs raises RecipeMismatch, and ``emission_on`` then refuses
+        until a recipe reads back right."""
 
 
 @runtime_checkable

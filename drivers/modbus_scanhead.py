@@ -9,6 +9,11 @@ controller says so, never because a write went out.
 The controller is told to stop (emission off, disarmed) on every (re)connect, and the first
 command numbers continue from what the controller last acknowledged, so a result left over
 from an earlier session is never taken for the answer to a new command.
+
+Recipes: ``write_recipe`` writes the scan-head fields of a laser recipe (scan speed, line pitch,
+hatch angle, passes per tile) to the recipe registers, commands ``set_recipe``, and reads the
+parameter set the controller reports active from its input registers. A value that differs is a
+RecipeMismatch, and ``arm`` is refused until a recipe reads back right.
 """
 
 from __future__ import annotations
@@ -20,11 +25,16 @@ from pydantic import Field, field_validator, model_validator
 
 from cellctl import log
 from drivers.base import (
+    HEAD_RECIPE_FIELDS,
     DeviceError,
     DeviceFault,
     DeviceTimeout,
+    LaserRecipe,
     LaserState,
+    RecipeMismatch,
+    RecipeReadback,
     TilePattern,
+    check_readback,
 )
 from drivers.modbus_link import LinkOptions, ModbusIO, ModbusLink
 from drivers.modbus_map import (
@@ -44,8 +54,12 @@ def _hr(address: int, type_: str = "uint16") -> Number:
     return Number(table="holding_register", address=address, type=type_)  # type: ignore[arg-type]
 
 
-def _ir(address: int) -> Number:
-    return Number(table="input_register", address=address)
+def _ir(address: int, type_: str = "uint16") -> Number:
+    return Number(table="input_register", address=address, type=type_)  # type: ignore[arg-type]
+
+
+RECIPE_REGISTERS = ("recipe_scan_speed", "recipe_line_pitch", "recipe_hatch_angle", "recipe_passes")
+ACTIVE_REGISTERS = ("active_scan_speed", "active_line_pitch", "active_hatch_angle", "active_passes")
 
 
 class ScanHeadRegisters(MapModel):
@@ -59,6 +73,15 @@ class ScanHeadRegisters(MapModel):
     fault_code: Number = _ir(1)  # 0 = no fault, else a key of fault_codes
     result: Number = _ir(2)  # result of the last command, see [driver.laser.results]
     result_sequence: Number = _ir(3)  # the sequence number of the command that result belongs to
+    # the laser recipe: cellctl writes these, then set_recipe; the controller reports what it took
+    recipe_scan_speed: Number = _hr(200, "float32")  # length_unit per second on the part
+    recipe_line_pitch: Number = _hr(202, "float32")  # length_unit between raster lines (hatch)
+    recipe_hatch_angle: Number = _hr(204, "float32")  # degrees from the tile's x axis
+    recipe_passes: Number = _hr(206)  # raster passes per tile
+    active_scan_speed: Number = _ir(8, "float32")  # the parameter set the controller runs, same units
+    active_line_pitch: Number = _ir(10, "float32")
+    active_hatch_angle: Number = _ir(12, "float32")
+    active_passes: Number = _ir(14)
 
 
 class StatusBits(MapModel):
@@ -85,6 +108,7 @@ class Commands(MapModel):
     fire: int = Field(3, ge=1, le=65535)  # raster the loaded tile once armed; returns at once
     stop: int = Field(4, ge=1, le=65535)  # emission off and disarm, in any state
     reset_fault: int = Field(5, ge=1, le=65535)
+    set_recipe: int = Field(6, ge=1, le=65535)  # take the recipe registers as the active parameter set
 
 
 class ResultCodes(MapModel):
@@ -98,6 +122,7 @@ class ResultCodes(MapModel):
     fault: int = 5
     bad_pattern: int = 6
     unknown_command: int = 7
+    bad_recipe: int = 8
 
 
 RESULT_TEXT: dict[str, str] = {
@@ -109,6 +134,7 @@ RESULT_TEXT: dict[str, str] = {
     "fault": "fault present",
     "bad_pattern": "the controller rejected the pattern",
     "unknown_command": "the controller does not know the command",
+    "bad_recipe": "the controller rejected the recipe",
 }
 
 DEFAULT_FAULT_CODES: dict[int, str] = {
@@ -129,6 +155,7 @@ class ModbusScanHeadOptions(LinkOptions):
     length_unit: float = Field(0.001, gt=0)  # metres per register unit of size and corners (0.001 = mm)
     max_vertices: int = Field(32, ge=3, le=1000)  # clip polygon corners the controller holds
     command_timeout: float = Field(0.5, gt=0)  # seconds for the controller to acknowledge a command
+    recipe_tolerance: float = Field(0.001, ge=0, le=0.1)  # a read-back may differ by this fraction of the value
 
     @field_validator("fault_codes")
     @classmethod
@@ -150,11 +177,16 @@ class ModbusScanHeadOptions(LinkOptions):
         span = corners.width * 2 * self.max_vertices
         if r.vertices + span - 1 > 65535:
             raise ValueError("the corner registers run past register 65535")
-        written = {name: getattr(r, name) for name in ("command", "sequence", "size", "passes", "vertex_count")}
+        for name in RECIPE_REGISTERS:
+            if getattr(r, name).table != "holding_register":
+                raise ValueError(f"registers.{name} must be a holding register: cellctl writes it")
+        written = {name: getattr(r, name) for name in ("command", "sequence", "size", "passes", "vertex_count",
+                                                       *RECIPE_REGISTERS)}
         # the corner block as one entry per register, so overlaps with the others are caught
         written.update({f"vertices[{i}]": _hr(r.vertices + i) for i in range(span)})
         check_distinct(written, "driver.laser registers")
-        check_distinct({n: getattr(r, n) for n in ("status", "fault_code", "result", "result_sequence")}, "driver.laser registers")
+        check_distinct({n: getattr(r, n) for n in ("status", "fault_code", "result", "result_sequence", *ACTIVE_REGISTERS)
+                        if getattr(r, n).table == "input_register"}, "driver.laser registers")
         codes = self.results.model_dump()
         if len(set(codes.values())) != len(codes):
             raise ValueError(f"result codes must be distinct, got {codes}")
@@ -176,6 +208,9 @@ class ModbusScanHead:
         self._status_items = (r.status, r.fault_code, r.result, r.result_sequence)
         self._status_spans = plan_reads([(n.table, n.address, n.width) for n in self._status_items], o.max_read_gap)
         self._result_names = {code: name for name, code in o.results.model_dump().items()}
+        active = [getattr(r, n) for n in ACTIVE_REGISTERS]
+        self._active_spans = plan_reads([(n.table, n.address, n.width) for n in active], o.max_read_gap)
+        self._bad_recipe: str | None = None  # why the last recipe read back wrong; arm is refused meanwhile
         self._seq = 0
         self._link = ModbusLink(
             host=url.host or "127.0.0.1",
@@ -213,7 +248,44 @@ class ModbusScanHead:
         self._link.call("load pattern", load, requests=len(runs) + 4, extra=self.options.command_timeout)
 
     def arm(self) -> None:
+        if self._bad_recipe is not None:
+            raise RecipeMismatch(f"cannot arm: {self._bad_recipe}", device="laser")
         self._run_command("arm", self.options.commands.arm)
+
+    def write_recipe(self, recipe: LaserRecipe) -> RecipeReadback:
+        o, r = self.options, self.options.registers
+        writes: dict[int, int] = {}
+        scale = {"recipe_scan_speed": 1 / o.length_unit, "recipe_line_pitch": 1 / o.length_unit,
+                 "recipe_hatch_angle": 1.0, "recipe_passes": 1.0}
+        for reg, fld in zip(RECIPE_REGISTERS, HEAD_RECIPE_FIELDS):
+            n = getattr(r, reg)
+            try:
+                regs = to_registers(float(getattr(recipe, fld)) * scale[reg], n.type, o.word_order)
+            except ValueError as exc:
+                raise DeviceFault(f"recipe {recipe.id}: {fld} does not fit registers.{reg}: {exc}", device="laser") from None
+            writes.update({n.address + i: v for i, v in enumerate(regs)})
+        runs = register_runs(writes)
+
+        async def write(io: ModbusIO) -> dict[str, float]:
+            async with self._lock():
+                for address, values in runs:
+                    await io.write_registers(address, values)
+                await self._command(io, "take the recipe", o.commands.set_recipe)
+                image = await io.read_image(self._active_spans)
+            return {fld: float(image.number(getattr(r, reg), o.word_order)) / scale[reg.replace("active", "recipe")]
+                    for reg, fld in zip(ACTIVE_REGISTERS, HEAD_RECIPE_FIELDS)}
+
+        self._bad_recipe = f"recipe {recipe.id} was not confirmed by the controller"
+        held = self._link.call("write recipe", write, requests=len(runs) + 6, extra=o.command_timeout)
+        # float32 keeps 7 digits; an integer register holds whole passes
+        try:
+            rb = check_readback(recipe, held, device="laser", rel_tol=o.recipe_tolerance,
+                                abs_tol={"hatch_angle": 1e-4, "passes": 0.0})
+        except RecipeMismatch as exc:
+            self._bad_recipe = str(exc)
+            raise
+        self._bad_recipe = None
+        return rb
 
     def fire(self) -> None:
         self._run_command("fire", self.options.commands.fire)

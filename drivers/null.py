@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import time
 
-from drivers.base import SourceState
+from drivers.base import LaserRecipe, RecipeReadback, SourceState
 
 
 class NoLaserSource:
@@ -43,3 +43,9 @@ class NoLaserSource:
             fault=None,
             timestamp=time.monotonic(),
         )
+
+    def write_recipe(self, recipe: LaserRecipe) -> RecipeReadback:
+        """No source to hold the pulse settings: the power is what this reports back."""
+        self._power = recipe.power
+        return RecipeReadback(device="laser_source", recipe=recipe.id, values={"power": recipe.power},
+                              timestamp=time.monotonic())

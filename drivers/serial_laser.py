@@ -12,6 +12,11 @@ ProtocolError quoting it; the error pattern is a DeviceFault quoting it.
 Safe state: on every (re)open the first command out is emission off, and after any failed
 exchange the next one is too; a garbled reply, where the source is evidently listening, is
 followed at once by emission off. A failed exchange never leaves a stale reading behind.
+
+Recipes: ``write_recipe`` sets the power, the pulse repetition frequency and the pulse duration,
+then reads all three back with their own read commands; a value that differs (or an echo that
+differs from what was sent) is a RecipeMismatch, and emission on is refused until a recipe reads
+back right.
 """
 
 from __future__ import annotations
@@ -32,8 +37,12 @@ from drivers.base import (
     DeviceFault,
     DeviceTimeout,
     DeviceUnavailable,
+    LaserRecipe,
     ProtocolError,
+    RecipeMismatch,
+    RecipeReadback,
     SourceState,
+    check_readback,
 )
 from drivers.registry import require
 
@@ -78,6 +87,8 @@ def _cmd(send: str, reply: str, example: str | None = None) -> SerialCommand:
 
 
 _NUMBER = r"(?P<value>[0-9]+(?:\.[0-9]+)?)"
+SETTERS = ("set_power", "set_prf", "set_pulse_duration")  # the commands that take a {value}
+ANSWERS = ("status", "read_setpoint", "output_power", "read_prf", "read_pulse_duration")  # replies carrying one
 
 
 class SerialCommandSet(_Model):
@@ -89,13 +100,18 @@ class SerialCommandSet(_Model):
     aiming_on: SerialCommand = _cmd("ABN", "ABN")
     aiming_off: SerialCommand = _cmd("ABF", "ABF")
     output_power: SerialCommand = _cmd("ROP", r"ROP: ?(?P<value>[0-9]+(?:\.[0-9]+)?|Off|Low)", "ROP: {value}")  # watts
+    # the recipe's pulse settings, in prf_unit and pulse_duration_unit
+    set_prf: SerialCommand = _cmd("SPRR {value:.3f}", rf"SPRR: ?{_NUMBER}", "SPRR: {value}")
+    read_prf: SerialCommand = _cmd("RPRR", rf"RPRR: ?{_NUMBER}", "RPRR: {value}")
+    set_pulse_duration: SerialCommand = _cmd("SPW {value:.1f}", rf"SPW: ?{_NUMBER}", "SPW: {value}")
+    read_pulse_duration: SerialCommand = _cmd("RPW", rf"RPW: ?{_NUMBER}", "RPW: {value}")
 
     @model_validator(mode="after")
     def _arguments(self) -> "SerialCommandSet":
         for name, cmd in self:
-            if cmd.takes_value != (name == "set_power"):
-                raise ValueError(f"commands.{name}: only set_power takes a {{value}}")
-            if name in ("status", "read_setpoint", "output_power") and "value" not in re.compile(cmd.reply).groupindex:
+            if cmd.takes_value != (name in SETTERS):
+                raise ValueError(f"commands.{name}: only {', '.join(SETTERS)} take a {{value}}")
+            if name in ANSWERS and "value" not in re.compile(cmd.reply).groupindex:
                 raise ValueError(f"commands.{name}: the reply pattern needs a group named value, (?P<value>...)")
         return self
 
@@ -126,6 +142,9 @@ class SerialLaserOptions(_Model):
     error_example: str = "ERR: {value}"
     power_full_scale: float = Field(100.0, gt=0)  # set-point value for full nominal power (100 = percent)
     power_tolerance: float = Field(0.01, ge=0)  # the echoed set-point may differ by this fraction of full scale
+    prf_unit: float = Field(1000.0, gt=0)  # Hz per unit of set_prf / read_prf (1000 = kHz)
+    pulse_duration_unit: float = Field(1e-9, gt=0)  # seconds per unit of set_pulse_duration / read_pulse_duration (ns)
+    recipe_tolerance: float = Field(0.005, ge=0, le=0.1)  # a read-back prf or pulse duration may differ by this fraction
     off_words: tuple[str, ...] = ("Off", "Low")  # output power replies that mean no emission (0 W)
     emission_bit: int = Field(2, ge=0, le=63)  # status-word bit: emission on
     aiming_bit: int = Field(8, ge=0, le=63)  # status-word bit: aiming beam on
@@ -180,6 +199,7 @@ class SerialLaserSource:
         self._backoff = o.backoff_min
         self._next_attempt = 0.0
         self._why_down: str | None = None
+        self._bad: dict[str, str] = {}  # why the last recipe (or power) write read back wrong
 
     # --- Device ------------------------------------------------------------------------------------
     def connect(self) -> None:
@@ -218,15 +238,51 @@ class SerialLaserSource:
     def set_power(self, fraction: float) -> None:
         if not 0.0 <= fraction <= 1.0:
             raise DeviceFault(f"power set-point {fraction} outside 0..1", device="laser_source")
+        with self._locked("set power"):
+            self._set("set_power", "power", fraction, fraction * self.options.power_full_scale)
+            self._bad.pop("power", None)
+
+    def write_recipe(self, recipe: LaserRecipe) -> RecipeReadback:
         o = self.options
-        wanted = fraction * o.power_full_scale
-        m = self._command("set_power", wanted)
-        echoed = float(m.group("value")) if "value" in m.groupdict() and m.group("value") is not None else wanted
-        if abs(echoed - wanted) > o.power_tolerance * o.power_full_scale:
-            raise DeviceFault(f"set-point {wanted:g} was answered as {echoed:g}", device="laser_source")
+        if not 0.0 <= recipe.power <= 1.0:
+            raise DeviceFault(f"recipe {recipe.id}: power {recipe.power} outside 0..1", device="laser_source")
+        with self._locked("write recipe"):
+            self._bad["recipe"] = f"recipe {recipe.id} was not confirmed by the source"
+            self._set("set_power", "power", recipe.power, recipe.power * o.power_full_scale)
+            self._set("set_prf", "prf", recipe.prf, recipe.prf / o.prf_unit)
+            self._set("set_pulse_duration", "pulse_duration", recipe.pulse_duration,
+                      recipe.pulse_duration / o.pulse_duration_unit)
+            held = {
+                "power": self._number("read_setpoint", self._transact("read_setpoint"), float) / o.power_full_scale,
+                "prf": self._number("read_prf", self._transact("read_prf"), float) * o.prf_unit,
+                "pulse_duration": self._number("read_pulse_duration", self._transact("read_pulse_duration"), float)
+                * o.pulse_duration_unit,
+            }
+            try:
+                rb = check_readback(recipe, held, device="laser_source", rel_tol=o.recipe_tolerance,
+                                    abs_tol={"power": o.power_tolerance})
+            except RecipeMismatch as exc:
+                self._bad = {"recipe": str(exc)}
+                raise
+            self._bad = {}
+            return rb
+
+    def _set(self, command: str, field: str, value: float, sent: float) -> None:
+        """One set command whose reply echoes the value it took; an echo that differs is a mismatch."""
+        o = self.options
+        m = self._transact(command, sent)
+        echoed = float(m.group("value")) if "value" in m.groupdict() and m.group("value") is not None else sent
+        tol = o.power_tolerance * o.power_full_scale if field == "power" else o.recipe_tolerance * abs(sent)
+        if abs(echoed - sent) > tol + 1e-9:
+            why = f"{field} set to {sent:g} was answered as {echoed:g} (command {command})"
+            self._bad[field] = why
+            raise RecipeMismatch(why, device="laser_source", field=field, written=sent, read_back=echoed)
 
     def emission_on(self) -> None:
-        self._command("emission_on")
+        with self._locked("emission on"):
+            if self._bad:
+                raise RecipeMismatch(f"cannot switch emission on: {next(iter(self._bad.values()))}", device="laser_source")
+            self._transact("emission_on")
 
     def emission_off(self) -> None:
         self._command("emission_off")

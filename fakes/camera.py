@@ -45,4 +45,5 @@ class FakeCamera:
             depth_scale=L515_DEPTH_SCALE,
             depth_noise=self.world.sim.depth_noise,
             seed=self.world.sim.seed + self._count,
+            coating=self.world.coating,
         )

@@ -12,7 +12,10 @@ maps have behaviour, mirroring ``fakes.enclosure`` and ``fakes.laser``:
   busy set, and laser enable dropping mid-tile interrupts it (tile_done stays false);
 - faults: the enclosure's input faults flip inputs; ``plc_link_down`` closes the PLC's port and its
   connections and refuses new ones until the fault ends; ``laser_fault`` latches a fault code;
-  ``laser_no_reply`` makes the scan-head unit ignore requests.
+  ``laser_no_reply`` makes the scan-head unit ignore requests; ``head_recipe_mismatch`` makes the
+  controller take (and report active) a scan speed 10 % below the one written;
+- recipes: ``set_recipe`` takes the recipe registers as the active parameter set, reported in the
+  active registers; a non-positive speed or pitch or zero passes is refused (bad_recipe).
 
 The simulator is the simulated cell's enclosure: it registers as ``enclosure`` in the SimWorld
 unless an enclosure fake already did, so other fakes and the serial laser simulator see its laser
@@ -41,7 +44,7 @@ from drivers.modbus_scanhead import ModbusScanHeadOptions
 from drivers.registry import parse_url
 from fakes import standalone
 from fakes.enclosure import ENCLOSURE_FAULTS
-from fakes.laser import LASER_FAULTS
+from fakes.laser import HEAD_DEFAULTS, LASER_FAULTS, MISMATCH_FACTOR
 from fakes.world import Faults, SimClock, SimWorld
 
 _log = log.get(__name__)
@@ -153,10 +156,13 @@ class ScanHeadModel:
         self.commands: deque[tuple[float, str]] = deque(maxlen=1000)  # (real instant, command name) executed
         self.command_latency = 0.0  # real seconds a command waits for the controller's next cycle
         self._pending: tuple[float, int, int] | None = None  # (due instant, code, sequence)
+        self.recipe: dict[str, float] = dict(HEAD_DEFAULTS)  # the active parameter set, SI units
 
     def items(self) -> list[tuple[str, int, int]]:
         r, o = self.options.registers, self.options
-        numbers = [r.command, r.sequence, r.size, r.passes, r.vertex_count, r.status, r.fault_code, r.result, r.result_sequence]
+        numbers = [r.command, r.sequence, r.size, r.passes, r.vertex_count, r.status, r.fault_code, r.result, r.result_sequence,
+                   r.recipe_scan_speed, r.recipe_line_pitch, r.recipe_hatch_angle, r.recipe_passes,
+                   r.active_scan_speed, r.active_line_pitch, r.active_hatch_angle, r.active_passes]
         corners = ("holding_register", r.vertices, 2 * r.size.width * o.max_vertices)
         return [(n.table, n.address, n.width) for n in numbers] + [corners]
 
@@ -195,8 +201,13 @@ class ScanHeadModel:
                 b.fault: self.fault_code != 0,
             }
             word = sum(1 << n for n, on in bits.items() if on)
+            lu = o.length_unit
             for n, value in ((r.status, word), (r.fault_code, self.fault_code), (r.result, self.result),
-                             (r.result_sequence, self.result_sequence)):
+                             (r.result_sequence, self.result_sequence),
+                             (r.active_scan_speed, self.recipe["scan_speed"] / lu),
+                             (r.active_line_pitch, self.recipe["line_pitch"] / lu),
+                             (r.active_hatch_angle, self.recipe["hatch_angle"]),
+                             (r.active_passes, self.recipe["passes"])):
                 _put_number(out, n, value, o.word_order)
             return out
 
@@ -207,7 +218,8 @@ class ScanHeadModel:
     def _execute(self, code: int, seq: int) -> None:
         c, res = self.options.commands, self.options.results
         self._update()
-        names = {c.load: "load", c.arm: "arm", c.fire: "fire", c.stop: "stop", c.reset_fault: "reset_fault"}
+        names = {c.load: "load", c.arm: "arm", c.fire: "fire", c.stop: "stop", c.reset_fault: "reset_fault",
+                 c.set_recipe: "set_recipe"}
         name = names.get(code, "unknown")
         result = getattr(self, f"_cmd_{name}")() if name != "unknown" else res.unknown_command
         self.result, self.result_sequence = result, seq
@@ -234,6 +246,22 @@ class ScanHeadModel:
             clip = tuple(corners)
         self.pattern = TilePattern(size=size, clip=clip, passes=passes)
         self.tile_done = False
+        return res.ok
+
+    def _cmd_set_recipe(self) -> int:
+        r, o, res = self.options.registers, self.options, self.options.results
+        if self._fire_t0 is not None:
+            return res.busy
+        speed = float(self._number(r.recipe_scan_speed)) * o.length_unit
+        pitch = float(self._number(r.recipe_line_pitch)) * o.length_unit
+        angle = float(self._number(r.recipe_hatch_angle))
+        passes = int(self._number(r.recipe_passes))
+        if not (math.isfinite(speed) and speed > 0 and math.isfinite(pitch) and pitch > 0
+                and math.isfinite(angle) and passes >= 1):
+            return res.bad_recipe
+        if self.faults.active("head_recipe_mismatch"):
+            speed *= MISMATCH_FACTOR  # the controller clamps it, and says so in its active registers
+        self.recipe = {"scan_speed": speed, "line_pitch": pitch, "hatch_angle": angle, "passes": float(passes)}
         return res.ok
 
     def _cmd_arm(self) -> int:

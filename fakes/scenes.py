@@ -17,6 +17,7 @@ from shapely.geometry import Point, Polygon, box
 
 from cellctl import geometry
 from drivers.base import Capture, CameraIntrinsics
+from fakes.coating import CoatingLayer, CoatingSpec, CoatingState
 
 # --- surfaces -------------------------------------------------------------------------------------
 
@@ -171,6 +172,7 @@ class Scene:
     ripple_period: float = 0.012
     outlier_fraction: float = 0.0  # speckle returns far off the surface
     view_distance: float = 0.5
+    coating: "CoatingSpec | None" = None  # a paint stack (fakes/coating.py): colour then comes from it
 
     # -- geometry in the part frame
     def z_range(self) -> tuple[float, float]:
@@ -264,6 +266,20 @@ def _l_outline() -> Polygon:
     return _rect(0.40, 0.30).difference(box(0.0, 0.0, 0.2, 0.15))
 
 
+# An aircraft panel's stack: polyurethane topcoat over epoxy primer over a chromate conversion coat
+# on aluminium. Colours as the cell's camera sees them head-on; thresholds and penetration depths
+# put each layer's own recipe (config/sim.toml [recipes]) at about 1.15-1.5 times its nominal
+# thickness per pass, and make the topcoat recipe dig only slowly into the primer.
+AERO_STACK = CoatingSpec(
+    layers=(
+        CoatingLayer("topcoat", 80e-6, (222, 224, 226), threshold=2.0e4, penetration=8.1e-6),
+        CoatingLayer("primer", 25e-6, (186, 196, 92), threshold=6.0e4, penetration=4.0e-6),
+        CoatingLayer("conversion", 2e-6, (198, 166, 92), threshold=3.0e4, penetration=0.5e-6, opaque=0.8e-6),
+    ),
+    substrate_srgb=(172, 175, 180),
+)
+
+
 def _hexagon_outline(radius: float) -> Polygon:
     a = np.linspace(0.0, 2 * np.pi, 6, endpoint=False)
     return Polygon(np.stack([radius * np.cos(a), radius * np.sin(a)], axis=1))
@@ -291,6 +307,9 @@ SCENES: dict[str, Callable[[], Scene]] = {
     # sheets lying straight on the table, only their thickness proud of it
     "plate_on_table": lambda: Scene("plate_on_table", Flat(), _rect(0.30, 0.20), standoff=0.002),
     "coupon_on_table": lambda: Scene("coupon_on_table", Cylinder(0.4), _rect(0.30, 0.20), standoff=0.002),
+    # three layers to strip: topcoat, primer, conversion coat, down to the aluminium
+    "layered_panel": lambda: Scene("layered_panel", Cylinder(0.6), _rect(0.30, 0.20), coating=AERO_STACK),
+    "layered_holes_panel": lambda: Scene("layered_holes_panel", Cylinder(1.0), _holes_panel_outline(), coating=AERO_STACK),
 }
 
 
@@ -327,8 +346,10 @@ def render(
     depth_noise: float = 0.0005,
     seed: int = 0,
     max_range: float = 3.0,
+    coating: "CoatingState | None" = None,
 ) -> Capture:
-    """Ray-cast the part and its fixture plate: depth along the optical axis, shaded colour."""
+    """Ray-cast the part and its fixture plate: depth along the optical axis, shaded colour (the
+    part's from ``coating``, the paint left on it, when given)."""
     rng = np.random.default_rng(seed)
     W, H = intrinsics.width, intrinsics.height
     u, v = np.meshgrid(np.arange(W, dtype=float), np.arange(H, dtype=float))
@@ -376,7 +397,10 @@ def render(
     view = -d / np.linalg.norm(d, axis=1, keepdims=True)
     shade = 0.3 + 0.7 * np.clip(np.sum(n * view, axis=1), 0.0, 1.0)
     checker = ((np.floor(p[:, 0] / 0.05) + np.floor(p[:, 1] / 0.05)) % 2) * 10.0
-    base = np.where(on_part[:, None], np.array(scene.paint_rgb, float), np.array(scene.plate_rgb, float) + checker[:, None])
+    paint = scene.paint_rgb if scene.coating is None else scene.coating.layers[0].srgb  # as painted
+    base = np.where(on_part[:, None], np.array(paint, float), np.array(scene.plate_rgb, float) + checker[:, None])
+    if coating is not None and on_part.any():
+        base[on_part] = coating.srgb_at(p[on_part, 0], p[on_part, 1])
     color = np.clip(base * shade[:, None] + rng.normal(0, 2.0, base.shape), 0, 255)
     color = np.where(valid[:, None], color, 0).astype(np.uint8)
 
@@ -400,13 +424,14 @@ def scene_capture(
     views: int = 1,
     depth_noise: float = 0.0005,
     seed: int = 0,
+    coating: "CoatingState | None" = None,
 ) -> Capture:
     """A rendered frame of ``scene`` from one of its standard views, as the fake camera sees it."""
     scene = make_scene(scene) if isinstance(scene, str) else scene
     eye, target = scene.views(views)[view]
     T_base_camera = geometry.look_at(eye, target, (0.0, 0.0, 1.0))
     return render(scene, T_base_camera, intrinsics_for(width, height), depth_scale=L515_DEPTH_SCALE,
-                  depth_noise=depth_noise, seed=seed)
+                  depth_noise=depth_noise, seed=seed, coating=coating)
 
 
 def _cast_part(scene: Scene, o: np.ndarray, d: np.ndarray, zmin: float, zmax: float, samples: int = 80) -> np.ndarray:

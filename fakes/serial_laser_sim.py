@@ -10,7 +10,9 @@ Behaviour mirrors ``fakes.laser.FakeLaserSource``: emission shows in the status 
 power only while the hardwired laser enable of the simulated cell is on (``SimWorld.laser_enable``).
 Faults: ``source_fault`` sets a fault bit and latches emission off (emission on is refused while it
 lasts), ``source_no_reply`` ignores every line, ``source_garbled`` carries out commands but garbles
-the replies, ``source_unplugged`` closes the pty and removes the link until the fault ends.
+the replies, ``source_unplugged`` closes the pty and removes the link until the fault ends,
+``recipe_mismatch`` makes the source take (and echo, and read back) a power set-point and a pulse
+repetition frequency 10 % below those sent.
 """
 
 from __future__ import annotations
@@ -33,7 +35,9 @@ from fakes.world import Faults, SimWorld
 
 _log = log.get(__name__)
 
-SERIAL_FAULTS: tuple[str, ...] = ("source_fault", "source_no_reply", "source_garbled", "source_unplugged")
+SERIAL_FAULTS: tuple[str, ...] = ("source_fault", "source_no_reply", "source_garbled", "source_unplugged",
+                                  "recipe_mismatch")
+MISMATCH_FACTOR = 0.9
 DEFAULT_LINK = "/tmp/cellctl-sim/laser"
 NOMINAL_POWER = 100.0  # watts at full set-point
 
@@ -68,6 +72,8 @@ class SerialLaserSimulator:
         self._matchers = {name: _matcher(cmd) for name, cmd in self.options.commands}
         self._emission = False
         self._setpoint = 0.0  # in set-point units (percent by default)
+        self._prf = 100.0  # in the command set's units (kHz by default)
+        self._pulse = 100.0  # in the command set's units (ns by default)
         self._aiming = False
         self.received: list[str] = []  # every line the driver sent, for tests
         self._master: int | None = None
@@ -218,10 +224,23 @@ class SerialLaserSimulator:
                 value = float(m.group("value"))
                 if not 0.0 <= value <= o.power_full_scale:
                     return o.error_example.format(value=f"set-point {value} out of range")
-                self._setpoint = value
-                return c.set_power.example.format(value=f"{value:.1f}")
+                self._setpoint = value * (MISMATCH_FACTOR if self.faults.active("recipe_mismatch") else 1.0)
+                return c.set_power.example.format(value=f"{self._setpoint:.1f}")
             elif name == "read_setpoint":
                 return c.read_setpoint.example.format(value=f"{self._setpoint:.1f}")
+            elif name in ("set_prf", "set_pulse_duration"):
+                value = float(m.group("value"))
+                if not value > 0:
+                    return o.error_example.format(value=f"{name} {value} out of range")
+                if name == "set_prf":
+                    self._prf = value * (MISMATCH_FACTOR if self.faults.active("recipe_mismatch") else 1.0)
+                    return c.set_prf.example.format(value=f"{self._prf:.3f}")
+                self._pulse = value
+                return c.set_pulse_duration.example.format(value=f"{self._pulse:.1f}")
+            elif name == "read_prf":
+                return c.read_prf.example.format(value=f"{self._prf:.3f}")
+            elif name == "read_pulse_duration":
+                return c.read_pulse_duration.example.format(value=f"{self._pulse:.1f}")
             elif name == "aiming_on":
                 self._aiming = True
             elif name == "aiming_off":

@@ -106,6 +106,9 @@ class FaultTarget(Protocol):
     def inject(self, kind: str, at: float = 0.0, duration: float | None = None) -> None: ...
 
 
+_COATING_LOCK = threading.Lock()
+
+
 @dataclass
 class SimWorld:
     clock: SimClock
@@ -116,6 +119,7 @@ class SimWorld:
     # thread that called fire(); an observer's exception is kept here, never raised into the caller
     emission_observers: list[Callable[[Any], None]] = field(default_factory=list)
     observer_errors: list[str] = field(default_factory=list)
+    _coating: Any = None
 
     @classmethod
     def of(cls, ctx: "DriverContext") -> "SimWorld":
@@ -133,6 +137,16 @@ class SimWorld:
 
             self._scene = make_scene(self.sim.scene)
         return self._scene
+
+    @property
+    def coating(self) -> Any:
+        """The paint left on the part (fakes.coating.CoatingState), for scenes that carry a stack."""
+        with _COATING_LOCK:
+            if self._coating is None and self.scene.coating is not None:
+                from fakes.coating import CoatingState, Variation
+
+                self._coating = CoatingState(self.scene, self.scene.coating, Variation.from_config(self.sim))
+        return self._coating
 
     def register(self, kind: str, device: Any) -> None:
         self.devices[kind] = device

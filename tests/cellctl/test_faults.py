@@ -50,7 +50,7 @@ def test_example_schedules_parse_and_one_covers_every_kind(repo_root):
         load_config(repo_root / "config" / "sim.toml", list(s.run.set))
     every = load_schedule(repo_root / "config" / "faults" / "every-kind.toml")
     assert {x.kind for x in every.fault} == set(FAULT_KINDS)
-    assert len(FAULT_KINDS) == 12
+    assert len(FAULT_KINDS) == 13
 
 
 def test_every_fault_kind_in_one_scanned_job(tmp_path, repo_root):

@@ -15,7 +15,9 @@ from drivers.base import (
     DeviceUnavailable,
     Enclosure,
     Laser,
+    LaserRecipe,
     LaserSource,
+    RecipeMismatch,
     TilePattern,
 )
 from drivers.registry import DriverContext, parse_url
@@ -162,3 +164,63 @@ def test_source_contract(devices):
         with pytest.raises(DeviceTimeout):
             src.read_state()
         world.clear()
+
+
+RECIPE = LaserRecipe(name="topcoat_std", version=3, power=0.9, prf=100e3, pulse_duration=120e-9, scan_speed=2.0,
+                     line_pitch=60e-6, hatch_angle=15.0, passes=2)
+
+
+def test_recipe_contract_scan_head(devices):
+    """The head takes its half of a recipe and reports it back; a head that reports back another
+    value refuses the recipe and then refuses to arm until a recipe reads back right."""
+    laser, world = devices.laser, devices.world
+    rb = laser.write_recipe(RECIPE)
+    assert rb.device == "laser" and rb.recipe == "topcoat_std@3"
+    assert set(rb.values) == {"scan_speed", "line_pitch", "hatch_angle", "passes"}
+    for k, v in rb.values.items():
+        assert v == pytest.approx(getattr(RECIPE, k), rel=1e-5), k
+    laser.load_pattern(TilePattern(size=devices.config.laser.tile_size))
+    _ready(devices)
+    with heartbeat(devices.enclosure):
+        laser.arm()
+        laser.emission_off()
+        world.inject("head_recipe_mismatch")
+        with pytest.raises(RecipeMismatch) as e:
+            laser.write_recipe(RECIPE)
+        assert e.value.field == "scan_speed" and e.value.written == pytest.approx(2.0)
+        assert e.value.read_back == pytest.approx(1.8, rel=1e-3)
+        assert "scan_speed" in str(e.value) and "topcoat_std@3" in str(e.value)
+        world.clear()
+        with pytest.raises(RecipeMismatch, match="cannot arm"):
+            laser.arm()  # the fault is gone, but no recipe has read back right since
+        assert not laser.read_state().armed
+        laser.write_recipe(RECIPE)
+        laser.arm()
+        assert laser.read_state().armed
+        laser.emission_off()
+
+
+def test_recipe_contract_source(devices):
+    src, world = devices.source, devices.world
+    rb = src.write_recipe(RECIPE)
+    assert rb.device == "laser_source" and rb.recipe == "topcoat_std@3"
+    assert rb.values["power"] == pytest.approx(0.9, abs=1e-3)
+    assert rb.values["prf"] == pytest.approx(100e3, rel=1e-4)
+    assert rb.values["pulse_duration"] == pytest.approx(120e-9, rel=1e-4)
+    assert src.read_state().power_setpoint == pytest.approx(0.9, abs=1e-3)
+    _ready(devices)
+    with heartbeat(devices.enclosure):
+        world.inject("recipe_mismatch")
+        with pytest.raises(RecipeMismatch) as e:
+            src.write_recipe(RECIPE)
+        assert e.value.field in ("power", "prf")
+        with pytest.raises(RecipeMismatch):
+            src.set_power(0.5)  # the set-point reads back other than written, too
+        world.clear()
+        with pytest.raises(RecipeMismatch, match="cannot switch emission on"):
+            src.emission_on()
+        assert not src.read_state().emission
+        src.write_recipe(RECIPE)
+        src.emission_on()
+        assert src.read_state().emission
+        src.emission_off()

@@ -266,8 +266,17 @@ ODD_MAP = [
     "driver.laser.registers.result={table='input_register', address=60}",
     "driver.laser.registers.result_sequence={table='input_register', address=61}",
     "driver.laser.status_bits={enabled=15, armed=14, emitting=13, busy=12, tile_done=11, fault=10}",
-    "driver.laser.commands={load=11, arm=12, fire=13, stop=14, reset_fault=15}",
-    "driver.laser.results={ok=1, no_pattern=2, not_enabled=3, not_armed=4, busy=5, fault=6, bad_pattern=7, unknown_command=8}",
+    "driver.laser.commands={load=11, arm=12, fire=13, stop=14, reset_fault=15, set_recipe=16}",
+    "driver.laser.results={ok=1, no_pattern=2, not_enabled=3, not_armed=4, busy=5, fault=6, bad_pattern=7, unknown_command=8, "
+    "bad_recipe=9}",
+    "driver.laser.registers.recipe_scan_speed={address=500, type='float32'}",
+    "driver.laser.registers.recipe_line_pitch={address=510, type='float32'}",
+    "driver.laser.registers.recipe_hatch_angle={address=520, type='int32'}",
+    "driver.laser.registers.recipe_passes={address=530}",
+    "driver.laser.registers.active_scan_speed={table='input_register', address=70, type='float32'}",
+    "driver.laser.registers.active_line_pitch={table='input_register', address=80, type='float32'}",
+    "driver.laser.registers.active_hatch_angle={table='input_register', address=90, type='int32'}",
+    "driver.laser.registers.active_passes={table='holding_register', address=540}",
 ]
 
 
