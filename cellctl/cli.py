@@ -1,4 +1,4 @@
-"""`cellctl` command line: sim | plan | run | ctl | status | config | journal | fake."""
+"""`cellctl` command line: sim | plan | rework | run | ctl | status | config | journal | fake."""
 
 from __future__ import annotations
 
@@ -420,6 +420,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--watch", action="store_true", help="then print state, progress, events, plans as JSON lines")
     p.add_argument("--count", type=int, default=None, help="with --watch: stop after this many messages")
     p.set_defaults(handler=cmd_status)
+
+    __import__("cellctl.cli_rework", fromlist=["register"]).register(sub)  # cellctl rework (docs/inspection.md)
 
     p = sub.add_parser("fake", help="run a protocol simulator standalone, or write synthetic captures")
     p.add_argument("name", choices=sorted({*SIM_SERVERS, *FAKE_TOOLS}))

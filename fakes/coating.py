@@ -148,6 +148,16 @@ class CoatingState:
         self._lock = threading.RLock()  # the laser's thread ablates while the camera's renders
         self._lin = np.stack([_srgb_to_linear(layer.srgb) for layer in spec.layers] + [_srgb_to_linear(spec.substrate_srgb)])
 
+    def copy(self) -> "CoatingState":
+        """An independent copy of the paint as it is now (for trying a plan without firing it)."""
+        import copy as _copy
+
+        with self._lock:
+            other = _copy.copy(self)
+            other.thickness = self.thickness.copy()
+        other._lock = threading.RLock()
+        return other
+
     # --- the paint as made ------------------------------------------------------------------------
     def _smooth(self, rng: np.random.Generator, length: float) -> np.ndarray:
         noise = rng.standard_normal((self.ny, self.nx))

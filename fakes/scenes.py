@@ -267,14 +267,15 @@ def _l_outline() -> Polygon:
 
 
 # An aircraft panel's stack: polyurethane topcoat over epoxy primer over a chromate conversion coat
-# on aluminium. Colours as the cell's camera sees them head-on; thresholds and penetration depths
-# put each layer's own recipe (config/sim.toml [recipes]) at about 1.15-1.5 times its nominal
-# thickness per pass, and make the topcoat recipe dig only slowly into the primer.
+# on aluminium. Colours as the cell's camera sees them head-on. Thresholds and penetration depths
+# put each layer's own recipe (config/sim.toml [recipes]) at 1.15-1.5 times its nominal thickness
+# per pass; the topcoat recipe digs only slowly into the primer (a tile overlap does not reach the
+# conversion coat), and the primer recipe stays below the conversion coat's threshold.
 AERO_STACK = CoatingSpec(
     layers=(
         CoatingLayer("topcoat", 80e-6, (222, 224, 226), threshold=2.0e4, penetration=8.1e-6),
         CoatingLayer("primer", 25e-6, (186, 196, 92), threshold=6.0e4, penetration=4.0e-6),
-        CoatingLayer("conversion", 2e-6, (198, 166, 92), threshold=3.0e4, penetration=0.5e-6, opaque=0.8e-6),
+        CoatingLayer("conversion", 2e-6, (198, 166, 92), threshold=1.5e5, penetration=0.5e-6, opaque=0.8e-6),
     ),
     substrate_srgb=(172, 175, 180),
 )
@@ -310,6 +311,9 @@ SCENES: dict[str, Callable[[], Scene]] = {
     # three layers to strip: topcoat, primer, conversion coat, down to the aluminium
     "layered_panel": lambda: Scene("layered_panel", Cylinder(0.6), _rect(0.30, 0.20), coating=AERO_STACK),
     "layered_holes_panel": lambda: Scene("layered_holes_panel", Cylinder(1.0), _holes_panel_outline(), coating=AERO_STACK),
+    # a flange bent 50 degrees away: it returns half the light the flat part does
+    "layered_steep_bend": lambda: Scene("layered_steep_bend", Knee(-0.03, 0.06, np.radians(50)), box(-0.17, -0.1, 0.11, 0.1),
+                                        coating=AERO_STACK),
 }
 
 

@@ -23,6 +23,7 @@ from cellctl import geometry
 from drivers.base import PlanError, TilePattern
 
 SCHEMA = "cellctl.plan/1"
+KINDS = ("plan", "rework")
 
 
 @dataclass(frozen=True)
@@ -40,8 +41,9 @@ class Tile:
     focus_error: float = 0.0  # worst distance of the tile's part area from the focal plane
     area: float = 0.0  # part area the tile ablates, m^2
 
-    def pattern(self) -> TilePattern:
-        return TilePattern(size=self.size, clip=self.clip)
+    def pattern(self, passes: int = 1) -> TilePattern:
+        """What the scan head rasters here; ``passes`` per tile, as the layer's recipe says."""
+        return TilePattern(size=self.size, clip=self.clip, passes=passes)
 
     def T_base_tool(self) -> np.ndarray:
         return geometry.pose_to_matrix(self.pose)
@@ -67,6 +69,8 @@ class Plan:
     outline: tuple[tuple[tuple[float, float, float], ...], ...] = ()  # rings in the base frame
     holes: tuple[tuple[tuple[float, float, float], ...], ...] = ()
     meta: dict[str, Any] = field(default_factory=dict)
+    kind: str = "plan"  # "plan" (the whole part) or "rework" (what an inspection found left)
+    follows: dict[str, Any] | None = None  # a rework plan: the plan it follows (file, digest, layer, pass)
 
     def passes(self) -> int:
         return max((t.pass_ for t in self.tiles), default=0)
@@ -82,8 +86,9 @@ class Plan:
             if t.clip is not None:
                 d["clip"] = [_rl(p) for p in t.clip]
             tiles.append(d)
-        return {
+        out: dict[str, Any] = {
             "schema": SCHEMA,
+            "kind": self.kind,
             "units": "m",
             "frame": "base",
             "laser": {"focal_length": self.focal_length, "depth_of_field": self.depth_of_field,
@@ -97,6 +102,9 @@ class Plan:
             "holes": [[_rl(p) for p in ring] for ring in self.holes],
             "meta": self.meta,
         }
+        if self.follows is not None:
+            out["follows"] = self.follows
+        return out
 
     def save(self, path: str | Path) -> Path:
         path = Path(path)
@@ -143,6 +151,12 @@ def plan_from_json(data: Any, source: str = "plan.json") -> Plan:
         raise PlanError(f"{source}: schema is {schema!r}, this cellctl reads {SCHEMA!r}")
     if data.get("units") != "m" or data.get("frame") != "base":
         raise PlanError(f"{source}: units must be 'm' and frame 'base'")
+    kind = data.get("kind", "plan")
+    if kind not in KINDS:
+        raise PlanError(f"{source}: kind is {kind!r}; a plan is one of {', '.join(KINDS)}")
+    follows = data.get("follows")
+    if kind == "rework" and not isinstance(follows, dict):
+        raise PlanError(f"{source}: a rework plan needs 'follows', the plan it follows")
     laser = _need(data, "laser", source)
     f = _num(_need(laser, "focal_length", f"{source}: laser"), f"{source}: laser.focal_length", True)
     dof = _num(_need(laser, "depth_of_field", f"{source}: laser"), f"{source}: laser.depth_of_field", True)
@@ -189,7 +203,7 @@ def plan_from_json(data: Any, source: str = "plan.json") -> Plan:
         metrics=dict(data.get("metrics", {})),
         outline=tuple(tuple(tuple(p) for p in ring) for ring in data.get("outline", [])),
         holes=tuple(tuple(tuple(p) for p in ring) for ring in data.get("holes", [])),
-        meta=dict(data.get("meta", {})),
+        meta=dict(data.get("meta", {})), kind=kind, follows=dict(follows) if isinstance(follows, dict) else None,
     )
 
 

@@ -1,0 +1,237 @@
+"""The rework plan: tiles over what an inspection found left, planned by the planner's public entry
+on the part's surface model with its outline replaced by the residue region grown by the margin,
+so clip polygons, the focus check and splits, gap fill, ordering and reach checks are the ones
+every plan gets."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import time
+from dataclasses import dataclass, field, replace
+from typing import Any, Sequence
+
+import numpy as np
+import shapely
+from shapely.geometry import Polygon
+
+from cellctl.inspection.classify import (
+    Classification,
+    InspectParams,
+    Observation,
+    References,
+    TexelGrid,
+    classify,
+    observe,
+)
+from cellctl.inspection.residue import ResidueMap, _polygons, residue_map
+from cellctl.planning.plan import Plan, Tile
+from cellctl.planning.planner import PlanParams, ReachCheck, keyhole, plan_surface
+from drivers.base import Capture, PlanError
+
+
+def plan_digest(plan: Plan) -> str:
+    """sha256 of the plan as written: names the plan a rework follows, whatever its file is called."""
+    return hashlib.sha256(json.dumps(plan.to_json(), sort_keys=True).encode()).hexdigest()
+
+
+def part_domain(plan: Plan | None, surface):
+    """The part's outline in the surface's (u, v): the plan's own outline and holes (base frame) where
+    it has them, so the inspection judges the part the plan was made for; else the surface's."""
+    if plan is None or not plan.outline:
+        return surface.domain
+    shells = [surface.to_local(np.asarray(r, dtype=float))[:, :2] for r in plan.outline if len(r) >= 3]
+    holes = [Polygon(surface.to_local(np.asarray(r, dtype=float))[:, :2]) for r in plan.holes if len(r) >= 3]
+    polys = [Polygon(s) for s in shells]
+    geom = shapely.union_all([p if p.is_valid else shapely.make_valid(p) for p in polys])
+    if holes:
+        geom = geom.difference(shapely.union_all([h if h.is_valid else shapely.make_valid(h) for h in holes]))
+    return geom if not geom.is_empty else surface.domain
+
+
+@dataclass(frozen=True, eq=False)
+class PassResult:
+    """One inspection after a pass: the residue map, the rework plan (None when nothing is left or
+    the layer's passes are used up), and whether this layer is finished."""
+
+    residue: ResidueMap
+    plan: Plan | None
+    final: bool
+    layer: str
+    pass_: int  # the pass just inspected (1 = the layer's first); the plan is for pass_ + 1
+    timings: dict[str, float] = field(default_factory=dict)
+
+    def summary(self) -> dict[str, Any]:
+        out = {**self.residue.summary(), "pass": self.pass_, "final": self.final, "timing_s": self.timings}
+        if self.plan is not None:
+            m = self.plan.metrics
+            out["rework"] = {"tiles": len(self.plan.tiles), "rastered_area_m2": m.get("ablated_area_m2"),
+                             "coverage_of_region": m.get("coverage"), "rejected": len(self.plan.rejected)}
+        return out
+
+
+def _tile_frames(tiles: Sequence[Tile]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    T = np.array([t.T_base_tool() for t in tiles])
+    return np.array([t.waypoint for t in tiles]), T[:, :3, 0], T[:, :3, 1]
+
+
+def _clip_geom(t: Tile):
+    half = t.size / 2
+    square = shapely.box(-half, -half, half, half)
+    if t.clip is None:
+        return square
+    poly = Polygon(t.clip)
+    return (poly if poly.is_valid else shapely.make_valid(poly)).intersection(square)
+
+
+def trim_overlaps(plan: Plan, surface, grid: TexelGrid, region, overlap: float) -> Plan:
+    """Tiles over scattered residue overlap far more than the configured overlap (a run of part a
+    little longer than a tile gets two tiles ending flush with it): give each texel of the region to
+    the tile that holds it most centrally, keep each tile's share grown by half the overlap (so
+    neighbours still share ``overlap``), and drop tiles left with nothing. Coverage is kept: a texel
+    keeps the tile it was given."""
+    tiles = list(plan.tiles)
+    if len(tiles) < 2:
+        return plan
+    inside = shapely.contains_xy(region, grid.uv[:, 0], grid.uv[:, 1])
+    idx = np.flatnonzero(inside)
+    if idx.size == 0:
+        return plan
+    W, X, Y = _tile_frames(tiles)
+    clips = [_clip_geom(t) for t in tiles]
+    best = np.full(idx.size, np.inf)
+    owner = np.full(idx.size, -1)
+    p = grid.p_base[idx]
+    for k, t in enumerate(tiles):
+        d = p - W[k]
+        x, y = d @ X[k], d @ Y[k]
+        cheb = np.maximum(np.abs(x), np.abs(y))
+        cand = np.flatnonzero(cheb <= t.size / 2)
+        if cand.size and t.clip is not None:
+            cand = cand[shapely.contains_xy(clips[k], x[cand], y[cand])]
+        better = cand[cheb[cand] < best[cand]]
+        best[better] = cheb[better]
+        owner[better] = k
+    grow = int(np.ceil(overlap / 2 / grid.step))
+    from types import SimpleNamespace
+
+    from scipy import ndimage
+
+    disk = np.hypot(*np.mgrid[-grow:grow + 1, -grow:grow + 1]) <= grow + 1e-9
+    nv, nu = grid.shape
+    rows, cols = np.divmod(grid.flat[idx], nu)
+    kept: list[Tile] = []
+    for k, t in enumerate(tiles):
+        mine = owner == k
+        if not mine.any():
+            continue  # every texel it held is held more centrally by another tile
+        # the tile's share on a crop of the grid around it, grown by half the overlap
+        r, c = rows[mine], cols[mine]
+        r0, c0 = max(int(r.min()) - grow - 2, 0), max(int(c.min()) - grow - 2, 0)
+        r1, c1 = min(int(r.max()) + grow + 3, nv), min(int(c.max()) + grow + 3, nu)
+        crop = np.zeros((r1 - r0, c1 - c0), dtype=bool)
+        crop[r - r0, c - c0] = True
+        if grow:
+            crop = ndimage.binary_dilation(crop, structure=disk)
+        sub = SimpleNamespace(u0=grid.u0 + c0 * grid.step, v0=grid.v0 + r0 * grid.step, step=grid.step)
+        share = _polygons(crop, sub).buffer(grid.step * 0.75)  # whole texels, and past the outline's edge margin
+        rings = []
+        for poly in getattr(share, "geoms", [share]):
+            if poly.is_empty:
+                continue
+
+            def to_tile(ring):
+                uv = np.asarray(ring.coords)
+                q = surface.point(uv[:, 0], uv[:, 1]) - W[k]
+                return np.stack([q @ X[k], q @ Y[k]], 1)
+
+            rings.append(Polygon(to_tile(poly.exterior), [to_tile(h) for h in poly.interiors]))
+        if not rings:
+            continue
+        geom = shapely.union_all([r if r.is_valid else shapely.make_valid(r) for r in rings]).intersection(clips[k])
+        geom = geom.simplify(grid.step * 0.25, preserve_topology=True)
+        if geom.is_empty or geom.area <= 0:
+            continue
+        full = abs(geom.area - t.size * t.size) < 1e-9 and t.clip is None
+        clip = None if full else tuple((float(a), float(b)) for a, b in keyhole(geom))
+        kept.append(replace(t, clip=clip, area=float(geom.area)))
+    if not kept:
+        return plan
+    metrics = dict(plan.metrics)
+    before = metrics.get("ablated_area_m2")
+    metrics["ablated_area_m2"] = round(sum(t.area for t in kept), 6)
+    metrics["tiles"] = len(kept)
+    metrics["trimmed"] = {"tiles_dropped": len(tiles) - len(kept), "ablated_area_before_m2": before}
+    return replace(plan, tiles=tuple(kept), metrics=metrics)
+
+
+def rework_plan(surface, residue: ResidueMap, params: PlanParams, *, follows: dict[str, Any], layer: str,
+                layer_index: int, pass_: int, recipe: str | None = None, reach: ReachCheck | None = None,
+                trim: bool = True) -> Plan | None:
+    """Tiles over ``residue.rework`` for pass ``pass_`` of ``layer``; None when there is nothing to plan."""
+    if residue.rework.is_empty or residue.rework_area <= 0:
+        return None
+    region = replace(surface, domain=residue.rework)
+    try:
+        plan = plan_surface(region, replace(params, passes=1), reach)
+    except PlanError:
+        return None
+    if trim:
+        plan = trim_overlaps(plan, surface, residue.classification.grid, residue.rework, params.overlap)
+    prefix = f"L{layer_index}P{pass_}."
+    tiles = tuple(replace(t, id=prefix + t.id) for t in plan.tiles)
+    rejected = tuple(replace(r, id=prefix + r.id) for r in plan.rejected)
+    meta = {**plan.meta, "layer": layer, "layer_index": layer_index, "pass": pass_, "recipe": recipe,
+            "residue_area_m2": round(residue.residue_area, 8), "rework_region_m2": round(residue.rework_area, 8)}
+    outline, holes = part_rings(surface)  # the part, not the region: what the next inspection judges
+    return replace(plan, tiles=tiles, rejected=rejected, meta=meta, kind="rework", follows=follows,
+                   outline=outline, holes=holes)
+
+
+def part_rings(surface, step: float = 0.003) -> tuple[tuple, tuple]:
+    """The outline and holes of ``surface.domain`` as rings in the base frame (as plan.json holds them)."""
+    outer, holes = [], []
+    geom = surface.domain
+    for poly in getattr(geom, "geoms", [geom]):
+        if not isinstance(poly, Polygon) or poly.is_empty:
+            continue
+        seg = shapely.segmentize(poly, step)
+        for ring, into in [(seg.exterior, outer)] + [(r, holes) for r in seg.interiors]:
+            c = np.asarray(ring.coords)
+            p = surface.point(c[:, 0], c[:, 1])
+            into.append(tuple(tuple(float(v) for v in q) for q in p))
+    return tuple(outer), tuple(holes)
+
+
+def inspect_pass(surface, captures: Sequence[Capture], refs: References, layer: int, params: InspectParams,
+                 plan_params: PlanParams, *, pass_: int, follows: dict[str, Any], before: Sequence[Capture] = (),
+                 domain=None, reach: ReachCheck | None = None, recipe: str | None = None,
+                 grid: TexelGrid | None = None, before_obs: Observation | None = None) -> PassResult:
+    """Judge the part after pass ``pass_`` (0: before the layer's first pass, which is then planned
+    over what is left of it) of layer ``layer`` and plan the next pass, if one is due.
+
+    ``surface`` is the part's surface model (its domain the part's outline unless ``domain`` says
+    otherwise); ``captures`` the after-pass scan from the same views as the first; ``before`` the
+    first scan (or ``before_obs``, its observation on ``grid``, computed once per job)."""
+    t0 = time.perf_counter()
+    dom = surface.domain if domain is None else domain
+    part = replace(surface, domain=dom)
+    grid = grid if grid is not None else TexelGrid.build(part, params.texel)
+    obs = observe(grid, captures, params)
+    if before_obs is None and before:
+        before_obs = observe(grid, before, params)
+    t1 = time.perf_counter()
+    c: Classification = classify(grid, obs, refs, layer, params, before_obs)
+    res = residue_map(c, dom, params.min_area, params.margin)
+    t2 = time.perf_counter()
+    name = refs.names[layer]
+    plan = None
+    final = res.residue_area <= 0 or pass_ > params.max_rework_passes
+    if not final:
+        plan = rework_plan(part, res, plan_params, follows=follows, layer=name, layer_index=layer, pass_=pass_ + 1,
+                           recipe=recipe, reach=reach)
+        final = plan is None
+    t3 = time.perf_counter()
+    timings = {"observe": round(t1 - t0, 4), "classify": round(t2 - t1, 4), "plan": round(t3 - t2, 4),
+               "total": round(t3 - t0, 4)}
+    return PassResult(res, plan, final, name, pass_, timings)
