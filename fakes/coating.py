@@ -142,6 +142,10 @@ class CoatingState:
         self.thickness = np.stack([self._thickness(layer, rng) for layer in spec.layers])  # (L, ny, nx)
         self.efficiency = np.stack([self._efficiency(rng) for _ in spec.layers])
         self.initial = self.thickness.copy()
+        # texels just outside the outline (a hole's rim, an edge) take the paint of the nearest texel on
+        # the part, so a ray that hits the part next to its edge never shows bare metal that is not there
+        _, (ni, nj) = ndimage.distance_transform_edt(~self.inside, return_indices=True)
+        self._nearest = (ni, nj)
         self.rastered_m2 = 0.0
         self.bare_rastered_m2 = 0.0
         self.shots = 0
@@ -230,7 +234,8 @@ class CoatingState:
     def srgb_at(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
         """sRGB 0-255 (float) the camera sees head-on at part-frame points."""
         i, j = self.at(x, y)
-        return _linear_to_srgb(self.linear_rgb()[i, j])
+        ni, nj = self._nearest
+        return _linear_to_srgb(self.linear_rgb()[ni[i, j], nj[i, j]])
 
     # --- ablation ------------------------------------------------------------------------------------
     def raster_mask(self, shot: Shot) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

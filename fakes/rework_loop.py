@@ -15,8 +15,8 @@ from typing import Any
 import numpy as np
 import shapely
 
-from cellctl.inspection.classify import EXPOSED, REMAINS, SUBSTRATE, InspectParams, References, TexelGrid, observe
-from cellctl.inspection.rework import inspect_pass, plan_digest
+from cellctl.inspection.classify import EXPOSED, REMAINS, SUBSTRATE, InspectParams, References, calibrate, observe
+from cellctl.inspection.rework import inspect_pass, inspection_grid, plan_digest
 from cellctl.perception.pipeline import perceive
 from cellctl.planning.planner import PlanParams, plan_surface
 from fakes.coating import CoatingState, Variation, shot_from
@@ -125,8 +125,8 @@ def run_layers(config, scene: str | Scene = "layered_panel", stack: str | None =
     t1 = time.perf_counter()
     plan = plan_surface(surface, pp)
     t2 = time.perf_counter()
-    grid = TexelGrid.build(surface, ip.texel)
-    before_obs = observe(grid, [before], ip) if use_before else None
+    grid = inspection_grid(surface, ip, pp)
+    before_obs = calibrate(observe(grid, [before], ip), refs, ip) if use_before else None
     follows = {"plan": "plan.json", "sha256": plan_digest(plan)}
     records: list[PassRecord] = []
     last = before
@@ -146,7 +146,7 @@ def run_layers(config, scene: str | Scene = "layered_panel", stack: str | None =
             hit = count > 0
             top1 = coating.top_layer()
             rec = PassRecord(
-                layer=recipe.name, pass_=p, tiles=len(plan.tiles), rastered_m2=total,
+                layer=refs.names[k], pass_=p, tiles=len(plan.tiles), rastered_m2=total,
                 rastered_union_m2=coating.area_where(hit), bare_rastered_m2=coating.area_where(hit & bare0),
                 remaining_after_m2=coating.area_where((top1 >= 0) & (top1 <= k)),
                 paint_after_m2=coating.area_where((top1 >= 0) & (top1 < n)),
@@ -162,7 +162,7 @@ def run_layers(config, scene: str | Scene = "layered_panel", stack: str | None =
             rec.timings = r.timings
             rec.accuracy = accuracy(coating, surface, r.residue.classification)
             records.append(rec)
-            say(f"{recipe.name} pass {p}: {rec.tiles} tiles, left {rec.remaining_after_m2 / part_area * 100:.2f} %, "
+            say(f"{refs.names[k]} pass {p}: {rec.tiles} tiles, left {rec.remaining_after_m2 / part_area * 100:.2f} %, "
                 f"accuracy {rec.accuracy * 100:.2f} %, inspect {rec.inspect_s:.2f} s")
             plan, p = r.plan, p + 1
             pending_region, pending_residue = r.residue.rework_area, r.residue.residue_area
@@ -173,3 +173,32 @@ def run_layers(config, scene: str | Scene = "layered_panel", stack: str | None =
                       sum(r.bare_rastered_m2 for r in records) / part_area, t1 - t0, t2 - t1, left)
 
 
+
+
+def run_repeat(config, scene: str | Scene = "layered_panel", stack: str | None = None, repeats: int = 1,
+               variation: Variation | None = None) -> LoopResult:
+    """Today's way, for comparison: each layer's recipe over the whole plan ``repeats`` times, with
+    nothing looking at the result (the plan from the exact surface: only the firing differs)."""
+    scene = make_scene(scene) if isinstance(scene, str) else scene
+    stack = stack or config.process.stack or next(iter(config.stacks))
+    recipes = config.stack_recipes(stack)
+    coating = CoatingState(scene, scene.coating, variation or Variation.from_config(config.sim))
+    n = len(coating.spec.layers)
+    plan = plan_surface(scene.surface_model(), PlanParams.from_config(config))
+    records = []
+    for k, recipe in enumerate(recipes):
+        for p in range(1, repeats + 1):
+            bare0 = coating.top_layer() == n
+            count, total = _fire(coating, plan, recipe, config.laser_limits.nominal_power)
+            top1 = coating.top_layer()
+            records.append(PassRecord(config.stacks[stack].layers[k].name, p, len(plan.tiles), total,
+                                      coating.area_where(count > 0),
+                                      coating.area_where((count > 0) & bare0),
+                                      coating.area_where((top1 >= 0) & (top1 <= k)),
+                                      coating.area_where((top1 >= 0) & (top1 < n))))
+    top = coating.top_layer()
+    paint = coating.area_where((top >= 0) & (top < n))
+    area = coating.part_area()
+    left = {layer.name: coating.area_where(top == i) for i, layer in enumerate(coating.spec.layers)}
+    return LoopResult(scene.name, area, records, paint, paint / area, sum(r.bare_rastered_m2 for r in records) / area,
+                      0.0, 0.0, left)

@@ -3,8 +3,8 @@
 The part's surface model is divided into texels (``inspect.texel``, 1 mm) in its own (u, v). Each
 texel is cast into every capture (pinhole model, the capture's pose); it counts as seen where the
 depth there agrees with the model (so the fixture behind an edge, or something in front of the
-part, is never read as paint) and the view is not too oblique. Its colour is the bilinear mean of
-the pixels that agree.
+part, is never read as paint) and the view is not too oblique. Its colour is that of the nearest
+pixel that agrees (interpolating would blur residue edges by another pixel).
 
 Shading: a texel's colour is its layer's reference (sRGB under the cell's light, seen head on)
 scaled in linear RGB by how much light reaches the camera from it. With the part's own first scan
@@ -15,7 +15,8 @@ scan refines the top layer's reference to the paint actually on the part.
 
 Classification is in CIELAB against every reference scaled by the texel's shading: the nearest
 wins, with a margin toward paint: a texel goes to the layer below only when it is at least
-``color_margin`` nearer to it than to the paint still expected (leaving paint costs a failed part;
+``color_margin`` (scaled like every colour difference by the cube root of the shading) nearer to
+it than to the paint still expected (leaving paint costs a failed part;
 an extra pass over a few texels costs seconds). A colour far from every reference
 (``max_delta_e``) is ``unknown`` and counted as paint.
 """
@@ -29,7 +30,7 @@ import numpy as np
 import shapely
 
 from cellctl import geometry
-from cellctl.inspection.color import delta_e, linear_to_lab, srgb_to_linear
+from cellctl.inspection.color import delta_e, linear_to_lab, scaled_lab, srgb_to_linear
 from drivers.base import Capture
 
 REMAINS, EXPOSED, SUBSTRATE, UNSEEN = 0, 1, 2, -1
@@ -164,16 +165,20 @@ def _sample(grid: TexelGrid, cap: Capture, params: InspectParams, min_cos: float
     x0 = np.clip(np.floor(np.nan_to_num(x)).astype(np.int64), 0, W - 2)
     y0 = np.clip(np.floor(np.nan_to_num(y)).astype(np.int64), 0, H - 2)
     fx, fy = np.clip(np.nan_to_num(x) - x0, 0, 1), np.clip(np.nan_to_num(y) - y0, 0, 1)
-    acc = np.zeros((len(z), 3))
+    # the nearest of the four pixels around the point whose depth agrees with the model: no blur added
+    # to the sensor's own (bilinear weights would smear a residue edge over a pixel more)
+    best_w = np.zeros(len(z))
     wsum = np.zeros(len(z))
+    lin = np.zeros((len(z), 3))
     for dy, dx, w in ((0, 0, (1 - fx) * (1 - fy)), (0, 1, fx * (1 - fy)), (1, 0, (1 - fx) * fy), (1, 1, fx * fy)):
         d = cap.depth[y0 + dy, x0 + dx].astype(np.float64) * cap.depth_scale
         agree = (d > 0) & (np.abs(d - z) <= params.depth_tolerance)
         w = np.where(agree, w, 0.0)
-        acc += w[:, None] * _LINEAR[cap.color[y0 + dy, x0 + dx]]
+        take = w > best_w
+        lin[take] = _LINEAR[cap.color[y0[take] + dy, x0[take] + dx]]
+        best_w = np.maximum(best_w, w)
         wsum += w
-    ok &= wsum > 0.25  # most of the texel's neighbourhood is the part's surface, not what lies behind it
-    lin = acc / np.maximum(wsum, 1e-12)[:, None]
+    ok &= wsum > 0.25  # most of the point's neighbourhood is the part's surface, not what lies behind it
     return lin, cos, ok
 
 
@@ -232,31 +237,55 @@ def _project(o: np.ndarray, r: np.ndarray) -> np.ndarray:
     return np.einsum("ij,ij->i", o, r) / np.maximum(np.einsum("ij,ij->i", r, r), 1e-12)
 
 
+@dataclass(frozen=True, eq=False)
+class Calibration:
+    """What the part's own first scan says, once per job: the top layer's colour as it is on this
+    part, the light each texel returns (as a factor on the references), and a + b cos fitted to it."""
+
+    linear: np.ndarray  # (K, 3) references, linear RGB, the top layer's refined
+    shading: np.ndarray  # (N,)
+    seen: np.ndarray  # (N,) bool
+    a: float
+    b: float
+    poses: tuple[np.ndarray, ...]
+    usable: bool
+
+
+def calibrate(before: Observation, refs: References, params: InspectParams) -> Calibration:
+    lin = refs.linear.copy()
+    ok = before.seen
+    usable = params.learn_from_before and int(ok.sum()) >= 10
+    if not usable:
+        return Calibration(lin, np.ones(len(ok)), np.zeros(len(ok), bool), 0.0, 1.0, before.poses, False)
+    # the paint on this part, not the config's idea of it: the top layer's reference refined
+    s_b = _project(before.linear[ok], lin[0])
+    lin[0] = np.median(before.linear[ok] / np.maximum(s_b, 1e-6)[:, None], axis=0)
+    shading = _project(before.linear, lin[0])
+    a, b = _fit_cos(before.cos, shading, ok)
+    return Calibration(lin, shading, ok.copy(), a, b, before.poses, True)
+
+
 def classify(grid: TexelGrid, obs: Observation, refs: References, layer: int, params: InspectParams,
-             before: Observation | None = None) -> Classification:
-    """Judge every texel; ``layer`` is the index of the layer the last pass was stripping."""
+             before: "Observation | Calibration | None" = None) -> Classification:
+    """Judge every texel; ``layer`` is the index of the layer the last pass was stripping; ``before``
+    the first scan's observation on the same grid, or its calibration (computed once per job)."""
     lin_refs = refs.linear.copy()
     K = len(lin_refs)
     seen = obs.seen
     lab_obs = _lab(obs.linear)
 
     def distances(shade: np.ndarray) -> np.ndarray:
-        return delta_e(lab_obs[:, None, :], _lab(shade[:, None, None] * lin_refs[None, :, :]))
+        return delta_e(lab_obs[:, None, :], scaled_lab(np.clip(shade, 0.0, None), lin_refs))
 
-    usable = before is not None and params.learn_from_before and int((before.seen & seen).sum()) >= 10
-    if usable:
-        assert before is not None
-        # the paint on this part, not the config's idea of it: the top layer's reference refined
-        ok = before.seen & seen
-        s_b = _project(before.linear[ok], lin_refs[0])
-        lin_refs[0] = np.median(before.linear[ok] / np.maximum(s_b, 1e-6)[:, None], axis=0)
-        s_b = _project(before.linear, lin_refs[0])
-        a, b = _fit_cos(before.cos, s_b, before.seen)
-        if _same_views(before.poses, obs.poses):  # the same light on the same texel: measured
-            shading = np.where(before.seen, s_b, a + b * obs.cos)
+    cal = before if isinstance(before, Calibration) else (
+        calibrate(before, refs, params) if before is not None else None)
+    if cal is not None and cal.usable:
+        lin_refs = cal.linear.copy()
+        if _same_views(cal.poses, obs.poses):  # the same light on the same texel: measured
+            shading = np.where(cal.seen, cal.shading, cal.a + cal.b * obs.cos)
             shading_from = "first scan"
         else:
-            shading = a + b * obs.cos
+            shading = cal.a + cal.b * obs.cos
             shading_from = "a + b cos fitted to the first scan"
     else:
         shading = np.clip(obs.cos, 0.05, None)  # Lambert with the light on the camera, then fitted
@@ -272,7 +301,10 @@ def classify(grid: TexelGrid, obs: Observation, refs: References, layer: int, pa
     paint = np.arange(K) <= layer
     de_paint = np.where(paint[None, :], de, np.inf)
     best_paint = np.argmin(de_paint, axis=1)
-    near_paint = de_paint[np.arange(len(top)), best_paint] - de[np.arange(len(top)), top] < params.color_margin
+    # the margin is a colour difference under the references' light; where less light comes back every
+    # difference shrinks with it (L*, a*, b* go with the cube root of the light), and so does the margin
+    margin = params.color_margin * np.cbrt(np.clip(shading, 0.0, 1.0))
+    near_paint = de_paint[np.arange(len(top)), best_paint] - de[np.arange(len(top)), top] < margin
     top = np.where(~paint[top] & near_paint, best_paint, top)
     unknown = seen & (de.min(axis=1) > params.max_delta_e)
     top = np.where(unknown, np.minimum(top, layer), top)

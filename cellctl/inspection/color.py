@@ -43,3 +43,15 @@ def srgb_to_lab(rgb: np.ndarray) -> np.ndarray:
 def delta_e(lab1: np.ndarray, lab2: np.ndarray) -> np.ndarray:
     """CIE76 colour difference: Euclidean distance in CIELAB (about 2.3 is just noticeable)."""
     return np.linalg.norm(np.asarray(lab1, dtype=np.float64) - np.asarray(lab2, dtype=np.float64), axis=-1)
+
+
+def scaled_lab(scale: np.ndarray, lin: np.ndarray) -> np.ndarray:
+    """CIELAB of every reference ``lin`` (K, 3) scaled by every factor ``scale`` (N,): (N, K, 3).
+    The same as ``linear_to_lab(scale[:, None, None] * lin)``, with the cube roots taken once per
+    factor and once per reference (cbrt(s x) = cbrt(s) cbrt(x)) instead of N x K x 3 times."""
+    d = 6.0 / 29.0
+    xyz = np.asarray(lin, dtype=np.float64) @ _M.T / _WHITE  # (K, 3)
+    s = np.asarray(scale, dtype=np.float64)[:, None, None]
+    sx = s * xyz[None]
+    f = np.where(sx > d**3, np.cbrt(np.maximum(s, 0.0)) * np.cbrt(np.maximum(xyz, 0.0))[None], sx / (3 * d * d) + 4.0 / 29.0)
+    return np.stack([116.0 * f[..., 1] - 16.0, 500.0 * (f[..., 0] - f[..., 1]), 200.0 * (f[..., 1] - f[..., 2])], axis=-1)

@@ -52,8 +52,9 @@ class ResidueMap:
         }
 
 
-def residue_map(c: Classification, part_domain, min_area: float, margin: float) -> ResidueMap:
-    """``part_domain``: the part's outline in the surface's (u, v), which the rework stays inside."""
+def residue_map(c: Classification, part_domain, min_area: float, margin: float, part=None) -> ResidueMap:
+    """``part_domain``: the outline in the surface's (u, v) the rework stays inside; ``part``: the
+    part's own outline, whose area the fractions are of (default ``part_domain``)."""
     g = c.grid
     cell = g.step * g.step
     raw = g.raster(c.category == REMAINS, fill=False)
@@ -79,7 +80,8 @@ def residue_map(c: Classification, part_domain, min_area: float, margin: float) 
         rework = shapely.intersection(regions.buffer(margin, join_style="round", quad_segs=4), part_domain)
         rework = _polygonal(rework)
     pieces = len(getattr(regions, "geoms", [regions])) if not regions.is_empty else 0
-    return ResidueMap(c, remains, ignored, regions, rework, float(g.area.sum()), float(g.area[remains].sum()),
+    on = shapely.contains_xy(part if part is not None else part_domain, g.uv[:, 0], g.uv[:, 1])
+    return ResidueMap(c, remains, ignored, regions, rework, float(g.area[on].sum()), float(g.area[remains].sum()),
                       float(rework.area) if not rework.is_empty else 0.0, pieces)
 
 

@@ -16,6 +16,7 @@ import shapely
 from shapely.geometry import Polygon
 
 from cellctl.inspection.classify import (
+    Calibration,
     Classification,
     InspectParams,
     Observation,
@@ -49,6 +50,13 @@ def part_domain(plan: Plan | None, surface):
     return geom if not geom.is_empty else surface.domain
 
 
+def inspection_grid(surface, params: InspectParams, plan_params: PlanParams) -> TexelGrid:
+    """Texels over the part's outline and the edge margin past it that every plan rasters: where the
+    outline perception found falls short of the part, the camera still judges what is there."""
+    grown = surface.domain.buffer(plan_params.edge_margin, join_style="mitre") if plan_params.edge_margin > 0 else surface.domain
+    return TexelGrid.build(replace(surface, domain=grown), params.texel)
+
+
 @dataclass(frozen=True, eq=False)
 class PassResult:
     """One inspection after a pass: the residue map, the rework plan (None when nothing is left or
@@ -66,7 +74,9 @@ class PassResult:
         if self.plan is not None:
             m = self.plan.metrics
             out["rework"] = {"tiles": len(self.plan.tiles), "rastered_area_m2": m.get("ablated_area_m2"),
-                             "coverage_of_region": m.get("coverage"), "rejected": len(self.plan.rejected)}
+                             "coverage_of_region": m.get("coverage"), "rejected": len(self.plan.rejected),
+                             "bare_substrate_rastered_m2": round(bare_rastered(self.residue.classification,
+                                                                               self.plan), 8)}
         return out
 
 
@@ -82,6 +92,31 @@ def _clip_geom(t: Tile):
         return square
     poly = Polygon(t.clip)
     return (poly if poly.is_valid else shapely.make_valid(poly)).intersection(square)
+
+
+def rastered_texels(grid: TexelGrid, plan: Plan) -> np.ndarray:
+    """How many of ``plan``'s tiles raster each texel (a telecentric head: along each tile's beam)."""
+    count = np.zeros(len(grid.uv), dtype=np.int32)
+    if not plan.tiles:
+        return count
+    W, X, Y = _tile_frames(plan.tiles)
+    for k, t in enumerate(plan.tiles):
+        d = grid.p_base - W[k]
+        x, y = d @ X[k], d @ Y[k]
+        cand = np.flatnonzero(np.maximum(np.abs(x), np.abs(y)) <= t.size / 2)
+        if cand.size and t.clip is not None:
+            cand = cand[shapely.contains_xy(_clip_geom(t), x[cand], y[cand])]
+        count[cand] += 1
+    return count
+
+
+def bare_rastered(c: Classification, plan: Plan) -> float:
+    """m^2 of what inspection ``c`` judged bare substrate that ``plan`` would raster (once per texel):
+    report.json's "substrate rastered after it was bare", as the cell can know it."""
+    from cellctl.inspection.classify import SUBSTRATE
+
+    hit = rastered_texels(c.grid, plan) > 0
+    return float(c.grid.area[hit & (c.category == SUBSTRATE)].sum())
 
 
 def trim_overlaps(plan: Plan, surface, grid: TexelGrid, region, overlap: float) -> Plan:
@@ -173,7 +208,9 @@ def rework_plan(surface, residue: ResidueMap, params: PlanParams, *, follows: di
         return None
     region = replace(surface, domain=residue.rework)
     try:
-        plan = plan_surface(region, replace(params, passes=1), reach)
+        # the margin band is the rework's edge margin; at the part's own edge the region already runs
+        # params.edge_margin past the outline (inspect_pass grows the part by it)
+        plan = plan_surface(region, replace(params, passes=1, edge_margin=0.0), reach)
     except PlanError:
         return None
     if trim:
@@ -206,23 +243,24 @@ def part_rings(surface, step: float = 0.003) -> tuple[tuple, tuple]:
 def inspect_pass(surface, captures: Sequence[Capture], refs: References, layer: int, params: InspectParams,
                  plan_params: PlanParams, *, pass_: int, follows: dict[str, Any], before: Sequence[Capture] = (),
                  domain=None, reach: ReachCheck | None = None, recipe: str | None = None,
-                 grid: TexelGrid | None = None, before_obs: Observation | None = None) -> PassResult:
+                 grid: TexelGrid | None = None, before_obs: "Observation | Calibration | None" = None) -> PassResult:
     """Judge the part after pass ``pass_`` (0: before the layer's first pass, which is then planned
     over what is left of it) of layer ``layer`` and plan the next pass, if one is due.
 
     ``surface`` is the part's surface model (its domain the part's outline unless ``domain`` says
     otherwise); ``captures`` the after-pass scan from the same views as the first; ``before`` the
     first scan (or ``before_obs``, its observation on ``grid``, computed once per job)."""
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     dom = surface.domain if domain is None else domain
     part = replace(surface, domain=dom)
-    grid = grid if grid is not None else TexelGrid.build(part, params.texel)
+    grid = grid if grid is not None else inspection_grid(part, params, plan_params)
     obs = observe(grid, captures, params)
     if before_obs is None and before:
         before_obs = observe(grid, before, params)
     t1 = time.perf_counter()
     c: Classification = classify(grid, obs, refs, layer, params, before_obs)
-    res = residue_map(c, dom, params.min_area, params.margin)
+    within = dom.buffer(plan_params.edge_margin, join_style="mitre") if plan_params.edge_margin > 0 else dom
+    res = residue_map(c, within, params.min_area, params.margin, part=dom)
     t2 = time.perf_counter()
     name = refs.names[layer]
     plan = None
@@ -232,6 +270,7 @@ def inspect_pass(surface, captures: Sequence[Capture], refs: References, layer: 
                            recipe=recipe, reach=reach)
         final = plan is None
     t3 = time.perf_counter()
+    # cpu: the processor time this took, whatever else the machine was doing meanwhile
     timings = {"observe": round(t1 - t0, 4), "classify": round(t2 - t1, 4), "plan": round(t3 - t2, 4),
-               "total": round(t3 - t0, 4)}
+               "total": round(t3 - t0, 4), "cpu": round(time.process_time() - c0, 4)}
     return PassResult(res, plan, final, name, pass_, timings)

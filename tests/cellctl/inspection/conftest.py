@@ -9,6 +9,7 @@ import pytest
 
 from cellctl.config import load_config
 from cellctl.inspection.classify import InspectParams, References, TexelGrid, observe
+from cellctl.inspection.rework import inspection_grid
 from cellctl.perception.pipeline import perceive
 from cellctl.planning.planner import PlanParams, plan_surface
 from fakes.coating import CoatingState, Variation, fire_plan
@@ -39,9 +40,10 @@ class Fired:
         return scene_capture(self.scene, width=W, height=H, seed=seed, coating=self.coating, **kw)
 
 
-def fired_state(scene_name: str = "layered_panel", perceived: bool = False) -> Fired:
-    """``perceived``: plan and inspect on the surface perception makes of the first scan (as the
-    cell does), else on the scene's exact surface (quicker; the loop test covers perception)."""
+def fired_state(scene_name: str = "layered_panel", perceived: bool = True) -> Fired:
+    """``perceived``: plan and inspect on the surface perception makes of the first scan, as the
+    cell does. The scene's exact surface is quicker but lays the texels in the part's own frame,
+    on the simulated paint's 1 mm grid (or half a texel off it): an alignment no real part has."""
     config = load_config().config
     scene = make_scene(scene_name)
     coating = CoatingState(scene, scene.coating, Variation.from_config(config.sim))
@@ -53,11 +55,11 @@ def fired_state(scene_name: str = "layered_panel", perceived: bool = False) -> F
     fire_plan(coating, plan, recipe, config.laser_limits.nominal_power)
     after = scene_capture(scene, width=W, height=H, seed=2, coating=coating)
     ip = InspectParams.from_config(config)
-    grid = TexelGrid.build(surface, ip.texel)
+    grid = inspection_grid(surface, ip, pp)
     return Fired(config, scene, coating, before, after, surface, plan, References.from_stack(config, "aero_3layer"),
                  ip, pp, grid, observe(grid, [before], ip))
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture(scope="session")
 def fired() -> Fired:
     return fired_state()

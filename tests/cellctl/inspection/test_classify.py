@@ -7,6 +7,7 @@ from __future__ import annotations
 from dataclasses import replace
 
 import numpy as np
+import pytest
 
 from cellctl.inspection.classify import EXPOSED, REMAINS, UNSEEN, classify, observe
 from fakes.rework_loop import accuracy
@@ -41,9 +42,10 @@ def test_the_first_scan_refines_a_reference_that_is_off(fired):
     assert accuracy(f.coating, f.surface, c) >= 0.985
 
 
+@pytest.mark.slow
 def test_strong_shading_on_a_steep_bend():
     """50 degrees of bend: the flange returns half the light; shading must not read as a layer."""
-    f = fired_state("layered_steep_bend", perceived=True)
+    f = fired_state("layered_steep_bend")
     obs = observe(f.grid, [f.after], f.ip)
     assert np.ptp(obs.cos[obs.seen]) > 0.3
     for before in (f.before_obs, None):

@@ -25,3 +25,14 @@ def test_linear_round_trip_and_delta_e():
     a, b = srgb_to_lab(np.array([200.0, 30, 30])), srgb_to_lab(np.array([200.0, 30, 30]))
     assert delta_e(a, b) == 0
     assert delta_e(np.array([50.0, 0, 0]), np.array([53.0, 4.0, 0])) == pytest.approx(5.0)
+
+
+def test_scaled_lab_is_lab_of_the_scaled_colours():
+    from cellctl.inspection.color import linear_to_lab, scaled_lab
+
+    rng = np.random.default_rng(1)
+    lin = rng.uniform(0.0, 1.0, (4, 3))
+    lin[0] = (0.001, 0.002, 0.0005)  # in the linear toe of L*
+    s = np.concatenate([rng.uniform(0.02, 1.5, 50), [0.0, 1.0]])
+    want = linear_to_lab(s[:, None, None] * lin[None])
+    assert np.allclose(scaled_lab(s, lin), want, atol=1e-9)
