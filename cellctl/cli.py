@@ -11,6 +11,7 @@ import time
 from pathlib import Path
 from typing import Callable
 
+from cellctl import cli_rework
 from drivers.base import CellError
 
 Handler = Callable[[argparse.Namespace], int]
@@ -421,7 +422,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--count", type=int, default=None, help="with --watch: stop after this many messages")
     p.set_defaults(handler=cmd_status)
 
-    __import__("cellctl.cli_rework", fromlist=["register"]).register(sub)  # cellctl rework (docs/inspection.md)
+    cli_rework.register(sub)  # cellctl rework (docs/inspection.md)
 
     p = sub.add_parser("fake", help="run a protocol simulator standalone, or write synthetic captures")
     p.add_argument("name", choices=sorted({*SIM_SERVERS, *FAKE_TOOLS}))

@@ -13,7 +13,8 @@ from an earlier session is never taken for the answer to a new command.
 Recipes: ``write_recipe`` writes the scan-head fields of a laser recipe (scan speed, line pitch,
 hatch angle, passes per tile) to the recipe registers, commands ``set_recipe``, and reads the
 parameter set the controller reports active from its input registers. A value that differs is a
-RecipeMismatch, and ``arm`` is refused until a recipe reads back right.
+RecipeMismatch, and ``arm`` is refused until a recipe reads back right (so is it after a write that
+failed on the way: a recipe the controller never confirmed is no recipe).
 """
 
 from __future__ import annotations

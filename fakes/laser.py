@@ -21,6 +21,7 @@ from typing import Any
 
 from types import SimpleNamespace
 
+from cellctl import geometry
 from drivers.base import (
     HEAD_RECIPE_FIELDS,
     SOURCE_RECIPE_FIELDS,
@@ -34,6 +35,7 @@ from drivers.base import (
     TilePattern,
     check_readback,
 )
+from fakes.coating import shot_from
 from fakes.world import Faults, SimWorld
 
 LASER_FAULTS = ("laser_fault", "laser_no_reply", "head_recipe_mismatch")
@@ -256,9 +258,6 @@ class FakeLaser:
         coating = self.world.coating
         if coating is None or shot.pose is None or fraction <= 0:
             return
-        from cellctl import geometry
-        from fakes.coating import shot_from
-
         power, prf, nominal, emitting = self._source_at_fire
         if not emitting:
             return  # the head rastered with the source off: no light reached the part

@@ -79,7 +79,9 @@ def accuracy(coating: CoatingState, surface, c, layer: int | None = None) -> flo
     on = shapely.contains_xy(coating.scene.outline, local[:, 0], local[:, 1])
     truth = _category(coating.top_layer()[i, j], c.layer if layer is None else layer, n)
     right = float(g.area[on & (c.category == truth)].sum())
-    return right / coating.part_area()
+    # the grid's areas come from the surface model: where they sum to more than the true part, the
+    # judged points stand for all of it; where to less, the rest of the part was not judged
+    return right / max(float(g.area[on].sum()), coating.part_area())
 
 
 def _fire(coating: CoatingState, plan, recipe, nominal: float) -> tuple[np.ndarray, float]:

@@ -30,7 +30,7 @@ import numpy as np
 import shapely
 
 from cellctl import geometry
-from cellctl.inspection.color import delta_e, linear_to_lab, scaled_lab, srgb_to_linear
+from cellctl.inspection.color import delta_e, linear_to_lab, linear_to_srgb, scaled_lab, srgb_to_linear
 from drivers.base import Capture
 
 REMAINS, EXPOSED, SUBSTRATE, UNSEEN = 0, 1, 2, -1
@@ -47,6 +47,7 @@ class InspectParams:
     depth_tolerance: float = 0.004
     min_area: float = 4e-6
     margin: float = 0.002
+    substrate_margin: float = 0.001
     max_rework_passes: int = 3
     learn_from_before: bool = True
 
@@ -55,7 +56,8 @@ class InspectParams:
         i = config.inspect
         return cls(texel=i.texel, color_margin=i.color_margin, max_delta_e=i.max_delta_e,
                    max_view_angle=i.max_view_angle, depth_tolerance=i.depth_tolerance, min_area=i.min_area,
-                   margin=i.margin, max_rework_passes=i.max_rework_passes, learn_from_before=i.learn_from_before)
+                   margin=i.margin, substrate_margin=min(i.substrate_margin, i.margin),
+                   max_rework_passes=i.max_rework_passes, learn_from_before=i.learn_from_before)
 
 
 @dataclass(frozen=True, eq=False)
@@ -313,11 +315,5 @@ def classify(grid: TexelGrid, obs: Observation, refs: References, layer: int, pa
     category[seen & (top <= layer)] = REMAINS
     category[seen & (top > layer) & (top < K - 1)] = EXPOSED
     category[seen & (top == K - 1)] = SUBSTRATE
-    used = References(refs.names, np.clip(np.round(_srgb(lin_refs)), 0, 255))
+    used = References(refs.names, np.clip(np.round(linear_to_srgb(lin_refs)), 0, 255))
     return Classification(grid, used, layer, top, category, unknown, de, shading, shading_from)
-
-
-def _srgb(lin: np.ndarray) -> np.ndarray:
-    from cellctl.inspection.color import linear_to_srgb
-
-    return linear_to_srgb(lin)

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from cellctl.inspection.classify import EXPOSED, REMAINS, SUBSTRATE, UNSEEN
+from cellctl.inspection.classify import REMAINS, SUBSTRATE, UNSEEN
 from cellctl.inspection.residue import ResidueMap
 from cellctl.planning.plan import Plan
 from cellctl.planning.picture import view_frame

@@ -11,7 +11,7 @@ import shapely
 from scipy import ndimage
 from shapely.geometry import MultiPolygon, Polygon
 
-from cellctl.inspection.classify import REMAINS, Classification
+from cellctl.inspection.classify import REMAINS, SUBSTRATE, Classification
 from cellctl.perception.outline import mask_contours
 
 _EIGHT = np.ones((3, 3), dtype=bool)
@@ -52,9 +52,12 @@ class ResidueMap:
         }
 
 
-def residue_map(c: Classification, part_domain, min_area: float, margin: float, part=None) -> ResidueMap:
+def residue_map(c: Classification, part_domain, min_area: float, margin: float, part=None,
+                substrate_margin: float | None = None) -> ResidueMap:
     """``part_domain``: the outline in the surface's (u, v) the rework stays inside; ``part``: the
-    part's own outline, whose area the fractions are of (default ``part_domain``)."""
+    part's own outline, whose area the fractions are of (default ``part_domain``);
+    ``substrate_margin``: how far the band may reach onto what was judged bare substrate (default
+    ``margin``): rastering bare metal is what the margin costs, and it costs most on the last layer."""
     g = c.grid
     cell = g.step * g.step
     raw = g.raster(c.category == REMAINS, fill=False)
@@ -73,11 +76,16 @@ def residue_map(c: Classification, part_domain, min_area: float, margin: float, 
         keep = keep | fill
     remains = keep.ravel()[g.flat]
     ignored = (c.category == REMAINS) & ~remains
-    regions = _polygons(keep, g)
+    regions = trace_polygons(keep, g)
     if regions.is_empty:
         rework = Polygon()
     else:
         rework = shapely.intersection(regions.buffer(margin, join_style="round", quad_segs=4), part_domain)
+        if substrate_margin is not None and substrate_margin < margin:
+            bare = trace_polygons(g.raster(c.category == SUBSTRATE, fill=False), g)
+            if not bare.is_empty:
+                near = regions.buffer(substrate_margin, join_style="round", quad_segs=4)
+                rework = shapely.difference(rework, shapely.difference(bare, near))
         rework = _polygonal(rework)
     pieces = len(getattr(regions, "geoms", [regions])) if not regions.is_empty else 0
     on = shapely.contains_xy(part if part is not None else part_domain, g.uv[:, 0], g.uv[:, 1])
@@ -85,8 +93,9 @@ def residue_map(c: Classification, part_domain, min_area: float, margin: float, 
                       float(rework.area) if not rework.is_empty else 0.0, pieces)
 
 
-def _polygons(mask: np.ndarray, g) -> Polygon | MultiPolygon:
-    """The raster's True cells traced as polygons in (u, v) (edges halfway between texel centres)."""
+def trace_polygons(mask: np.ndarray, g) -> Polygon | MultiPolygon:
+    """The raster's True cells traced as polygons in (u, v) (edges halfway between texel centres);
+    ``g`` gives the raster's origin and step (``u0``, ``v0``, ``step``), a TexelGrid or a crop of one."""
     if not mask.any():
         return Polygon()
     polys = []

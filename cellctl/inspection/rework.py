@@ -25,7 +25,7 @@ from cellctl.inspection.classify import (
     classify,
     observe,
 )
-from cellctl.inspection.residue import ResidueMap, _polygons, residue_map
+from cellctl.inspection.residue import ResidueMap, residue_map, trace_polygons
 from cellctl.planning.plan import Plan, Tile
 from cellctl.planning.planner import PlanParams, ReachCheck, keyhole, plan_surface
 from drivers.base import Capture, PlanError
@@ -169,7 +169,7 @@ def trim_overlaps(plan: Plan, surface, grid: TexelGrid, region, overlap: float) 
         if grow:
             crop = ndimage.binary_dilation(crop, structure=disk)
         sub = SimpleNamespace(u0=grid.u0 + c0 * grid.step, v0=grid.v0 + r0 * grid.step, step=grid.step)
-        share = _polygons(crop, sub).buffer(grid.step * 0.75)  # whole texels, and past the outline's edge margin
+        share = trace_polygons(crop, sub).buffer(grid.step * 0.75)  # whole texels, and past the outline's edge margin
         rings = []
         for poly in getattr(share, "geoms", [share]):
             if poly.is_empty:
@@ -260,7 +260,7 @@ def inspect_pass(surface, captures: Sequence[Capture], refs: References, layer: 
     t1 = time.perf_counter()
     c: Classification = classify(grid, obs, refs, layer, params, before_obs)
     within = dom.buffer(plan_params.edge_margin, join_style="mitre") if plan_params.edge_margin > 0 else dom
-    res = residue_map(c, within, params.min_area, params.margin, part=dom)
+    res = residue_map(c, within, params.min_area, params.margin, part=dom, substrate_margin=params.substrate_margin)
     t2 = time.perf_counter()
     name = refs.names[layer]
     plan = None

@@ -71,3 +71,24 @@ def test_nothing_left_is_an_empty_region(setup):
     r = residue_map(judged(grid, refs, np.zeros(len(grid.uv), bool)), surface.domain, 4e-6, 0.002)
     assert r.residue_area == 0 and r.rework.is_empty and r.pieces == 0
     assert r.summary()["residue_fraction"] == 0
+
+
+def test_the_band_reaches_less_far_onto_bare_substrate_when_asked(setup):
+    config, surface, grid, refs = setup
+    uv = grid.uv
+    blob = shapely.contains_xy(Point(0.0, 0.0).buffer(0.015), uv[:, 0], uv[:, 1])
+    n = len(uv)
+    bare = (uv[:, 0] > 0.0) & ~blob  # right of the blob the part is bare already
+    cat = np.where(blob, REMAINS, np.where(bare, 2, EXPOSED))
+    c = Classification(grid, refs, 2, np.where(blob, 2, np.where(bare, 3, 2)), cat, np.zeros(n, bool),
+                       np.zeros((n, 4)), np.ones(n), "test")
+    wide = residue_map(c, surface.domain, 4e-6, 0.003)
+    narrow = residue_map(c, surface.domain, 4e-6, 0.003, substrate_margin=0.001)
+    on_bare = shapely.box(0.0, -0.1, 0.2, 0.1).difference(wide.regions)
+
+    def band(r):
+        return r.rework.difference(r.regions)
+
+    assert band(narrow).intersection(on_bare).area < 0.5 * band(wide).intersection(on_bare).area
+    assert band(narrow).difference(on_bare).area == pytest.approx(band(wide).difference(on_bare).area, rel=0.05)
+    assert narrow.rework.contains(narrow.regions.buffer(0.0009))
