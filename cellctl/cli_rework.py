@@ -58,7 +58,7 @@ def cmd_rework(args: argparse.Namespace) -> int:
     from cellctl.config import load_config
     from cellctl.inspection.classify import InspectParams, References
     from cellctl.inspection.picture import draw_residue
-    from cellctl.inspection.rework import inspect_pass, part_domain, plan_digest
+    from cellctl.inspection.rework import inspect_pass, max_clip_vertices, part_domain, plan_digest
     from cellctl.perception.pipeline import perceive
     from cellctl.perception.sources import load_captures
     from cellctl.planning.outputs import write_plan_files
@@ -91,7 +91,7 @@ def cmd_rework(args: argparse.Namespace) -> int:
                "layer": layer_name, "pass": pass_}
     ip, pp = InspectParams.from_config(config), PlanParams.from_config(config)
     result = inspect_pass(surface, captures, refs, layer, ip, pp, pass_=pass_, follows=follows, before=before,
-                          domain=domain, recipe=recipe)
+                          domain=domain, recipe=recipe, max_vertices=max_clip_vertices(config))
     out = args.out
     out.mkdir(parents=True, exist_ok=True)
     plan = result.plan

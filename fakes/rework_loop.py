@@ -16,7 +16,7 @@ import numpy as np
 import shapely
 
 from cellctl.inspection.classify import EXPOSED, REMAINS, SUBSTRATE, InspectParams, References, calibrate, observe
-from cellctl.inspection.rework import inspect_pass, inspection_grid, plan_digest
+from cellctl.inspection.rework import inspect_pass, inspection_grid, max_clip_vertices, plan_digest
 from cellctl.perception.pipeline import perceive
 from cellctl.planning.planner import PlanParams, plan_surface
 from fakes.coating import CoatingState, Variation, shot_from
@@ -137,7 +137,7 @@ def run_layers(config, scene: str | Scene = "layered_panel", stack: str | None =
         pending_region = pending_residue = 0.0
         if k > 0:
             r = inspect_pass(surface, [last], refs, k, ip, pp, pass_=0, follows=follows, grid=grid,
-                             before_obs=before_obs, recipe=recipe.id)
+                             before_obs=before_obs, recipe=recipe.id, max_vertices=max_clip_vertices(config))
             plan = r.plan
             pending_region, pending_residue = r.residue.rework_area, r.residue.residue_area
         while plan is not None:
@@ -159,7 +159,7 @@ def run_layers(config, scene: str | Scene = "layered_panel", stack: str | None =
             last = capture()
             t3 = time.perf_counter()
             r = inspect_pass(surface, [last], refs, k, ip, pp, pass_=p, follows=follows, grid=grid,
-                             before_obs=before_obs, recipe=recipe.id)
+                             before_obs=before_obs, recipe=recipe.id, max_vertices=max_clip_vertices(config))
             rec.inspect_s = time.perf_counter() - t3
             rec.timings = r.timings
             rec.accuracy = accuracy(coating, surface, r.residue.classification)

@@ -80,13 +80,16 @@ def residue_map(c: Classification, part_domain, min_area: float, margin: float, 
     if regions.is_empty:
         rework = Polygon()
     else:
-        rework = shapely.intersection(regions.buffer(margin, join_style="round", quad_segs=4), part_domain)
+        # traced along texel edges, a region is a staircase of corners no scan head holds: smoothed by
+        # half a texel (the trace's own uncertainty) before the margin, with few corners on its arcs
+        smooth = shapely.simplify(regions, 0.5 * g.step, preserve_topology=True)
+        rework = shapely.intersection(smooth.buffer(margin, join_style="round", quad_segs=2), part_domain)
         if substrate_margin is not None and substrate_margin < margin:
             bare = trace_polygons(g.raster(c.category == SUBSTRATE, fill=False), g)
             if not bare.is_empty:
-                near = regions.buffer(substrate_margin, join_style="round", quad_segs=4)
+                near = smooth.buffer(substrate_margin, join_style="round", quad_segs=2)
                 rework = shapely.difference(rework, shapely.difference(bare, near))
-        rework = _polygonal(rework)
+        rework = polygonal(rework)
     pieces = len(getattr(regions, "geoms", [regions])) if not regions.is_empty else 0
     on = shapely.contains_xy(part if part is not None else part_domain, g.uv[:, 0], g.uv[:, 1])
     return ResidueMap(c, remains, ignored, regions, rework, float(g.area[on].sum()), float(g.area[remains].sum()),
@@ -108,10 +111,11 @@ def trace_polygons(mask: np.ndarray, g) -> Polygon | MultiPolygon:
             continue
         poly = Polygon(shell, [uv(h) for h in holes if len(h) >= 4])
         polys.append(poly if poly.is_valid else shapely.make_valid(poly))
-    return _polygonal(shapely.union_all(polys)) if polys else Polygon()
+    return polygonal(shapely.union_all(polys)) if polys else Polygon()
 
 
-def _polygonal(geom) -> Polygon | MultiPolygon:
+def polygonal(geom) -> Polygon | MultiPolygon:
+    """The polygons of a shapely result (lines and points that set operations leave dropped)."""
     if isinstance(geom, (Polygon, MultiPolygon)):
         return geom
     parts = [p for p in getattr(geom, "geoms", []) if isinstance(p, Polygon) and not p.is_empty]

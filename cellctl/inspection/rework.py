@@ -25,7 +25,7 @@ from cellctl.inspection.classify import (
     classify,
     observe,
 )
-from cellctl.inspection.residue import ResidueMap, residue_map, trace_polygons
+from cellctl.inspection.residue import ResidueMap, polygonal, residue_map, trace_polygons
 from cellctl.planning.plan import Plan, Tile
 from cellctl.planning.planner import PlanParams, ReachCheck, keyhole, plan_surface
 from drivers.base import Capture, PlanError
@@ -86,12 +86,14 @@ def _tile_frames(tiles: Sequence[Tile]) -> tuple[np.ndarray, np.ndarray, np.ndar
 
 
 def _clip_geom(t: Tile):
+    """A tile's rastered area in tile coordinates as polygons (a keyhole ring's zero-width bridges,
+    which make_valid returns as lines, left out)."""
     half = t.size / 2
     square = shapely.box(-half, -half, half, half)
     if t.clip is None:
         return square
     poly = Polygon(t.clip)
-    return (poly if poly.is_valid else shapely.make_valid(poly)).intersection(square)
+    return polygonal((poly if poly.is_valid else shapely.make_valid(poly)).intersection(square))
 
 
 def rastered_texels(grid: TexelGrid, plan: Plan) -> np.ndarray:
@@ -169,7 +171,9 @@ def trim_overlaps(plan: Plan, surface, grid: TexelGrid, region, overlap: float) 
         if grow:
             crop = ndimage.binary_dilation(crop, structure=disk)
         sub = SimpleNamespace(u0=grid.u0 + c0 * grid.step, v0=grid.v0 + r0 * grid.step, step=grid.step)
-        share = trace_polygons(crop, sub).buffer(grid.step * 0.75)  # whole texels, and past the outline's edge margin
+        # whole texels and a little more, the staircase smoothed (neighbours share the overlap, so no gap opens)
+        share = shapely.simplify(trace_polygons(crop, sub), 0.5 * grid.step, preserve_topology=True).buffer(
+            grid.step * 0.75, join_style="mitre", mitre_limit=2.0)
         rings = []
         for poly in getattr(share, "geoms", [share]):
             if poly.is_empty:
@@ -200,9 +204,112 @@ def trim_overlaps(plan: Plan, surface, grid: TexelGrid, region, overlap: float) 
     return replace(plan, tiles=tuple(kept), metrics=metrics)
 
 
+DEFAULT_MAX_VERTICES = 32  # the Modbus scan head's default (driver.laser.max_vertices)
+
+
+def max_clip_vertices(config) -> int:
+    """The clip-polygon corners the configured scan head holds (driver.laser.max_vertices)."""
+    value = (config.driver.get("laser") or {}).get("max_vertices", DEFAULT_MAX_VERTICES)
+    return int(value) if isinstance(value, int) and value >= 3 else DEFAULT_MAX_VERTICES
+
+
+def _ring_vertices(geom) -> int:
+    return len(keyhole(geom)) if not geom.is_empty else 0
+
+
+def reduce_outward(ring: np.ndarray, budget: int) -> np.ndarray:
+    """A counter-clockwise ring with at most ``budget`` corners that contains the given one, grown as
+    little as it can be: greedily, the cheapest of dropping a concave corner (the triangle it cut
+    off is added) and replacing an edge between two convex corners by the meeting point of its
+    neighbouring edges (the triangle beyond it is added)."""
+    pts = [np.asarray(q, dtype=float) for q in ring]
+    while len(pts) > max(budget, 3):
+        P = np.array(pts)
+        A, C, D = np.roll(P, 1, axis=0), np.roll(P, -1, axis=0), np.roll(P, -2, axis=0)
+        ab, bc, cd = P - A, C - P, D - C
+        turn = ab[:, 0] * bc[:, 1] - ab[:, 1] * bc[:, 0]  # > 0: convex corner at P (ccw)
+        cost = np.where(turn <= 1e-15, np.abs(turn) / 2, np.inf)  # drop P: the triangle A P C
+        # edge P-C between convex corners: extend A->P and D->C until they meet at X
+        den = ab[:, 0] * cd[:, 1] - ab[:, 1] * cd[:, 0]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = ((C - P)[:, 0] * cd[:, 1] - (C - P)[:, 1] * cd[:, 0]) / den
+        X = P + t[:, None] * ab
+        turn_c = np.roll(turn, -1)
+        tri = np.abs((X - P)[:, 0] * (C - P)[:, 1] - (X - P)[:, 1] * (C - P)[:, 0]) / 2
+        ok = (turn > 1e-15) & (turn_c > 1e-15) & (t > 0) & np.isfinite(t) & (den > 1e-15)
+        collapse = np.where(ok, tri, np.inf)
+        for _ in range(len(pts)):
+            i = int(np.argmin(np.minimum(cost, collapse)))
+            best = min(cost[i], collapse[i])
+            if not np.isfinite(best):
+                return np.array(pts)  # no corner can go without losing part of the shape
+            if cost[i] <= collapse[i]:
+                trial = pts[:i] + pts[i + 1:]
+            else:
+                j = (i + 1) % len(pts)
+                trial = [X[i] if k == i else q for k, q in enumerate(pts) if k != j]
+            if Polygon(trial).is_valid:
+                pts = trial
+                break
+            cost[i] = collapse[i] = np.inf
+        else:
+            return np.array(pts)
+    return np.array(pts)
+
+
+def fit_clip(geom, square, limit: int, step: float):
+    """``geom`` (tile coordinates) as a polygon of at most ``limit`` corners, one ring joining its
+    pieces and holes, that still contains it: holes that do not fit are filled and each piece's
+    outline is reduced outward (reduce_outward); paint is never left for a corner count."""
+    if _ring_vertices(geom) <= limit:
+        return geom
+    pieces = [p for p in getattr(geom, "geoms", [geom]) if isinstance(p, Polygon) and not p.is_empty]
+    pieces = [shapely.geometry.polygon.orient(Polygon(p.exterior), 1.0) for p in pieces]  # holes filled
+    for shrink in range(8):
+        # corners for each piece, in proportion to its own, less two per bridge joining it to the others
+        total = sum(len(p.exterior.coords) - 1 for p in pieces)
+        room = limit - 2 * (len(pieces) - 1) - shrink * 2
+        if room < 3 * len(pieces):
+            break
+        out = []
+        for p in pieces:
+            ring = np.asarray(p.exterior.coords)[:-1]
+            share = max(3, int(room * len(ring) / total))
+            out.append(Polygon(reduce_outward(ring, share)))
+        fitted = shapely.union_all([q if q.is_valid else shapely.make_valid(q) for q in out]).intersection(square)
+        if not fitted.is_empty and fitted.buffer(1e-9).covers(geom) and _ring_vertices(fitted) <= limit:
+            return fitted
+    hull = geom.convex_hull
+    if len(hull.exterior.coords) - 1 > limit:
+        hull = Polygon(reduce_outward(np.asarray(hull.exterior.coords)[:-1], limit))
+    hull = hull.intersection(square)
+    return hull if not hull.is_empty and _ring_vertices(hull) <= limit else square
+
+
+def fit_vertices(plan: Plan, limit: int, step: float) -> Plan:
+    """Every clip polygon within the scan head's corner count (``limit``), as fit_clip makes it."""
+    tiles = []
+    changed = False
+    for t in plan.tiles:
+        if t.clip is None or len(t.clip) <= limit:
+            tiles.append(t)
+            continue
+        square = shapely.box(-t.size / 2, -t.size / 2, t.size / 2, t.size / 2)
+        geom = fit_clip(_clip_geom(t), square, limit, step)
+        if geom.equals(square):
+            tiles.append(replace(t, clip=None, area=t.size * t.size))
+        else:
+            tiles.append(replace(t, clip=tuple((float(a), float(b)) for a, b in keyhole(geom)), area=float(geom.area)))
+        changed = True
+    if not changed:
+        return plan
+    metrics = {**plan.metrics, "ablated_area_m2": round(sum(t.area for t in tiles), 6), "max_clip_vertices": limit}
+    return replace(plan, tiles=tuple(tiles), metrics=metrics)
+
+
 def rework_plan(surface, residue: ResidueMap, params: PlanParams, *, follows: dict[str, Any], layer: str,
                 layer_index: int, pass_: int, recipe: str | None = None, reach: ReachCheck | None = None,
-                trim: bool = True) -> Plan | None:
+                trim: bool = True, max_vertices: int = DEFAULT_MAX_VERTICES) -> Plan | None:
     """Tiles over ``residue.rework`` for pass ``pass_`` of ``layer``; None when there is nothing to plan."""
     if residue.rework.is_empty or residue.rework_area <= 0:
         return None
@@ -215,6 +322,7 @@ def rework_plan(surface, residue: ResidueMap, params: PlanParams, *, follows: di
         return None
     if trim:
         plan = trim_overlaps(plan, surface, residue.classification.grid, residue.rework, params.overlap)
+    plan = fit_vertices(plan, max_vertices, residue.classification.grid.step)
     prefix = f"L{layer_index}P{pass_}."
     tiles = tuple(replace(t, id=prefix + t.id) for t in plan.tiles)
     rejected = tuple(replace(r, id=prefix + r.id) for r in plan.rejected)
@@ -243,7 +351,8 @@ def part_rings(surface, step: float = 0.003) -> tuple[tuple, tuple]:
 def inspect_pass(surface, captures: Sequence[Capture], refs: References, layer: int, params: InspectParams,
                  plan_params: PlanParams, *, pass_: int, follows: dict[str, Any], before: Sequence[Capture] = (),
                  domain=None, reach: ReachCheck | None = None, recipe: str | None = None,
-                 grid: TexelGrid | None = None, before_obs: "Observation | Calibration | None" = None) -> PassResult:
+                 grid: TexelGrid | None = None, before_obs: "Observation | Calibration | None" = None,
+                 max_vertices: int = DEFAULT_MAX_VERTICES) -> PassResult:
     """Judge the part after pass ``pass_`` (0: before the layer's first pass, which is then planned
     over what is left of it) of layer ``layer`` and plan the next pass, if one is due.
 
@@ -267,7 +376,7 @@ def inspect_pass(surface, captures: Sequence[Capture], refs: References, layer: 
     final = res.residue_area <= 0 or pass_ > params.max_rework_passes
     if not final:
         plan = rework_plan(part, res, plan_params, follows=follows, layer=name, layer_index=layer, pass_=pass_ + 1,
-                           recipe=recipe, reach=reach)
+                           recipe=recipe, reach=reach, max_vertices=max_vertices)
         final = plan is None
     t3 = time.perf_counter()
     # cpu: the processor time this took, whatever else the machine was doing meanwhile

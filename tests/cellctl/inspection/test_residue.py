@@ -91,4 +91,4 @@ def test_the_band_reaches_less_far_onto_bare_substrate_when_asked(setup):
 
     assert band(narrow).intersection(on_bare).area < 0.5 * band(wide).intersection(on_bare).area
     assert band(narrow).difference(on_bare).area == pytest.approx(band(wide).difference(on_bare).area, rel=0.05)
-    assert narrow.rework.contains(narrow.regions.buffer(0.0009))
+    assert narrow.rework.contains(narrow.regions.buffer(0.001 - 0.0005 - 1e-4))  # less the smoothing: half a texel

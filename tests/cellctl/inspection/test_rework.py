@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import shapely
 
-from cellctl.inspection.rework import inspect_pass, plan_digest, rework_plan, trim_overlaps
+from cellctl.inspection.rework import fit_clip, inspect_pass, plan_digest, reduce_outward, rework_plan, trim_overlaps
 from cellctl.planning.plan import plan_from_json
 from fakes.coating import fire_plan, shot_from
 
@@ -52,6 +52,7 @@ def test_it_covers_the_true_residue_and_rasters_little_else(fired, inspected):
     assert covered >= 0.995
     region = inspected.residue.rework_area
     assert inspected.plan.metrics["ablated_area_m2"] <= 1.5 * region
+    assert max(len(t.clip) for t in inspected.plan.tiles if t.clip) <= 32  # what the scan head holds
     # what it rasters beyond residue plus margin (plus the planner's edge margin and a texel)
     reach = fired.ip.margin + fired.pp.edge_margin + 1.5 * fired.ip.texel
     far = hit & ~_near(c, fired.scene, residue, reach)
@@ -108,3 +109,26 @@ def test_the_next_layers_first_pass_covers_what_is_left_of_it(fired):
     assert r.plan is not None and r.plan.meta["layer"] == "primer" and r.plan.meta["pass"] == 1
     assert r.residue.residue_area > 0.9 * r.residue.part_area  # topcoat residue and primer: nearly all of it
     assert all(t.id.startswith("L1P1.") for t in r.plan.tiles)
+
+
+def test_clip_polygons_are_reduced_outward_to_the_corners_a_head_holds():
+    rng = np.random.default_rng(4)
+    a = np.sort(rng.uniform(0, 2 * np.pi, 90))
+    r = 0.012 + 0.006 * rng.uniform(0, 1, 90)  # a ragged blob of 90 corners
+    ring = np.stack([r * np.cos(a), r * np.sin(a)], 1)
+    blob = shapely.Polygon(ring)
+    assert blob.is_valid
+    small = shapely.Polygon(reduce_outward(ring, 24))
+    assert len(small.exterior.coords) - 1 <= 24 and small.is_valid
+    assert small.buffer(1e-12).covers(blob)
+    hull = blob.convex_hull
+    assert small.area <= hull.area + 1e-12  # never worse than the hull
+    square = shapely.box(-0.025, -0.025, 0.025, 0.025)
+    dot = shapely.Point(0.02, 0.02).buffer(0.003, quad_segs=16)
+    two = shapely.union_all([blob, dot])
+    fitted = fit_clip(two, square, 32, 0.001)
+    assert fitted.buffer(1e-9).covers(two) and fitted.within(square.buffer(1e-9))
+    from cellctl.planning.planner import keyhole
+
+    assert len(keyhole(fitted)) <= 32
+    assert fitted.area <= 1.01 * shapely.union_all([blob.convex_hull, dot.convex_hull]).area  # two pieces kept
