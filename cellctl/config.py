@@ -394,6 +394,7 @@ class InspectSection(Section):
     min_area: float = Field(4e-6, ge=0)  # m^2: residue regions smaller than this are ignored
     margin: float = Field(0.002, ge=0, le=0.05)  # m: the band around residue the rework also rasters
     substrate_margin: float = Field(0.001, ge=0, le=0.05)  # m: how far that band reaches onto bare substrate
+    seam_overlap: float = Field(0.002, ge=0, le=0.05)  # m rework tiles share at their seams (at most plan.overlap)
     max_rework_passes: int = Field(3, ge=0, le=20)  # rework passes per layer after its first pass
     texel: float = Field(0.001, ge=0.0002, le=0.01)  # m: the residue map's cell on the surface
     max_view_angle: float = Field(70.0, gt=0, lt=90)  # degrees: points seen more obliquely are not judged

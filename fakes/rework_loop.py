@@ -40,6 +40,8 @@ class PassRecord:
     accuracy: float | None = None  # share of the part judged right after the pass
     inspect_s: float = 0.0  # capture to rework plan, seconds
     timings: dict[str, float] = field(default_factory=dict)
+    fired: Any = None  # the plan this pass fired
+    result: Any = None  # the inspection after it (cellctl.inspection.rework.PassResult)
 
 
 @dataclass
@@ -55,8 +57,9 @@ class LoopResult:
     residue_left: dict[str, float]  # layer -> true area left at the end
 
     def summary(self) -> dict[str, Any]:
+        passes = [{k: v for k, v in p.__dict__.items() if k not in ("fired", "result")} for p in self.passes]
         return {"scene": self.scene, "part_area_m2": self.part_area_m2, "final_paint_fraction": self.final_paint_fraction,
-                "bare_rastered_fraction": self.bare_rastered_fraction, "passes": [p.__dict__ for p in self.passes]}
+                "bare_rastered_fraction": self.bare_rastered_fraction, "passes": passes}
 
 
 def _category(top: np.ndarray, layer: int, n: int) -> np.ndarray:
@@ -162,6 +165,7 @@ def run_layers(config, scene: str | Scene = "layered_panel", stack: str | None =
                              before_obs=before_obs, recipe=recipe.id, max_vertices=max_clip_vertices(config))
             rec.inspect_s = time.perf_counter() - t3
             rec.timings = r.timings
+            rec.fired, rec.result = plan, r
             rec.accuracy = accuracy(coating, surface, r.residue.classification)
             records.append(rec)
             say(f"{refs.names[k]} pass {p}: {rec.tiles} tiles, left {rec.remaining_after_m2 / part_area * 100:.2f} %, "

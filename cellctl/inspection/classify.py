@@ -48,6 +48,7 @@ class InspectParams:
     min_area: float = 4e-6
     margin: float = 0.002
     substrate_margin: float = 0.001
+    seam_overlap: float = 0.002
     max_rework_passes: int = 3
     learn_from_before: bool = True
 
@@ -56,7 +57,7 @@ class InspectParams:
         i = config.inspect
         return cls(texel=i.texel, color_margin=i.color_margin, max_delta_e=i.max_delta_e,
                    max_view_angle=i.max_view_angle, depth_tolerance=i.depth_tolerance, min_area=i.min_area,
-                   margin=i.margin, substrate_margin=min(i.substrate_margin, i.margin),
+                   margin=i.margin, substrate_margin=min(i.substrate_margin, i.margin), seam_overlap=i.seam_overlap,
                    max_rework_passes=i.max_rework_passes, learn_from_before=i.learn_from_before)
 
 

@@ -89,6 +89,10 @@ def residue_map(c: Classification, part_domain, min_area: float, margin: float, 
             if not bare.is_empty:
                 near = smooth.buffer(substrate_margin, join_style="round", quad_segs=2)
                 rework = shapely.difference(rework, shapely.difference(bare, near))
+        # what the cuts leave detached from any residue (slivers of band between bare patches) is no rework
+        rework = polygonal(rework)
+        kept = [q for q in getattr(rework, "geoms", [rework]) if q.intersects(smooth)]
+        rework = shapely.union_all(kept) if kept else Polygon()
         rework = polygonal(rework)
     pieces = len(getattr(regions, "geoms", [regions])) if not regions.is_empty else 0
     on = shapely.contains_xy(part if part is not None else part_domain, g.uv[:, 0], g.uv[:, 1])

@@ -124,8 +124,9 @@ def bare_rastered(c: Classification, plan: Plan) -> float:
 def trim_overlaps(plan: Plan, surface, grid: TexelGrid, region, overlap: float) -> Plan:
     """Tiles over scattered residue overlap far more than the configured overlap (a run of part a
     little longer than a tile gets two tiles ending flush with it): give each texel of the region to
-    the tile that holds it most centrally, keep each tile's share grown by half the overlap (so
-    neighbours still share ``overlap``), and drop tiles left with nothing. Coverage is kept: a texel
+    the tile that holds it most centrally (a piece one tile holds whole goes to it whole: no seam
+    through it), keep each tile's share grown by half of ``overlap`` (so neighbours share that),
+    and drop tiles left with nothing. Coverage is kept: a texel
     keeps the tile it was given."""
     tiles = list(plan.tiles)
     if len(tiles) < 2:
@@ -139,6 +140,8 @@ def trim_overlaps(plan: Plan, surface, grid: TexelGrid, region, overlap: float) 
     best = np.full(idx.size, np.inf)
     owner = np.full(idx.size, -1)
     p = grid.p_base[idx]
+    holds = np.zeros((len(tiles), idx.size), dtype=bool)  # tile k rasters texel i
+    cheb_all = np.full((len(tiles), idx.size), np.inf)
     for k, t in enumerate(tiles):
         d = p - W[k]
         x, y = d @ X[k], d @ Y[k]
@@ -146,9 +149,22 @@ def trim_overlaps(plan: Plan, surface, grid: TexelGrid, region, overlap: float) 
         cand = np.flatnonzero(cheb <= t.size / 2)
         if cand.size and t.clip is not None:
             cand = cand[shapely.contains_xy(clips[k], x[cand], y[cand])]
+        holds[k, cand] = True
+        cheb_all[k, cand] = cheb[cand]
         better = cand[cheb[cand] < best[cand]]
         best[better] = cheb[better]
         owner[better] = k
+    # a piece of the region that one tile holds whole goes to that tile whole: no seam through it
+    pieces = [q for q in getattr(region, "geoms", [region]) if isinstance(q, Polygon) and not q.is_empty]
+    if len(pieces) > 1:
+        for q in pieces:
+            members = np.flatnonzero(shapely.contains_xy(q, grid.uv[idx, 0], grid.uv[idx, 1]))
+            if members.size == 0:
+                continue
+            whole = np.flatnonzero(holds[:, members].all(axis=1))
+            if whole.size:
+                k = int(whole[np.argmin(cheb_all[whole][:, members].max(axis=1))])
+                owner[members] = k
     grow = int(np.ceil(overlap / 2 / grid.step))
     from types import SimpleNamespace
 
@@ -233,6 +249,7 @@ def reduce_outward(ring: np.ndarray, budget: int) -> np.ndarray:
         den = ab[:, 0] * cd[:, 1] - ab[:, 1] * cd[:, 0]
         with np.errstate(divide="ignore", invalid="ignore"):
             t = ((C - P)[:, 0] * cd[:, 1] - (C - P)[:, 1] * cd[:, 0]) / den
+        t = np.where(np.isfinite(t), t, -1.0)  # parallel edges never meet
         X = P + t[:, None] * ab
         turn_c = np.roll(turn, -1)
         tri = np.abs((X - P)[:, 0] * (C - P)[:, 1] - (X - P)[:, 1] * (C - P)[:, 0]) / 2
@@ -309,7 +326,7 @@ def fit_vertices(plan: Plan, limit: int, step: float) -> Plan:
 
 def rework_plan(surface, residue: ResidueMap, params: PlanParams, *, follows: dict[str, Any], layer: str,
                 layer_index: int, pass_: int, recipe: str | None = None, reach: ReachCheck | None = None,
-                trim: bool = True, max_vertices: int = DEFAULT_MAX_VERTICES) -> Plan | None:
+                trim: bool = True, max_vertices: int = DEFAULT_MAX_VERTICES, seam_overlap: float | None = None) -> Plan | None:
     """Tiles over ``residue.rework`` for pass ``pass_`` of ``layer``; None when there is nothing to plan."""
     if residue.rework.is_empty or residue.rework_area <= 0:
         return None
@@ -321,7 +338,8 @@ def rework_plan(surface, residue: ResidueMap, params: PlanParams, *, follows: di
     except PlanError:
         return None
     if trim:
-        plan = trim_overlaps(plan, surface, residue.classification.grid, residue.rework, params.overlap)
+        seam = params.overlap if seam_overlap is None else min(seam_overlap, params.overlap)
+        plan = trim_overlaps(plan, surface, residue.classification.grid, residue.rework, seam)
     plan = fit_vertices(plan, max_vertices, residue.classification.grid.step)
     prefix = f"L{layer_index}P{pass_}."
     tiles = tuple(replace(t, id=prefix + t.id) for t in plan.tiles)
@@ -376,7 +394,7 @@ def inspect_pass(surface, captures: Sequence[Capture], refs: References, layer: 
     final = res.residue_area <= 0 or pass_ > params.max_rework_passes
     if not final:
         plan = rework_plan(part, res, plan_params, follows=follows, layer=name, layer_index=layer, pass_=pass_ + 1,
-                           recipe=recipe, reach=reach, max_vertices=max_vertices)
+                           recipe=recipe, reach=reach, max_vertices=max_vertices, seam_overlap=params.seam_overlap)
         final = plan is None
     t3 = time.perf_counter()
     # cpu: the processor time this took, whatever else the machine was doing meanwhile
