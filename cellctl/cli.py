@@ -1,4 +1,4 @@
-"""`cellctl` command line: sim | plan | run | ctl | status | hmi | report | config | journal | calibrate | fake."""
+"""`cellctl` command line: sim | plan | rework | run | ctl | status | hmi | report | config | journal | calibrate | fake."""
 
 from __future__ import annotations
 
@@ -507,6 +507,10 @@ def build_parser() -> argparse.ArgumentParser:
     from cellctl.webhmi import cli as webhmi_cli
 
     webhmi_cli.register(sub)
+
+    from cellctl.tools import rework as rework_cli
+
+    rework_cli.register(sub)  # cellctl rework (docs/inspection.md)
 
     p = sub.add_parser("fake", help="run a protocol simulator standalone, or write synthetic captures")
     p.add_argument("name", choices=sorted({*SIM_SERVERS, *FAKE_TOOLS}))

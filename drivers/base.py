@@ -17,7 +17,9 @@ from cellctl.core.types import (
     Capture,
     DistanceReading,
     InterlockReading,
+    LaserRecipe,
     LaserState,
+    RecipeReadback,
     RobotState,
     SourceState,
     TilePattern,
@@ -76,6 +78,11 @@ class Laser(Device, Protocol):
 
     def reset_fault(self) -> None: ...
 
+    def write_recipe(self, recipe: LaserRecipe) -> RecipeReadback:
+        """Write the scan-head fields of ``recipe`` (HEAD_RECIPE_FIELDS), read back what the head
+        holds, and return it. A read-back that differs raises RecipeMismatch, and ``arm`` then
+        refuses until a recipe reads back right; never called while a tile fires."""
+
 
 @runtime_checkable
 class LaserSource(Device, Protocol):
@@ -91,6 +98,11 @@ class LaserSource(Device, Protocol):
     def aiming_beam(self, on: bool) -> None: ...
 
     def read_state(self) -> SourceState: ...
+
+    def write_recipe(self, recipe: LaserRecipe) -> RecipeReadback:
+        """Write the source fields of ``recipe`` (SOURCE_RECIPE_FIELDS), read them back and return
+        them. A read-back that differs raises RecipeMismatch, and ``emission_on`` then refuses
+        until a recipe reads back right."""
 
 
 @runtime_checkable

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import time
 
-from cellctl.core.types import DistanceReading, SourceState
+from cellctl.core.types import DistanceReading, LaserRecipe, RecipeReadback, SourceState
 
 
 class NoLaserSource:
@@ -44,6 +44,12 @@ class NoLaserSource:
             fault=None,
             timestamp=time.monotonic(),
         )
+
+    def write_recipe(self, recipe: LaserRecipe) -> RecipeReadback:
+        """No source to hold the pulse settings: the power is what this reports back."""
+        self._power = recipe.power
+        return RecipeReadback(device="laser_source", recipe=recipe.id, values={"power": recipe.power},
+                              timestamp=time.monotonic())
 
 
 class NoDistanceSensors:

@@ -84,6 +84,7 @@ class FakeCamera:
             depth_noise=self.world.sim.depth_noise,
             seed=seed,
             paint=paint,
+            coating=self.world.coating,
         )
         if self.board is not None:
             from fakes.board import render_board

@@ -17,6 +17,7 @@ from shapely.geometry import Point, Polygon, box
 
 from cellctl.core import geometry
 from cellctl.core.types import CameraIntrinsics, Capture
+from fakes.coating import CoatingLayer, CoatingSpec, CoatingState
 
 # --- surfaces -------------------------------------------------------------------------------------
 
@@ -171,6 +172,7 @@ class Scene:
     ripple_period: float = 0.012
     outlier_fraction: float = 0.0  # speckle returns far off the surface
     view_distance: float = 0.5
+    coating: "CoatingSpec | None" = None  # a paint stack (fakes/coating.py): colour then comes from it
 
     # -- geometry in the part frame
     def z_range(self) -> tuple[float, float]:
@@ -264,6 +266,21 @@ def _l_outline() -> Polygon:
     return _rect(0.40, 0.30).difference(box(0.0, 0.0, 0.2, 0.15))
 
 
+# An aircraft panel's stack: polyurethane topcoat over epoxy primer over a chromate conversion coat
+# on aluminium. Colours as the cell's camera sees them head-on. Thresholds and penetration depths
+# put each layer's own recipe (config/sim.toml [recipes]) at 1.15-1.5 times its nominal thickness
+# per pass; the topcoat recipe digs only slowly into the primer (a tile overlap does not reach the
+# conversion coat), and the primer recipe stays below the conversion coat's threshold.
+AERO_STACK = CoatingSpec(
+    layers=(
+        CoatingLayer("topcoat", 80e-6, (222, 224, 226), threshold=2.0e4, penetration=8.1e-6),
+        CoatingLayer("primer", 25e-6, (186, 196, 92), threshold=6.0e4, penetration=4.0e-6),
+        CoatingLayer("conversion", 2e-6, (198, 166, 92), threshold=1.5e5, penetration=0.5e-6, opaque=0.8e-6),
+    ),
+    substrate_srgb=(172, 175, 180),
+)
+
+
 def _hexagon_outline(radius: float) -> Polygon:
     a = np.linspace(0.0, 2 * np.pi, 6, endpoint=False)
     return Polygon(np.stack([radius * np.cos(a), radius * np.sin(a)], axis=1))
@@ -291,6 +308,12 @@ SCENES: dict[str, Callable[[], Scene]] = {
     # sheets lying straight on the table, only their thickness proud of it
     "plate_on_table": lambda: Scene("plate_on_table", Flat(), _rect(0.30, 0.20), standoff=0.002),
     "coupon_on_table": lambda: Scene("coupon_on_table", Cylinder(0.4), _rect(0.30, 0.20), standoff=0.002),
+    # three layers to strip: topcoat, primer, conversion coat, down to the aluminium
+    "layered_panel": lambda: Scene("layered_panel", Cylinder(0.6), _rect(0.30, 0.20), coating=AERO_STACK),
+    "layered_holes_panel": lambda: Scene("layered_holes_panel", Cylinder(1.0), _holes_panel_outline(), coating=AERO_STACK),
+    # a flange bent 50 degrees away: it returns half the light the flat part does
+    "layered_steep_bend": lambda: Scene("layered_steep_bend", Knee(-0.03, 0.06, np.radians(50)), box(-0.17, -0.1, 0.11, 0.1),
+                                        coating=AERO_STACK),
 }
 
 
@@ -328,10 +351,12 @@ def render(
     seed: int = 0,
     max_range: float = 3.0,
     paint: Callable[[np.ndarray, np.ndarray, np.ndarray, np.ndarray], np.ndarray] | None = None,
+    coating: "CoatingState | None" = None,
 ) -> Capture:
-    """Ray-cast the part and its fixture plate: depth along the optical axis, shaded colour.
-    ``paint(p_part, on_part, rgb, pixel_size)`` may change the part's colour before shading (marks
-    the laser left, fakes/marks.py): points in the part frame, the pixels' footprint in metres."""
+    """Ray-cast the part and its fixture plate: depth along the optical axis, shaded colour (the
+    part's from ``coating``, the paint left on it, when given). ``paint(p_part, on_part, rgb,
+    pixel_size)`` may then change the part's colour before shading (marks the laser left,
+    fakes/marks.py): points in the part frame, the pixels' footprint in metres."""
     rng = np.random.default_rng(seed)
     W, H = intrinsics.width, intrinsics.height
     u, v = np.meshgrid(np.arange(W, dtype=float), np.arange(H, dtype=float))
@@ -379,7 +404,10 @@ def render(
     view = -d / np.linalg.norm(d, axis=1, keepdims=True)
     shade = 0.3 + 0.7 * np.clip(np.sum(n * view, axis=1), 0.0, 1.0)
     checker = ((np.floor(p[:, 0] / 0.05) + np.floor(p[:, 1] / 0.05)) % 2) * 10.0
-    base = np.where(on_part[:, None], np.array(scene.paint_rgb, float), np.array(scene.plate_rgb, float) + checker[:, None])
+    painted = scene.paint_rgb if scene.coating is None else scene.coating.layers[0].srgb  # as painted
+    base = np.where(on_part[:, None], np.array(painted, float), np.array(scene.plate_rgb, float) + checker[:, None])
+    if coating is not None and on_part.any():
+        base[on_part] = coating.srgb_at(p[on_part, 0], p[on_part, 1])
     if paint is not None:
         base = paint(p, on_part, base, np.nan_to_num(t) / intrinsics.fx)
     color = np.clip(base * shade[:, None] + rng.normal(0, 2.0, base.shape), 0, 255)
@@ -405,13 +433,14 @@ def scene_capture(
     views: int = 1,
     depth_noise: float = 0.0005,
     seed: int = 0,
+    coating: "CoatingState | None" = None,
 ) -> Capture:
     """A rendered frame of ``scene`` from one of its standard views, as the fake camera sees it."""
     scene = make_scene(scene) if isinstance(scene, str) else scene
     eye, target = scene.views(views)[view]
     T_base_camera = geometry.look_at(eye, target, (0.0, 0.0, 1.0))
     return render(scene, T_base_camera, intrinsics_for(width, height), depth_scale=L515_DEPTH_SCALE,
-                  depth_noise=depth_noise, seed=seed)
+                  depth_noise=depth_noise, seed=seed, coating=coating)
 
 
 def _cast_part(scene: Scene, o: np.ndarray, d: np.ndarray, zmin: float, zmax: float, samples: int = 80) -> np.ndarray:

@@ -107,6 +107,9 @@ class FaultTarget(Protocol):
     def inject(self, kind: str, at: float = 0.0, duration: float | None = None) -> None: ...
 
 
+_COATING_LOCK = threading.Lock()
+
+
 @dataclass
 class SimWorld:
     clock: SimClock
@@ -120,6 +123,7 @@ class SimWorld:
     # what changes the part's true pose after the scan (fakes/fixture.py: a bumped or re-clamped part);
     # each takes the scene and returns it as it is now
     scene_hooks: list[Callable[["Scene"], "Scene"]] = field(default_factory=list)
+    _coating: Any = None
 
     @classmethod
     def of(cls, ctx: "DriverContext") -> "SimWorld":
@@ -140,6 +144,16 @@ class SimWorld:
         for hook in list(self.scene_hooks):
             scene = hook(scene)
         return scene
+
+    @property
+    def coating(self) -> Any:
+        """The paint left on the part (fakes.coating.CoatingState), for scenes that carry a stack."""
+        with _COATING_LOCK:
+            if self._coating is None and self.scene.coating is not None:
+                from fakes.coating import CoatingState, Variation
+
+                self._coating = CoatingState(self.scene, self.scene.coating, Variation.from_config(self.sim))
+        return self._coating
 
     def register(self, kind: str, device: Any) -> None:
         self.devices[kind] = device

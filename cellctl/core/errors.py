@@ -39,6 +39,19 @@ class ProtocolError(DeviceError):
     """The device answered something the driver did not expect; the message quotes it."""
 
 
+class RecipeMismatch(DeviceFault):
+    """A device reported back a laser parameter other than the one written: it must not arm.
+    ``field`` names the recipe field, ``written`` and ``read_back`` its two values (SI units)."""
+
+    def __init__(self, message: str, *, device: str = "", recipe: str = "", field: str = "",
+                 written: float | None = None, read_back: float | None = None):
+        super().__init__(message, device=device)
+        self.recipe = recipe
+        self.field = field
+        self.written = written
+        self.read_back = read_back
+
+
 class Unreachable(CellError):
     """A pose the robot cannot or must not reach."""
 

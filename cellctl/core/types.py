@@ -6,10 +6,13 @@ that drivers, perception, planning and the runtime agree on one shape for each.
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+import time
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
+
+from cellctl.core.errors import RecipeMismatch
 
 Pose = tuple[float, float, float, float, float, float]
 """A UR pose: position in metres and an axis-angle rotation vector in radians, in the base frame."""
@@ -99,6 +102,72 @@ class DistanceReading:
 
     distances: tuple[float | None, ...]
     timestamp: float
+
+
+SOURCE_RECIPE_FIELDS: tuple[str, ...] = ("power", "prf", "pulse_duration")
+"""The recipe fields the laser source holds."""
+HEAD_RECIPE_FIELDS: tuple[str, ...] = ("scan_speed", "line_pitch", "hatch_angle", "passes")
+"""The recipe fields the scan head holds."""
+RECIPE_UNITS: Mapping[str, str] = {"power": "of nominal", "prf": "Hz", "pulse_duration": "s", "scan_speed": "m/s",
+                                   "line_pitch": "m", "hatch_angle": "deg", "passes": "passes"}
+
+
+@dataclass(frozen=True)
+class LaserRecipe:
+    """One approved laser process: a named, versioned parameter set, written to the source and the
+    scan head before a layer and read back before either may arm."""
+
+    name: str
+    version: int
+    power: float  # fraction of the source's nominal power, 0..1
+    prf: float  # pulse repetition frequency, Hz
+    pulse_duration: float  # seconds
+    scan_speed: float  # galvo marking speed on the part, m/s
+    line_pitch: float  # hatch: distance between raster lines, m
+    hatch_angle: float  # raster line direction from the tile's x axis, degrees
+    passes: int = 1  # raster passes over each tile
+
+    @property
+    def id(self) -> str:
+        """What the journal records per tile: name@version."""
+        return f"{self.name}@{self.version}"
+
+    def dose(self, nominal_power: float) -> float:
+        """Energy per area one raster pass deposits, J/m^2 (power over speed times pitch)."""
+        return self.power * nominal_power / (self.scan_speed * self.line_pitch)
+
+    def values(self, fields: Sequence[str]) -> dict[str, float]:
+        return {f: float(getattr(self, f)) for f in fields}
+
+
+@dataclass(frozen=True)
+class RecipeReadback:
+    """What a device reported holding after a recipe was written to it (SI units, by field)."""
+
+    device: str  # "laser" (scan head) or "laser_source"
+    recipe: str  # the recipe's id, name@version
+    values: Mapping[str, float]
+    timestamp: float
+
+    def to_dict(self) -> dict[str, object]:
+        return {"device": self.device, "recipe": self.recipe, "values": dict(self.values)}
+
+
+def check_readback(recipe: LaserRecipe, read_back: Mapping[str, float], *, device: str,
+                   rel_tol: float = 0.001, abs_tol: Mapping[str, float] | None = None) -> RecipeReadback:
+    """The read-back as a record, or RecipeMismatch naming the first field that differs from the
+    recipe by more than ``rel_tol`` (a fraction of the value) plus the field's ``abs_tol``."""
+    abs_tol = abs_tol or {}
+    for name, got in read_back.items():
+        want = float(getattr(recipe, name))
+        tol = rel_tol * abs(want) + abs_tol.get(name, 0.0)
+        if not np.isfinite(got) or abs(float(got) - want) > tol:
+            unit = RECIPE_UNITS.get(name, "")
+            raise RecipeMismatch(
+                f"recipe {recipe.id}: {name} written as {want:g} {unit} was read back as {float(got):g} {unit}; "
+                "refusing to arm", device=device, recipe=recipe.id, field=name, written=want, read_back=float(got))
+    return RecipeReadback(device=device, recipe=recipe.id, values={k: float(v) for k, v in read_back.items()},
+                          timestamp=time.monotonic())
 
 
 @dataclass(frozen=True)

@@ -116,6 +116,7 @@ class Cause(StrEnum):
     STANDOFF = "standoff"  # the distance sensors put the part beyond the touch-up limits of the plan
     DISTANCE_SENSOR = "distance_sensor"  # the distance sensors could not be read, or one is stuck
     REGISTRATION = "registration"  # a rescan of a re-clamped part did not register to the job's plan
+    RECIPE_MISMATCH = "recipe_mismatch"  # a laser parameter read back other than written: no arming
     INTERNAL_ERROR = "internal_error"  # a bug caught and made safe: always an abort
 
 
@@ -164,6 +165,7 @@ DEFAULT_REACTIONS: dict[Cause, Reaction] = {
     Cause.STANDOFF: Reaction.HOLD,
     Cause.DISTANCE_SENSOR: Reaction.HOLD,
     Cause.REGISTRATION: Reaction.HOLD,
+    Cause.RECIPE_MISMATCH: Reaction.ABORT,
 }
 """What a trip does unless the config says otherwise; internal errors always abort."""
 

@@ -32,6 +32,7 @@ from cellctl.core.types import TilePattern
 
 SCHEMA = "cellctl.plan/2"
 READABLE = ("cellctl.plan/1", "cellctl.plan/2")
+KINDS = ("plan", "rework")
 
 
 @dataclass(frozen=True)
@@ -51,8 +52,9 @@ class Tile:
     raster_area: float = 0.0  # area the head rasters per pass, in the tile's plane, m^2 (0: not recorded)
     power: float | None = None  # fraction of the source's power for this tile (None: the job's setting)
 
-    def pattern(self) -> TilePattern:
-        return TilePattern(size=self.size, clip=self.clip)
+    def pattern(self, passes: int = 1) -> TilePattern:
+        """What the scan head rasters here; ``passes`` per tile, as the layer's recipe says."""
+        return TilePattern(size=self.size, clip=self.clip, passes=passes)
 
     def T_base_tool(self) -> np.ndarray:
         return geometry.pose_to_matrix(self.pose)
@@ -93,6 +95,8 @@ class Plan:
     holes: tuple[tuple[tuple[float, float, float], ...], ...] = ()
     meta: dict[str, Any] = field(default_factory=dict)
     keepouts: tuple[PlanKeepOut, ...] = ()
+    kind: str = "plan"  # "plan" (the whole part) or "rework" (what an inspection found left)
+    follows: dict[str, Any] | None = None  # a rework plan: the plan it follows (file, digest, layer, pass)
 
     def passes(self) -> int:
         return max((t.pass_ for t in self.tiles), default=0)
@@ -112,8 +116,9 @@ class Plan:
             if t.clip is not None:
                 d["clip"] = [_rl(p) for p in t.clip]
             tiles.append(d)
-        return {
+        out: dict[str, Any] = {
             "schema": SCHEMA,
+            "kind": self.kind,
             "units": "m",
             "frame": "base",
             "laser": {"focal_length": self.focal_length, "depth_of_field": self.depth_of_field,
@@ -130,6 +135,9 @@ class Plan:
                           "ring": [_rl(p) for p in k.ring], "grown": [[_rl(p) for p in r] for r in k.grown]}
                          for k in self.keepouts],
         }
+        if self.follows is not None:
+            out["follows"] = self.follows
+        return out
 
     def save(self, path: str | Path) -> Path:
         path = Path(path)
@@ -185,6 +193,12 @@ def plan_from_json(data: Any, source: str = "plan.json") -> Plan:
         raise PlanError(f"{source}: schema is {schema!r}, this cellctl reads {' and '.join(map(repr, READABLE))}")
     if data.get("units") != "m" or data.get("frame") != "base":
         raise PlanError(f"{source}: units must be 'm' and frame 'base'")
+    kind = data.get("kind", "plan")
+    if kind not in KINDS:
+        raise PlanError(f"{source}: kind is {kind!r}; a plan is one of {', '.join(KINDS)}")
+    follows = data.get("follows")
+    if kind == "rework" and not isinstance(follows, dict):
+        raise PlanError(f"{source}: a rework plan needs 'follows', the plan it follows")
     laser = _need(data, "laser", source)
     f = _num(_need(laser, "focal_length", f"{source}: laser"), f"{source}: laser.focal_length", True)
     dof = _num(_need(laser, "depth_of_field", f"{source}: laser"), f"{source}: laser.depth_of_field", True)
@@ -239,6 +253,7 @@ def plan_from_json(data: Any, source: str = "plan.json") -> Plan:
         holes=tuple(tuple(tuple(p) for p in ring) for ring in data.get("holes", [])),
         meta=dict(data.get("meta", {})),
         keepouts=_keepouts(data.get("keepouts", []), source),
+        kind=kind, follows=dict(follows) if isinstance(follows, dict) else None,
     )
 
 
