@@ -215,7 +215,7 @@ class RTDEDistanceSensors:
         while len(buf) < 3 or len(buf) < struct.unpack(">H", bytes(buf[:2]))[0]:
             try:
                 chunk = sock.recv(4096)
-            except socket.timeout:
+            except TimeoutError:
                 return None
             if not chunk:
                 raise OSError("connection closed by the controller")

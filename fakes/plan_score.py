@@ -8,8 +8,8 @@ part (or misses it, through a hole or past an edge) decides on-part, off-part an
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 import numpy as np
 import shapely

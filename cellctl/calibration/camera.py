@@ -7,8 +7,9 @@ run on a cell, which records exactly such a session first (docs/calibration.md).
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 

@@ -10,8 +10,8 @@ and the robot says it can reach the pose. Deterministic: the same config gives t
 
 from __future__ import annotations
 
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Callable, Sequence
 
 import numpy as np
 

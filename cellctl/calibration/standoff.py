@@ -16,8 +16,9 @@ should have changed, is found from the last few settled readings (:func:`stuck_s
 
 from __future__ import annotations
 
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Callable, Sequence
+from typing import Any
 
 import numpy as np
 

@@ -20,7 +20,7 @@ import json
 import os
 import shutil
 from dataclasses import dataclass
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
@@ -50,7 +50,7 @@ class Applied:
 
 def new_id(kind: str, body: dict[str, Any], when: datetime | None = None) -> tuple[str, str]:
     """(id, date): the kind, the UTC time to the second and a hash of the result."""
-    when = when or datetime.now(timezone.utc)
+    when = when or datetime.now(UTC)
     digest = hashlib.sha256(json.dumps(body, sort_keys=True, default=str).encode()).hexdigest()[:6]
     return f"{kind}-{when.strftime('%Y%m%dT%H%M%SZ')}-{digest}", when.strftime("%Y-%m-%dT%H:%M:%SZ")
 

@@ -117,6 +117,7 @@ class Cause(StrEnum):
     DISTANCE_SENSOR = "distance_sensor"  # the distance sensors could not be read, or one is stuck
     REGISTRATION = "registration"  # a rescan of a re-clamped part did not register to the job's plan
     RECIPE_MISMATCH = "recipe_mismatch"  # a laser parameter read back other than written: no arming
+    INSPECTION = "inspection"  # the part could not be judged after a pass: the operator looks first
     INTERNAL_ERROR = "internal_error"  # a bug caught and made safe: always an abort
 
 
@@ -166,6 +167,7 @@ DEFAULT_REACTIONS: dict[Cause, Reaction] = {
     Cause.DISTANCE_SENSOR: Reaction.HOLD,
     Cause.REGISTRATION: Reaction.HOLD,
     Cause.RECIPE_MISMATCH: Reaction.ABORT,
+    Cause.INSPECTION: Reaction.HOLD,
 }
 """What a trip does unless the config says otherwise; internal errors always abort."""
 
@@ -190,6 +192,7 @@ class Phase(StrEnum):
     REGISTER = "register"  # a re-clamped part rescanned and registered to the job's plan
     DECISIONS = "decisions"  # tiles in doubt wait for the operator
     TILES = "tiles"
+    INSPECT = "inspect"  # after a pass over a coating layer: rescan, judge what is left, plan the rework
     CALIBRATE = "calibrate"  # a calibration run solves what it captured
     COMPLETE = "complete"
     REJECTED = "rejected"
@@ -256,6 +259,8 @@ class Event(StrEnum):
     FAULT = "fault"
     STANDOFF = "standoff"  # a tile's measured standoff and tilt, and what was done about them
     CALIBRATION = "calibration"  # a calibration run's poses, captures and result
+    RECIPE = "recipe"  # a layer's laser recipe written to the source and the scan head, and read back
+    INSPECTION = "inspection"  # what an inspection after a pass found, and the rework it planned
     NOTE = "note"
     ERROR = "error"
     STOP = "stop"

@@ -23,8 +23,8 @@ an extra pass over a few texels costs seconds). A colour far from every referenc
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 import numpy as np
 import shapely

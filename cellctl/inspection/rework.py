@@ -8,8 +8,9 @@ from __future__ import annotations
 import hashlib
 import json
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 import shapely
@@ -327,20 +328,30 @@ def fit_vertices(plan: Plan, limit: int, step: float) -> Plan:
 
 def rework_plan(surface, residue: ResidueMap, params: PlanParams, *, follows: dict[str, Any], layer: str,
                 layer_index: int, pass_: int, recipe: str | None = None, reach: ReachCheck | None = None,
-                trim: bool = True, max_vertices: int = DEFAULT_MAX_VERTICES, seam_overlap: float | None = None) -> Plan | None:
-    """Tiles over ``residue.rework`` for pass ``pass_`` of ``layer``; None when there is nothing to plan."""
+                trim: bool = True, max_vertices: int = DEFAULT_MAX_VERTICES, seam_overlap: float | None = None,
+                keepouts: Sequence = ()) -> Plan | None:
+    """Tiles over ``residue.rework`` for pass ``pass_`` of ``layer``; None when there is nothing to plan.
+    ``keepouts``: the fired plan's keep-out zones (``PlanKeepOut``): paint left in one is left there."""
     if residue.rework.is_empty or residue.rework_area <= 0:
         return None
-    region = replace(surface, domain=residue.rework)
+    from cellctl.planning.keepout import zones_of_plan
+
+    zones = zones_of_plan(keepouts, surface) if keepouts else []
+    rework = residue.rework
+    if zones:
+        rework = rework.difference(shapely.union_all([z.grown for z in zones]))
+        if rework.is_empty or rework.area <= 0:
+            return None
+    region = replace(surface, domain=rework)
     try:
         # the margin band is the rework's edge margin; at the part's own edge the region already runs
         # params.edge_margin past the outline (inspect_pass grows the part by it)
-        plan = plan_surface(region, replace(params, passes=1, edge_margin=0.0), reach)
+        plan = plan_surface(region, replace(params, passes=1, edge_margin=0.0), reach, keepouts=zones)
     except PlanError:
         return None
     if trim:
         seam = params.overlap if seam_overlap is None else min(seam_overlap, params.overlap)
-        plan = trim_overlaps(plan, surface, residue.classification.grid, residue.rework, seam)
+        plan = trim_overlaps(plan, surface, residue.classification.grid, rework, seam)
     plan = fit_vertices(plan, max_vertices, residue.classification.grid.step)
     prefix = f"L{layer_index}P{pass_}."
     tiles = tuple(replace(t, id=prefix + t.id) for t in plan.tiles)
@@ -371,7 +382,7 @@ def inspect_pass(surface, captures: Sequence[Capture], refs: References, layer: 
                  plan_params: PlanParams, *, pass_: int, follows: dict[str, Any], before: Sequence[Capture] = (),
                  domain=None, reach: ReachCheck | None = None, recipe: str | None = None,
                  grid: TexelGrid | None = None, before_obs: "Observation | Calibration | None" = None,
-                 max_vertices: int = DEFAULT_MAX_VERTICES) -> PassResult:
+                 max_vertices: int = DEFAULT_MAX_VERTICES, keepouts: Sequence = ()) -> PassResult:
     """Judge the part after pass ``pass_`` (0: before the layer's first pass, which is then planned
     over what is left of it) of layer ``layer`` and plan the next pass, if one is due.
 
@@ -395,7 +406,8 @@ def inspect_pass(surface, captures: Sequence[Capture], refs: References, layer: 
     final = res.residue_area <= 0 or pass_ > params.max_rework_passes
     if not final:
         plan = rework_plan(part, res, plan_params, follows=follows, layer=name, layer_index=layer, pass_=pass_ + 1,
-                           recipe=recipe, reach=reach, max_vertices=max_vertices, seam_overlap=params.seam_overlap)
+                           recipe=recipe, reach=reach, max_vertices=max_vertices, seam_overlap=params.seam_overlap,
+                           keepouts=keepouts)
         final = plan is None
     t3 = time.perf_counter()
     # cpu: the processor time this took, whatever else the machine was doing meanwhile

@@ -32,7 +32,7 @@ def check_plan(plan: Plan, *, focal_length: float, depth_of_field: float, max_ti
         raise PlanError(f"{source}: planned for a depth of field of {plan.depth_of_field * 1000:.2f} mm, more than "
                         f"this cell's laser.depth_of_field {depth_of_field * 1000:.2f} mm")
     lo, hi = np.asarray(workspace_min, dtype=float), np.asarray(workspace_max, dtype=float)
-    for number, t in enumerate(plan.tiles, start=1):
+    for number, t in plan.numbered():
         where = f"{source}: tile #{number} ({t.id}, pass {t.pass_})"
         if t.size > max_tile + 1e-9:
             raise PlanError(f"{where}: {t.size * 1000:.1f} mm square, larger than the scan head's field "
@@ -43,7 +43,7 @@ def check_plan(plan: Plan, *, focal_length: float, depth_of_field: float, max_ti
                             "(limits.workspace_min/max)")
     if reach is not None:
         asked: set[tuple[float, ...]] = set()
-        for number, t in enumerate(plan.tiles, start=1):
+        for number, t in plan.numbered():
             if tuple(t.pose) in asked:
                 continue  # the same pose in a later pass: asked once
             asked.add(tuple(t.pose))

@@ -3,8 +3,9 @@ sequence `cellctl plan` and the daemon's planner worker both run."""
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any, Sequence
+from typing import Any
 
 from cellctl.planning import keepout, plausibility
 from cellctl.planning.plan import Plan

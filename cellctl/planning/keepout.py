@@ -18,9 +18,10 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 import shapely
@@ -240,6 +241,23 @@ def cast_zones(zones: Sequence[KeepOut], surface, captures: Sequence, margin: fl
         # margin in (u, v) is at least the margin along the surface (the surface is never shorter)
         out.append(SurfaceZone(z, poly, poly.buffer(margin, join_style="round") if margin > 0 else poly, margin))
     return tuple(out)
+
+
+def zones_of_plan(plan_keepouts: Sequence, surface) -> list[SurfaceZone]:
+    """A plan's keep-out zones (``PlanKeepOut``, as the plan recorded them in the base frame) back on
+    ``surface``: what a later plan of the same part (a rework) must keep out of too."""
+    out = []
+    for k in plan_keepouts:
+        source = dict(k.source)
+        drawn = parse_keepouts([source], "plan.keepouts")[0]
+        grown = [Polygon(project_to_surface(surface, np.asarray(r, dtype=float))) for r in k.grown if len(r) >= 3]
+        ring = Polygon(project_to_surface(surface, np.asarray(k.ring, dtype=float))) if len(k.ring) >= 3 else None
+        geom = shapely.union_all([g if g.is_valid else shapely.make_valid(g) for g in grown]) if grown else ring
+        if geom is None or geom.is_empty:
+            continue
+        out.append(SurfaceZone(KeepOut(k.index, drawn.capture, drawn.pixels, drawn.points, k.name),
+                               ring if ring is not None else geom, geom, k.margin))
+    return out
 
 
 def union(zones: Sequence[SurfaceZone]):

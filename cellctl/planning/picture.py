@@ -66,7 +66,7 @@ def tile_labels(plan: Plan) -> dict[str, str]:
     """Each tile's label: the numbers it runs as, one per pass ("3", or "3/38" with two passes) —
     the numbers the journal, status, events and `decide` use."""
     numbers: dict[str, list[int]] = {}
-    for n, t in enumerate(plan.tiles, start=1):
+    for n, t in plan.numbered():
         numbers.setdefault(t.id, []).append(n)
     return {tid: "/".join(str(n) for n in ns) for tid, ns in numbers.items()}
 

@@ -101,9 +101,26 @@ class Plan:
     def passes(self) -> int:
         return max((t.pass_ for t in self.tiles), default=0)
 
+    @property
+    def first_number(self) -> int:
+        """The number of the first tile: 1, or where a job's later pass (a rework plan) goes on
+        counting after the tiles its earlier passes fired, so a number names one tile in a job."""
+        return int(self.meta.get("first_number", 1))
+
+    def numbered(self) -> list[tuple[int, Tile]]:
+        return list(enumerate(self.tiles, start=self.first_number))
+
+    def tile(self, number: int) -> Tile:
+        """The tile with job number ``number``; IndexError for one this plan does not hold."""
+        i = number - self.first_number
+        if not 0 <= i < len(self.tiles):
+            raise IndexError(f"tile {number} is not in this plan (tiles {self.first_number}.."
+                             f"{self.first_number + len(self.tiles) - 1})")
+        return self.tiles[i]
+
     def to_json(self) -> dict[str, Any]:
         tiles = []
-        for number, t in enumerate(self.tiles, start=1):
+        for number, t in self.numbered():
             d = {
                 "number": number, "id": t.id, "row": t.row, "col": t.col, "pass": t.pass_, "size": _r(t.size),
                 "waypoint": _rl(t.waypoint), "normal": _rl(t.normal, 9), "pose": _rl(t.pose, 9),
@@ -209,15 +226,19 @@ def plan_from_json(data: Any, source: str = "plan.json") -> Plan:
         raise PlanError(f"{source}: tiles must be a list")
     tiles = []
     seen: set[tuple[str, int]] = set()
+    meta_in = data.get("meta", {})
+    first = meta_in.get("first_number", 1) if isinstance(meta_in, dict) else 1
+    if not isinstance(first, int) or isinstance(first, bool) or first < 1:
+        raise PlanError(f"{source}: meta.first_number must be a whole number from 1, got {first!r}")
     for i, t in enumerate(raw_tiles):
         w = f"{source}: tiles[{i}]"
         tid = _need(t, "id", w)
         if not isinstance(tid, str) or not tid:
             raise PlanError(f"{w}.id: must be a non-empty string")
-        number = t.get("number", i + 1)
-        if number != i + 1 or isinstance(number, bool):
-            raise PlanError(f"{w}.number: tiles are numbered 1, 2, ... in execution order; expected {i + 1}, "
-                            f"got {number!r}")
+        number = t.get("number", first + i)
+        if number != first + i or isinstance(number, bool):
+            raise PlanError(f"{w}.number: tiles are numbered {first}, {first + 1}, ... in execution order; "
+                            f"expected {first + i}, got {number!r}")
         pass_ = int(_num(_need(t, "pass", w), f"{w}.pass"))
         if (tid, pass_) in seen:
             raise PlanError(f"{w}: tile {tid!r} appears twice in pass {pass_}")

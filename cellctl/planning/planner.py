@@ -23,8 +23,8 @@ area whose projection along the beam falls in the square (and in its clip polygo
 from __future__ import annotations
 
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
-from typing import Callable, Sequence
 
 import numpy as np
 import shapely
@@ -164,7 +164,8 @@ def _parts(geom) -> list[Polygon]:
         return []
     if isinstance(geom, Polygon):
         return [geom]
-    return [g for g in getattr(geom, "geoms", []) if isinstance(g, Polygon) and not g.is_empty]
+    # collections (what an intersection of thin pieces gives) may hold multipolygons, lines, points
+    return [p for g in getattr(geom, "geoms", []) for p in _parts(g)]
 
 
 def _spread(lo: float, hi: float, size: float, pitch: float) -> np.ndarray:
@@ -325,6 +326,8 @@ def keyhole(geom) -> np.ndarray:
     zero-width bridges, so a scan head that takes one polygon still leaves the holes out."""
     parts = [shapely.geometry.polygon.orient(p, 1.0) for p in _parts(geom)]
     parts.sort(key=lambda p: -p.area)
+    if not parts:  # nothing with an area: no raster
+        return np.zeros((0, 2))
     ring = np.asarray(parts[0].exterior.coords)[:-1]
     extra = [np.asarray(h.coords)[:-1] for h in parts[0].interiors]
     for p in parts[1:]:
@@ -593,6 +596,8 @@ def _exact_tiles(cells: partition.Cells, idx: np.ndarray, fit: partition.RegionF
             t.part, t.clip, t.on_part = squares[j], None, float(area[j])
             t.raster_area = float(size[j]) ** 2
         else:
+            if rings[j] is None or len(rings[j]) < 3 or area[j] <= 0:
+                continue  # a sliver with no area left to raster
             t.part, t.clip, t.on_part = raster[j], rings[j], float(area[j])
             t.raster_area = float(area[j])
         out.append(t)

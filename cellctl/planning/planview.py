@@ -8,7 +8,8 @@ it to the browser as is and the quality record draws it without matplotlib.
 
 from __future__ import annotations
 
-from typing import Any, Sequence
+from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 
@@ -91,7 +92,7 @@ def plan_view(plan: dict[str, Any]) -> dict[str, Any]:
                 entry[k] = t[k]
         out_tiles.append(entry)
     z = float(origin[2])
-    rings = lambda key: [proj(r) for r in (_points(x, z) for x in plan.get(key, []) or []) if r is not None]  # noqa: E731
+    rings = lambda key: [proj(r) for r in (_points(x, z) for x in plan.get(key, []) or []) if r is not None]
     rejected = [{"id": r.get("id"), "reason": r.get("reason", ""), "at": proj(np.asarray(r["waypoint"], dtype=float))[0]}
                 for r in plan.get("rejected", []) or [] if isinstance(r, dict) and _is_point(r.get("waypoint"))]
     keepouts = []

@@ -13,7 +13,7 @@ A commissioning engineer's checks, each refusal one line naming the capture or t
 
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 import shapely

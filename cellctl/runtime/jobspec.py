@@ -30,6 +30,9 @@ class JobSpec(BaseModel):
     prompts: tuple[Annotated[list[Pixel], Field(min_length=2, max_length=2)], ...] | None = Field(
         None, max_length=64, description="one [u, v] prompt pixel per capture; default the config's prompt")
     plan: Path | None = Field(None, description="a plan.json to execute instead of scanning and planning")
+    stack: Annotated[str, Field(pattern=r"^[A-Za-z0-9_.-]{1,64}$")] | None = Field(
+        None, description="the coating stack to strip, layer by layer, each with its recipe and an inspection "
+        "after every pass (docs/inspection.md); default the config's process.stack")
     # the part's quality record (cellctl/quality): which work order, which part, what the operator noted
     work_order: Text100 | None = None
     part_serial: Text100 | None = None
@@ -58,7 +61,7 @@ class JobSpec(BaseModel):
     def _one_source(self) -> JobSpec:
         if self.plan is not None and self.captures:
             raise ValueError("give either captures or a plan, not both")
-        if self.kind != JobKind.STRIP and (self.plan is not None or self.captures or self.keepouts):
+        if self.kind != JobKind.STRIP and (self.plan is not None or self.captures or self.keepouts or self.stack):
             raise ValueError(f"a {self.kind} job takes no captures, plan or keepouts: it plans its own run")
         if self.plan is not None and self.keepouts:
             raise ValueError("keepouts are planned around: a plan file has its own (plan it with cellctl plan --keepout)")

@@ -264,23 +264,26 @@ class Journal:
             durable=True,
         )
 
-    def store_plan(self, job_id: str, plan: dict[str, Any], tiles: list[tuple[str, int]]) -> None:
-        """Keep the plan and one 'planned' row per (tile id, pass), in execution order, numbered from 1:
-        the tile number (``seq``) the plan picture, status, events and `decide` all use. The history
-        entry carries the stored plan's SHA-256, so the chain covers the plan too."""
+    def store_plan(self, job_id: str, plan: dict[str, Any], tiles: list[tuple[str, int]], first: int = 1) -> None:
+        """Keep the plan and one 'planned' row per (tile id, pass), in execution order, numbered from
+        ``first``: the tile number (``seq``) the plan picture, status, events and `decide` all use.
+        A job's first plan is numbered from 1; a later pass's plan (a rework) from after the tiles
+        the job already has, which stay as they are. The history entry carries the stored plan's
+        SHA-256, so the chain covers the plan too."""
         now = time.time()
         plan_text = json.dumps(plan)
         statements: list[Any] = [
             ("UPDATE jobs SET plan=?, updated=? WHERE id=?", (plan_text, now, job_id)),
-            ("DELETE FROM tiles WHERE job_id=?", (job_id,)),
+            ("DELETE FROM tiles WHERE job_id=? AND seq>=?", (job_id, first)),
         ]
         statements += [
             ("INSERT INTO tiles (job_id, seq, tile_id, pass, state, updated) VALUES (?,?,?,?,?,?)",
              (job_id, seq, tile_id, pass_, "planned", now))
-            for seq, (tile_id, pass_) in enumerate(tiles, start=1)
+            for seq, (tile_id, pass_) in enumerate(tiles, start=first)
         ]
-        statements.append(_event_sql(job_id, now, "plan", f"plan stored: {len(tiles)} tiles",
-                                     {"plan_sha256": hashlib.sha256(plan_text.encode()).hexdigest()}))
+        what = f"plan stored: {len(tiles)} tiles" + (f" (#{first}..#{first + len(tiles) - 1})" if first > 1 else "")
+        statements.append(_event_sql(job_id, now, "plan", what,
+                                     {"plan_sha256": hashlib.sha256(plan_text.encode()).hexdigest(), "first": first}))
         self._write(statements, durable=True)
 
     def update_plan(self, job_id: str, plan: dict[str, Any], message: str, data: dict[str, Any] | None = None) -> None:

@@ -15,8 +15,9 @@ class TileLedger:
         self.journal = journal
         self.job_id = job_id
 
-    def set(self, number: int, state: TileState, message: str | None = None, durable: bool = False) -> None:
-        self.journal.tile(self.job_id, number, state, message, durable)
+    def set(self, number: int, state: TileState, message: str | None = None, durable: bool = False,
+            data: dict | None = None) -> None:
+        self.journal.tile(self.job_id, number, state, message, durable, data)
 
     def unfire(self, number: int, why: str) -> None:
         """Take back a firing record for a tile the laser was certainly never told to fire."""

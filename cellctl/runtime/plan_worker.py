@@ -55,6 +55,61 @@ class ReregisterRequest:
 
 
 @dataclass(frozen=True)
+class InspectRequest:
+    """After a pass over layer ``layer`` (``pass_`` 0: before the layer's first pass) of a job's
+    stack: judge the part from ``captures`` and plan the next pass over what is left."""
+
+    captures: list
+    config: Any
+    prompts: list
+    stack: str
+    layer: int
+    pass_: int
+    fired: Any  # the plan the pass fired (its outline is the part's)
+    first_number: int  # where the next plan's tile numbers start in the job
+    out_dir: str
+    title: str
+    surface: Any = None  # the job's surface model; None (after a restart): made again from the captures
+    before: list = ()  # the job's first scan, to learn the part's own shading from
+
+    def run(self) -> dict[str, Any]:
+        from dataclasses import replace
+        from pathlib import Path
+
+        from cellctl.inspection.classify import InspectParams, References
+        from cellctl.inspection.picture import draw_residue
+        from cellctl.inspection.rework import inspect_pass, max_clip_vertices, part_domain, plan_digest
+        from cellctl.perception.pipeline import perceive
+        from cellctl.planning.outputs import write_plan_files
+        from cellctl.planning.planner import PlanParams
+
+        t0 = time.perf_counter()
+        config = self.config
+        surface = self.surface if self.surface is not None else perceive(
+            self.captures, config.perception, self.prompts).surface
+        refs = References.from_stack(config, self.stack)
+        layer = config.stacks[self.stack].layers[self.layer]
+        follows = {"sha256": plan_digest(self.fired), "kind": self.fired.kind,
+                   "layer": self.fired.meta.get("layer", refs.names[0]), "pass": self.fired.meta.get("pass", 1)}
+        result = inspect_pass(surface, self.captures, refs, self.layer, InspectParams.from_config(config),
+                              PlanParams.from_config(config), pass_=self.pass_, follows=follows, before=self.before,
+                              domain=part_domain(self.fired, surface), recipe=layer.recipe,
+                              max_vertices=max_clip_vertices(config), keepouts=self.fired.keepouts)
+        plan = result.plan
+        if plan is not None:
+            plan = replace(plan, meta={**plan.meta, "stack": self.stack, "layer": layer.name, "layer_index": self.layer,
+                                       "pass": self.pass_ + 1, "recipe": layer.recipe,
+                                       "first_number": self.first_number})
+        out = Path(self.out_dir)
+        out.mkdir(parents=True, exist_ok=True)
+        files = {"residue": str(draw_residue(result.residue, out / "residue.png", plan, self.fired))}
+        if plan is not None:
+            files.update({k: str(v) for k, v in write_plan_files(plan, out, config, title=self.title).items()})
+        return {"plan": plan, "summary": result.summary(), "final": result.final, "files": files,
+                "surface": surface, "seconds": time.perf_counter() - t0}
+
+
+@dataclass(frozen=True)
 class PlanResult:
     plan: Any  # cellctl.planning.plan.Plan
     surface: Any  # cellctl.perception.surface.Surface
@@ -80,7 +135,7 @@ def _serve(conn, log_args: dict) -> None:
     import scipy.ndimage  # noqa: F401  (the gap search labels with it)
 
     import cellctl.perception.pipeline
-    import cellctl.planning.outputs  # noqa: F401
+    import cellctl.planning.outputs
     import cellctl.planning.planner  # noqa: F401
 
     log.configure(log_args["level"], "json" if log_args["fmt"] == "auto" else log_args["fmt"],
@@ -98,7 +153,7 @@ def _serve(conn, log_args: dict) -> None:
         if req is None:
             return
         try:
-            conn.send(("ok", req.run() if isinstance(req, ReregisterRequest) else plan_job(req)))
+            conn.send(("ok", req.run() if isinstance(req, (ReregisterRequest, InspectRequest)) else plan_job(req)))
         except CellError as exc:
             conn.send(("refused", exc))
         except Exception as exc:  # report, never die silently: the daemon decides
@@ -128,7 +183,7 @@ class PlanWorker:
                 child.close()
                 self._conn = parent
 
-    def run(self, req: PlanRequest | ReregisterRequest, keep_going: Callable[[], bool], timeout: float = 600.0) -> Any:
+    def run(self, req: PlanRequest | ReregisterRequest | InspectRequest, keep_going: Callable[[], bool], timeout: float = 600.0) -> Any:
         """Plan in the worker; ``keep_going`` is polled, and a False kills the worker."""
         self.start()
         conn = self._conn

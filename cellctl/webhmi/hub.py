@@ -14,7 +14,8 @@ from __future__ import annotations
 import json
 import threading
 import time
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 from cellctl.planning.planview import plan_view
 from cellctl.runtime import log

@@ -6,9 +6,10 @@ from __future__ import annotations
 import hashlib
 import json
 import platform
+from collections.abc import Callable
 from functools import lru_cache
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 from cellctl.runtime.config import LoadedConfig
 from cellctl.runtime.journal import Journal, JournalError

@@ -21,6 +21,7 @@ from cellctl.runtime.ledger import TileLedger
 from cellctl.runtime.supervisor.calibrate import CalibrationRuns
 from cellctl.runtime.supervisor.context import CellContext
 from cellctl.runtime.supervisor.devices import quiet
+from cellctl.runtime.supervisor.layers import LayerSteps
 from cellctl.runtime.supervisor.reporting import Fault, Interrupted
 
 _log = structlog.get_logger(__name__)
@@ -49,6 +50,11 @@ class JobRun:
     fired_poses: dict[int, tuple] = field(default_factory=dict)  # tile number -> the pose it fired from
     result: dict | None = None  # what a calibration run wrote
     reregister: bool = False  # rescan before the next tile and move the remaining tiles with the part
+    stack: str | None = None  # the coating stack stripped layer by layer (layers.py); None: one recipe-less pass
+    recipe: Any = None  # the LaserRecipe the devices hold and read back for the tiles now firing
+    readback: dict | None = None  # what the source and the scan head read back of it
+    first_scan: list | None = None  # the first scan's captures: the inspection learns the part's shading from them
+    passes: list[dict] = field(default_factory=list)  # per layer and pass: recipe, tiles, what was left after it
     phase: Phase = Phase.LOADED
     phase_times: dict[str, float] = field(default_factory=dict)
     started: float | None = None
@@ -68,6 +74,7 @@ class JobRunner:
         self._resolve = resolve
         self.job: JobRun | None = None
         self.calibration = CalibrationRuns(ctx, self, tiles, loaded.base_dir)
+        self.layers = LayerSteps(self)
 
     # --- what the acting states tell the job ------------------------------------------------------------
     def started(self) -> None:
@@ -103,11 +110,12 @@ class JobRunner:
                 raise CommandRefused(f"Load refused: capture {c!r} does not exist", Refusal.NOT_FOUND)
         if spec.plan is not None:
             self.check_plan_file(spec.plan, reach=False)
+        stack = self.layers.stack_for(spec) if spec.kind == JobKind.STRIP else None
         journal = self.ctx.journal
         if self.job is not None and self.job.phase not in ENDED_PHASES:
             journal.set_status(self.job.id, JobStatus.STOPPED, f"job replaced by a new job {spec.name!r}")
         job_id = journal.create_job(self.ctx.config.cell.id, spec.name, spec.to_dict())
-        self.job = JobRun(job_id, spec, TileLedger(journal, job_id), keepouts=list(spec.keepouts))
+        self.job = JobRun(job_id, spec, TileLedger(journal, job_id), keepouts=list(spec.keepouts), stack=stack)
         self.ctx.emit("event", {"kind": Event.JOB, "job": job_id, "message": f"job {spec.name!r} loaded"})
         return f"job {job_id} loaded"
 
@@ -125,12 +133,20 @@ class JobRunner:
         if spec.kind != JobKind.STRIP:  # its captures and approval were for a cell that has since restarted
             journal.set_status(job_id, JobStatus.STOPPED, f"{spec.kind} run not resumed after a restart: start it again")
             return False
-        run = JobRun(rec.id, spec, TileLedger(journal, job_id), keepouts=list(spec.keepouts))
+        try:
+            stack = self.layers.stack_for(spec)
+        except CommandRefused as exc:  # the config lost the job's stack since: the job cannot go on as it was
+            journal.set_status(job_id, JobStatus.STOPPED, f"not resumed: {str(exc).removeprefix('Load refused: ')}")
+            return False
+        run = JobRun(rec.id, spec, TileLedger(journal, job_id), keepouts=list(spec.keepouts), stack=stack)
         if rec.plan:
             run.plan = plan_from_json(rec.plan, f"journal {job_id}")
+            first = run.plan.first_number  # a later pass's plan: the earlier passes' tiles say nothing of it
             run.approved = rec.status in (JobStatus.RUNNING, JobStatus.HELD, JobStatus.SUSPENDED) or any(
-                t.state != TileState.PLANNED for t in run.ledger.tiles())
+                t.state != TileState.PLANNED for t in run.ledger.tiles() if t.seq >= first)
             run.phase = Phase.TILES if run.approved else Phase.APPROVAL
+        if stack is not None:
+            run.passes = self.layers.passes_from_journal(run)
         self.job = run
         journal.event(job_id, Event.JOB, f"job reopened ({len(doubt)} tile(s) in doubt)", {"in_doubt": doubt},
                       durable=True)
@@ -192,19 +208,25 @@ class JobRunner:
                 self.timed(Phase.PLAN, self._load_plan_file)
             else:
                 job.captures = self.timed(Phase.SCAN, self._scan)
+                job.first_scan = list(job.captures)
                 self.timed(Phase.PLAN, lambda: self._plan(job.captures))
         while not job.approved:
-            self.timed(Phase.APPROVAL, self._await_approval)
+            self.timed(Phase.APPROVAL, self.await_approval)
             if job.replan and not job.approved:  # an operator's edit: plan again, from the same captures
                 _log.info("planning again", job=job.id, why=job.replan)
                 job.replan = None
                 if job.captures is None:  # reopened after a restart: the captures are gone
                     job.captures = self.timed(Phase.SCAN, self._scan)
                 self.timed(Phase.PLAN, lambda: self._plan(job.captures))
-        reregister = lambda: self.timed(Phase.REGISTER, self._reregister)  # noqa: E731
+        reregister = lambda: self.timed(Phase.REGISTER, self._reregister)
         if job.reregister:
             reregister()
+        if job.stack is not None:
+            self.layers.write_recipe(job)
         self.timed(Phase.TILES, lambda: self.tiles.run(job, job.ledger, self._tile_done, reregister=reregister))
+        while job.stack is not None and self.layers.next_pass(job):  # inspect, rework, next layer
+            self.layers.write_recipe(job)
+            self.timed(Phase.TILES, lambda: self.tiles.run(job, job.ledger, self._tile_done, reregister=reregister))
         self._checkpoint()
         self.ctx.machine.state_complete(State.EXECUTE)
 
@@ -251,7 +273,7 @@ class JobRunner:
         # the operator approves it on its picture, numbered as the journal will number its tiles
         files = write_plan_files(plan, self.job_dir(), self.ctx.config,
                                  title=f"Plan file {Path(job.spec.plan).name} for job {job.spec.name} ({job.id})")
-        self._store_plan(plan, {"source": str(self._resolve(job.spec.plan)), **{k: str(v) for k, v in files.items()}})
+        self.store_plan(plan, {"source": str(self._resolve(job.spec.plan)), **{k: str(v) for k, v in files.items()}})
 
     def refuse(self, why: str) -> None:
         job = self.job
@@ -265,7 +287,7 @@ class JobRunner:
         quiet(self.ctx.machine.command, Command.STOP)
         raise Interrupted("plan refused")
 
-    def _store_plan(self, plan: Plan, files: dict[str, str]) -> None:
+    def store_plan(self, plan: Plan, files: dict[str, str]) -> None:
         job = self.job
         assert job is not None
         if job.plan is not None:
@@ -273,7 +295,7 @@ class JobRunner:
         plan = replace(plan, meta={**plan.meta, "revision": job.revision})
         job.plan = plan
         job.plan_files = files
-        self.ctx.journal.store_plan(job.id, plan.to_json(), [(t.id, t.pass_) for t in plan.tiles])
+        self.ctx.journal.store_plan(job.id, plan.to_json(), [(t.id, t.pass_) for t in plan.tiles], plan.first_number)
         self.set_status(JobStatus.AWAITING_APPROVAL)
         self.ctx.emit("plan", {"job": job.id, "plan": plan.to_json(), "files": job.plan_files})
 
@@ -291,6 +313,12 @@ class JobRunner:
             from cellctl.perception.sources import load_captures
 
             return load_captures([str(self._resolve(c)) for c in job.spec.captures])
+        return self.scan_views()
+
+    def scan_views(self) -> list:
+        """A capture from each of the cell's camera views (the first scan, and each inspection)."""
+        job = self.job
+        assert job is not None
         config = self.ctx.config
         cam = config.camera
         T_flange_camera, T_flange_laser = config.T_flange_camera, config.T_flange_laser
@@ -345,7 +373,7 @@ class JobRunner:
         except (PlanError, CaptureError) as exc:
             self.refuse(str(exc))
         job.surface = result.surface
-        self._store_plan(plan, result.files)
+        self.store_plan(plan, result.files)
         _log.info("plan stored", job=job.id, tiles=len(plan.tiles), seconds=round(result.seconds, 2))
 
     # --- what a calibration run asks of the job ------------------------------------------------------------
@@ -371,13 +399,13 @@ class JobRunner:
         assert job is not None
         files = write_plan_files(plan, self.job_dir(), self.ctx.config, title=f"{summary} ({job.id})")
         job.run = {"kind": "laser", "marks": len(plan.tiles)}
-        self._store_plan(plan, {k: str(v) for k, v in files.items()})
+        self.store_plan(plan, {k: str(v) for k, v in files.items()})
         self.ctx.journal.event(job.id, Event.CALIBRATION, f"{summary}: waiting for approval",
                                {"marks": [t.id for t in plan.tiles]}, durable=True)
 
     def await_approval_of_run(self, job: JobRun) -> None:
         if not job.approved:
-            self.timed(Phase.APPROVAL, self._await_approval)
+            self.timed(Phase.APPROVAL, self.await_approval)
 
     def ask_reregister(self, operator: str) -> str:
         job = self.job
@@ -405,7 +433,7 @@ class JobRunner:
         prompts = list(job.spec.prompts) if job.spec.prompts else [self.ctx.config.camera.prompt] * len(captures)
         req = ReregisterRequest(captures=list(captures), config=self.ctx.config, prompts=prompts, plan=job.plan, done=done)
         machine, shutdown = self.ctx.machine, self.ctx.shutdown
-        going = lambda: not shutdown.is_set() and machine.state not in (  # noqa: E731
+        going = lambda: not shutdown.is_set() and machine.state not in (
             State.STOPPING, State.STOPPED, State.ABORTING, State.ABORTED)
         try:
             moved, reg, surface = self.planner.run(req, going)
@@ -413,7 +441,7 @@ class JobRunner:
             raise Interrupted("re-registration interrupted") from None
         except CellError as exc:
             raise Fault(Cause.REGISTRATION, str(exc)) from None
-        for number, t in enumerate(moved.tiles, start=1):
+        for number, t in moved.numbered():
             if (t.id, t.pass_) in done:
                 continue
             why = self.ctx.devices.robot.check_reachable(t.pose)
@@ -431,7 +459,7 @@ class JobRunner:
         assert self.job is not None
         return self.out_dir if self.flat_out else self.out_dir / self.job.id
 
-    def _await_approval(self) -> None:
+    def await_approval(self) -> None:
         job = self.job
         assert job is not None
         if self.ctx.config.plan.approval == "auto":
@@ -482,19 +510,20 @@ class JobRunner:
         from cellctl.planning.planner import PlanParams, drop_tiles
 
         job = self._editable("Exclude", revision)
-        tiles = job.plan.tiles
-        bad = [n for n in numbers if not 1 <= n <= len(tiles)]
+        tiles, first = job.plan.tiles, job.plan.first_number
+        bad = [n for n in numbers if not first <= n < first + len(tiles)]
         if bad:
-            raise CommandRefused(f"Exclude refused: the plan has no tile #{bad[0]} (#1..#{len(tiles)})", Refusal.NOT_FOUND)
-        ids = {tiles[n - 1].id for n in numbers}
+            raise CommandRefused(f"Exclude refused: the plan has no tile #{bad[0]} (#{first}..#{first + len(tiles) - 1})",
+                                 Refusal.NOT_FOUND)
+        ids = {job.plan.tile(n).id for n in numbers}
         if ids == {t.id for t in tiles}:
             raise CommandRefused("Exclude refused: that would leave no tile (reject the plan instead)", Refusal.INVALID)
         plan = drop_tiles(job.plan, job.surface, PlanParams.from_config(self.ctx.config),
                           {i: f"excluded by {operator}" for i in ids})
         files = write_plan_files(plan, self.job_dir(), self.ctx.config,
                                  title=f"Plan for job {job.spec.name} ({job.id}), revision {job.revision + 1}")
-        self._store_plan(plan, {**job.plan_files, **{k: str(v) for k, v in files.items()}})
-        labels = ", ".join(f"#{n} ({tiles[n - 1].id})" for n in sorted(set(numbers)))
+        self.store_plan(plan, {**job.plan_files, **{k: str(v) for k, v in files.items()}})
+        labels = ", ".join(f"#{n} ({job.plan.tile(n).id})" for n in sorted(set(numbers)))
         self.ctx.journal.event(job.id, Event.PLAN_EDIT, f"{operator}: tiles {labels} excluded; plan revision {job.revision}",
                                {"operator": operator, "excluded": sorted(ids), "revision": job.revision}, durable=True)
         return f"{len(ids)} tile(s) excluded: plan revision {job.revision}, {len(plan.tiles)} tiles to fire"
@@ -542,11 +571,17 @@ class JobRunner:
         recent = job.tile_seconds[-50:]
         laser = self.ctx.config.laser
         per_tile = float(np.median(recent)) if recent else self.ctx.clock.real(laser.tile_time + 0.5)
-        return {
+        out = {
             "job": job.id, "name": job.spec.name, "phase": job.phase, "state": state.label,
             "tile": done, "tiles": total, "in_doubt": counts.get(TileState.IN_DOUBT, 0), "counts": counts,
             "eta_s": round((total - done) * per_tile, 1),
         }
+        if job.stack is not None:  # which layer, which pass over it (1: the first; more: rework)
+            k, p = self.layers.position(job.plan)
+            names = self.layers.layer_names(job.stack)
+            out.update({"stack": job.stack, "layer": names[min(k, len(names) - 1)], "layer_index": k,
+                        "layers": len(names), "pass": p, "recipe": job.recipe.id if job.recipe is not None else None})
+        return out
 
     def report(self, faults: list[dict] | None = None) -> dict:
         job = self.job
@@ -560,4 +595,19 @@ class JobRunner:
             "faults": [r.public() for r in self.ctx.safety.records] if faults is None else faults,
             "plan_metrics": job.plan.metrics if job.plan else None,
             "plan_files": job.plan_files,
+            **({"stack": job.stack, "layers": self._layer_report(job)} if job.stack is not None else {}),
         }
+
+    def _layer_report(self, job: JobRun) -> list[dict]:
+        """Per layer: its passes (recipe, tiles, area rastered, what was left after each) and the
+        residue at the end, which the last pass's inspection mapped (residue.png beside it)."""
+        out: dict[str, dict] = {}
+        for rec in job.passes:
+            layer = out.setdefault(rec["layer"], {"layer": rec["layer"], "passes": []})
+            keep = ("pass", "recipe", "tiles", "rastered_area_m2", "inspected", "residue_area_m2", "residue_fraction",
+                    "residue_regions", "rework_area_m2", "final", "rework", "files")
+            layer["passes"].append({k: rec[k] for k in keep if k in rec})
+            if rec.get("final") or not rec.get("inspected", True):
+                layer["left_m2"] = rec.get("residue_area_m2")
+                layer["residue_map"] = (rec.get("files") or {}).get("residue")
+        return list(out.values())

@@ -48,10 +48,10 @@ class StandoffStep:
         geom, config = self.geometry, self.ctx.config
         surface = getattr(job, "surface", None)
         if surface is not None:  # the job's own model, while it is in memory
-            expected = lambda T: expected_on_surface(surface, geom, T)  # noqa: E731
+            expected = lambda T: expected_on_surface(surface, geom, T)
         else:  # after a restart or from a plan file: the tile's neighbourhood from the plan alone
             local = local_surface(job.plan, tile)
-            expected = lambda T: expected_on_local(local, geom, T)  # noqa: E731
+            expected = lambda T: expected_on_local(local, geom, T)
         touch_up = config.limits.touch_up
         return self._watch.check(tile.id, tile.pose, job.plan.focal_length + tile.focus_offset, actual_pose,
                                  config.T_flange_laser, reading.distances, expected, touch_up.standoff, touch_up.angle)

@@ -52,15 +52,14 @@ class TileExecutor:
         self._checkpoint()
         safety = self.ctx.safety
         safety.set_permit(True)
-        tiles = job.plan.tiles
+        first = job.plan.first_number  # a later pass's plan: the job's earlier tiles are finished
         for rec in ledger.tiles():
-            if rec.state in FINISHED_TILE_STATES:
+            if rec.state in FINISHED_TILE_STATES or rec.seq < first:
                 continue
             while True:
                 self._checkpoint()
                 if reregister is not None and job.reregister:  # asked while held: the part moved
                     reregister()
-                    tiles = job.plan.tiles
                 if not safety.permit:
                     safety.set_permit(True)
                 state = ledger.state(rec.seq)
@@ -75,7 +74,7 @@ class TileExecutor:
                     self.await_decisions(job, ledger)
                     continue
                 t0 = time.perf_counter()
-                if self.execute(job, ledger, rec.seq, tiles[rec.seq - 1]):
+                if self.execute(job, ledger, rec.seq, job.plan.tile(rec.seq)):
                     on_done(time.perf_counter() - t0)
                     break
         self.current = None
@@ -109,8 +108,10 @@ class TileExecutor:
             checked = self.standoff.enabled and self._with_standoff
             pose = self._standoff(job, ledger, number, tile) if checked else tile.pose
             ledger.set(number, T.SETTLED)
-            d.laser.load_pattern(tile.pattern())
-            d.laser_source.set_power(tile.power if tile.power is not None else ctx.config.laser.power)
+            recipe = job.recipe  # the layer's, written and read back before its tiles (layers.py)
+            d.laser.load_pattern(tile.pattern(passes=recipe.passes if recipe is not None else 1))
+            power = tile.power if tile.power is not None else recipe.power if recipe is not None else ctx.config.laser.power
+            d.laser_source.set_power(power)
             blocked = self.gate(pose)  # reads devices: a lost link raises here
         except BaseException:
             quiet(ledger.set, number, T.PLANNED)
@@ -119,7 +120,8 @@ class TileExecutor:
             ledger.set(number, T.PLANNED)
             return self._gate_closed(*blocked, pose)
         gate_t = time.monotonic()
-        ledger.set(number, T.FIRING, f"tile #{number} ({tile.id}) firing")  # durable, before arming
+        firing = {"recipe_id": job.recipe.id, "readback": job.readback} if job.recipe is not None else None
+        ledger.set(number, T.FIRING, f"tile #{number} ({tile.id}) firing", data=firing)  # durable, before arming
         fired = False
         try:
             with safety.emission_lock:
