@@ -203,8 +203,8 @@ def bench_overhead(n_tiles: int, rate: float, out: Path) -> dict:
     from cellctl.supervisor import Devices
     from drivers.registry import DriverContext
 
-    ctx = DriverContext(loaded.config, loaded.base_dir, {})
-    d = Devices(ctx)
+    ctx = DriverContext(loaded.base_dir)
+    d = Devices(loaded.config, ctx)
     d.connect()
     d.enclosure.write_heartbeat()
     d.enclosure.lock_door(True)

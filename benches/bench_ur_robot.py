@@ -23,7 +23,6 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from cellctl import log as cellctl_log
 from cellctl.config import load_config
-from drivers.registry import DriverContext, open_device
 
 
 def _stats(xs: list[float]) -> tuple[float, float]:
@@ -80,7 +79,9 @@ def main(argv: list[str] | None = None) -> int:
             reach.append(time.perf_counter() - t0)
 
     fake_loaded = load_config(None, ["sim.time_scale=0", 'devices.robot="fake://"'])
-    fake = open_device("robot", DriverContext(fake_loaded.config))
+    from fakes.compose import open_configured
+
+    fake = open_configured("robot", fake_loaded.config)
     fake.connect()
     fstart = fake.read_state().tcp_pose
     run_moves(fake, fstart, 10, args.distance, limits.speed, limits.acceleration)

@@ -24,7 +24,7 @@ from pydantic import (
 )
 
 from cellctl.core import geometry
-from cellctl.core.errors import ConfigError
+from cellctl.core.errors import ConfigError, DeviceUnavailable
 
 
 class Section(BaseModel):
@@ -488,8 +488,65 @@ def load_config(path: str | Path | None = None, overrides: Iterable[str] = ()) -
     p = Path(path) if path is not None else default_config_path()
     raw = apply_overrides(read_toml(p), overrides)
     config = validate(raw, str(p))
-    from drivers import registry  # late: the registry imports this module's types
-
-    registry.validate_driver_options(config, str(p))
+    check_driver_options(config, str(p))
     return LoadedConfig(config, p.resolve(), raw)
+
+
+# --- driver options: the one place config meets the driver registry ------------------------------
+
+
+def driver_options(config: CellConfig) -> dict[str, dict[str, Any]]:
+    """kind -> the options its driver is opened with: the user's ``[driver.<kind>]`` table plus
+    the cell-wide settings that driver's Options declares (``CELL_SETTINGS``), so drivers never
+    see the whole config. A cell-wide setting has one home: the driver table may not repeat it."""
+    from drivers import registry
+
+    out: dict[str, dict[str, Any]] = {}
+    for kind in registry.DEVICE_KINDS:
+        table = dict(config.driver.get(kind, {}))
+        try:
+            cls = registry.driver_class(kind, registry.parse_url(getattr(config.devices, kind)))
+        except DeviceUnavailable:
+            out[kind] = table  # its SDK is missing: reported when the device is opened
+            continue
+        for name, key in registry.cell_settings(cls).items():
+            if name in table:
+                raise ConfigError(f"driver.{kind}.{name}: set for the whole cell by {key}, not in [driver.{kind}]")
+            table[name] = _cell_value(config, key, cls.Options.model_fields[name].annotation)
+        out[kind] = table
+    return out
+
+
+def _cell_value(config: CellConfig, key: str, annotation: Any) -> Any:
+    """The config value at dotted ``key`` as plain data; a section going into a smaller model
+    keeps only that model's fields."""
+    value: Any = config
+    for part in key.split("."):
+        value = getattr(value, part)
+    if isinstance(value, BaseModel):
+        value = value.model_dump()
+        if isinstance(annotation, type) and issubclass(annotation, BaseModel):
+            value = {k: v for k, v in value.items() if k in annotation.model_fields}
+    elif isinstance(value, np.ndarray):
+        value = value.tolist()
+    return value
+
+
+def check_driver_options(config: CellConfig, source: str) -> None:
+    """Validate each chosen driver's options as it will be opened, so `config check` catches them."""
+    from drivers import registry
+
+    try:
+        options = driver_options(config)
+        for kind in registry.DEVICE_KINDS:
+            url = registry.parse_url(getattr(config.devices, kind))
+            try:
+                cls = registry.driver_class(kind, url)
+            except DeviceUnavailable:
+                continue  # reported when the device is opened; the config itself may be fine
+            registry.validate_options(kind, cls, options[kind])
+    except registry.OptionsError as exc:
+        raise ConfigError(f"{source}: {format_error(exc.error)}") from None
+    except ConfigError as exc:
+        raise ConfigError(f"{source}: {exc}") from None
 

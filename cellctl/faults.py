@@ -195,9 +195,9 @@ class FaultRun:
         from drivers.registry import DriverContext
 
         self.out.mkdir(parents=True, exist_ok=True)
-        ctx = DriverContext(self.config, self.loaded.base_dir, {})
-        self.devices = Devices(ctx)
-        self.world = importlib.import_module("fakes.world").SimWorld.of(ctx)
+        ctx = DriverContext(self.loaded.base_dir)
+        self.devices = Devices(self.config, ctx)
+        self.world = importlib.import_module("fakes.world").SimWorld.of(ctx, self.config.sim)
         self.laser = self.devices.laser
         server = WorldServer({k: getattr(self.devices, k) for k in DEVICE_KINDS})
         server.start()

@@ -75,7 +75,7 @@ def start_servers(supervisor: Supervisor) -> list[Any]:
     simulated world, so its real drivers talk to them (`cellctl sim` and `cellctl run`)."""
     if not supervisor.config.sim.servers:
         return []
-    world = importlib.import_module("fakes.world").SimWorld.of(supervisor.ctx)
+    world = importlib.import_module("fakes.world").SimWorld.of(supervisor.ctx, supervisor.config.sim)
     return importlib.import_module("fakes.servers").start_servers(supervisor.config, world)
 
 

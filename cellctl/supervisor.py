@@ -34,8 +34,9 @@ from typing import Any
 import numpy as np
 
 from cellctl import log
-from cellctl.config import LoadedConfig
+from cellctl.config import CellConfig, LoadedConfig, driver_options
 from cellctl.core import geometry
+from cellctl.core.clock import REAL_CLOCK
 from cellctl.core.errors import (
     CaptureError,
     CellError,
@@ -66,15 +67,13 @@ STANDING_DOWN = frozenset({State.HOLDING, State.HELD, State.SUSPENDING, State.SU
 
 
 class Devices:
-    """The cell's devices, opened from the config's driver URLs."""
+    """The cell's devices, opened from the config's driver URLs with their options."""
 
-    def __init__(self, ctx: DriverContext):
+    def __init__(self, config: CellConfig, ctx: DriverContext):
         self.ctx = ctx
-        self.enclosure = open_device("enclosure", ctx)
-        self.laser_source = open_device("laser_source", ctx)
-        self.laser = open_device("laser", ctx)
-        self.robot = open_device("robot", ctx)
-        self.camera = open_device("camera", ctx)
+        options = driver_options(config)
+        for kind in DEVICE_KINDS:
+            setattr(self, kind, open_device(kind, getattr(config.devices, kind), options[kind], ctx))
         self.connected = False
 
     def connect(self) -> None:
@@ -245,8 +244,8 @@ class Supervisor:
         self.out_dir = Path(out_dir) if out_dir else journal.path.parent / "jobs"
         self.flat_out = flat_out
         self.time_scale = time_scale
-        self.ctx = DriverContext(self.config, loaded.base_dir, shared if shared is not None else {})
-        self.devices = devices or Devices(self.ctx)
+        self.ctx = DriverContext(loaded.base_dir, REAL_CLOCK, shared if shared is not None else {})
+        self.devices = devices or Devices(self.config, self.ctx)
         self.machine = PackMLMachine()
         self.machine.add_listener(self._on_state)
         self.monitor = InterlockMonitor(self.devices, self.config.interlocks, lambda: self.machine.state,

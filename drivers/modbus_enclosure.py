@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import threading
 import time
+from typing import ClassVar
 
 import structlog
 from pydantic import Field, model_validator
@@ -61,6 +62,8 @@ class EnclosureOutputs(MapModel):
 
 
 class ModbusEnclosureOptions(LinkOptions):
+    CELL_SETTINGS: ClassVar = {"heartbeat_rate": "interlocks.heartbeat_rate"}
+    heartbeat_rate: float = Field(10.0, gt=0)  # Hz cellctl writes the heartbeat at (interlocks.heartbeat_rate)
     inputs: EnclosureInputs = EnclosureInputs()
     laser_enable: Signal = _di(7)  # what the PLC grants the laser right now (the chain's output)
     outputs: EnclosureOutputs = EnclosureOutputs()
@@ -86,7 +89,7 @@ class ModbusEnclosure:
     def __init__(self, url, options: ModbusEnclosureOptions | None, ctx) -> None:
         self.options = options or ModbusEnclosureOptions()
         self.url = url
-        self.heartbeat_period = 1.0 / ctx.config.interlocks.heartbeat_rate
+        self.heartbeat_period = 1.0 / self.options.heartbeat_rate
         self._signals = {name: getattr(self.options.inputs, name) for name in INTERLOCK_INPUTS}
         self._spans = plan_reads(
             [(s.table, s.address, 1) for s in (*self._signals.values(), self.options.laser_enable)],

@@ -13,13 +13,14 @@ Failure policy, the same for every Modbus device of the cell:
 - while the link is down, calls fail fast with DeviceUnavailable; the first call after the back-off
   (``backoff_min`` doubling up to ``backoff_max``) reconnects, and runs the driver's ``on_connect``
   step (its safe state) before anything else goes out.
+
+The loop thread and the bounded wait are ``drivers.link.LoopExecutor``, the back-off is
+``drivers.link.Reconnect``: the same code as the other drivers' links.
 """
 
 from __future__ import annotations
 
 import asyncio
-import concurrent.futures
-import threading
 import time
 from collections.abc import Awaitable, Callable, Sequence
 from contextlib import suppress
@@ -34,6 +35,7 @@ from cellctl.core.errors import (
     DeviceUnavailable,
     ProtocolError,
 )
+from drivers.link import LoopExecutor, Reconnect
 from drivers.modbus_map import BIT_TABLES, EXCEPTION_NAMES, Image, Span, WordOrder
 from drivers.registry import require
 
@@ -58,20 +60,6 @@ class LinkOptions(BaseModel):
         if self.backoff_min > self.backoff_max:
             raise ValueError(f"backoff_min ({self.backoff_min}) must not exceed backoff_max ({self.backoff_max})")
         return self
-
-
-def run_loop(loop: asyncio.AbstractEventLoop) -> None:
-    """Run ``loop`` in this thread until it is stopped, then cancel what is left and close it."""
-    asyncio.set_event_loop(loop)
-    try:
-        loop.run_forever()
-    finally:
-        tasks = asyncio.all_tasks(loop)
-        for task in tasks:
-            task.cancel()
-        loop.run_until_complete(asyncio.gather(*tasks, return_exceptions=True))
-        loop.run_until_complete(loop.shutdown_asyncgens())
-        loop.close()
 
 
 class ModbusIO:
@@ -158,16 +146,12 @@ class ModbusLink:
         self.device = device
         self._on_connect = on_connect
         self._on_connect_budget = on_connect_budget  # seconds on_connect may take beyond its requests
-        self._lifecycle = threading.Lock()
-        self._loop: asyncio.AbstractEventLoop | None = None
-        self._thread: threading.Thread | None = None
+        self._executor = LoopExecutor(f"modbus-{device}", device)
         # the rest is touched on the loop only, and reset with it
         self._client: Any = None
         self._lost: asyncio.Event | None = None
         self._locks: dict[str, asyncio.Lock] = {}
-        self._backoff = options.backoff_min
-        self._next_attempt = 0.0
-        self._why_down: str | None = None
+        self._reconnect = Reconnect(options.backoff_min, options.backoff_max)
         self.connects = 0  # successful (re)connects, for tests and the journal
         self.errors: Any = None  # pymodbus.exceptions, imported in connect()
 
@@ -177,31 +161,17 @@ class ModbusLink:
         require("pymodbus.client")
         self.errors = require("pymodbus.exceptions")
         self._client_class = pymodbus.client.AsyncModbusTcpClient
-        with self._lifecycle:
-            if self._loop is None:
-                loop = asyncio.new_event_loop()
-                thread = threading.Thread(target=run_loop, args=(loop,), name=f"modbus-{self.device}", daemon=True)
-                thread.start()
-                self._loop, self._thread = loop, thread
+        self._executor.start()
         try:
             budget = self.options.connect_timeout + self.options.timeout * 4 + self._on_connect_budget + 1.0
-            self._submit(self._connect_now(), budget, "connect")
+            self._executor.submit(self._connect_now(), budget, "connect")
         except DeviceError:
             self.close()
             raise
 
     def close(self) -> None:
-        with self._lifecycle:
-            loop, thread = self._loop, self._thread
-            self._loop = self._thread = None
-        if loop is None or thread is None:
-            return
-        with suppress(Exception):
-            asyncio.run_coroutine_threadsafe(self._shutdown(), loop).result(2.0)
-        with suppress(RuntimeError):
-            loop.call_soon_threadsafe(loop.stop)
-        thread.join(5.0)
-        self._client, self._lost, self._locks = None, None, {}  # asyncio objects die with their loop
+        if self._executor.close(self._shutdown):
+            self._client, self._lost, self._locks = None, None, {}  # asyncio objects die with their loop
 
     def lock(self, name: str) -> asyncio.Lock:
         """A lock of this link's loop, for steps that must not interleave (a command handshake)."""
@@ -211,7 +181,7 @@ class ModbusLink:
 
     @property
     def is_open(self) -> bool:
-        return self._loop is not None
+        return self._executor.is_open
 
     def call(
         self, what: str, fn: Callable[[ModbusIO], Awaitable[T]], requests: int = 1, extra: float = 0.0, now: bool = False
@@ -219,31 +189,11 @@ class ModbusLink:
         """Run ``fn`` on the live connection; ``requests`` (and ``extra`` seconds) bound the caller's wait.
         ``now`` reconnects at once if the link is down, back-off or not (for the last step at close)."""
         budget = self.options.connect_timeout + self.options.timeout * (requests + 4) + extra + self._on_connect_budget + 1.0
-        return self._submit(self._run(what, fn, now), budget, what)
-
-    def _submit(self, coro: Awaitable[T], budget: float, what: str) -> T:
-        loop = self._loop
-        if loop is None:
-            if asyncio.iscoroutine(coro):
-                coro.close()
-            raise DeviceUnavailable(f"{what}: not connected (connect() first)", device=self.device)
-        try:
-            future = asyncio.run_coroutine_threadsafe(coro, loop)  # type: ignore[arg-type]
-        except RuntimeError:
-            if asyncio.iscoroutine(coro):
-                coro.close()
-            raise DeviceUnavailable(f"{what}: link closed", device=self.device) from None
-        try:
-            return future.result(budget)
-        except concurrent.futures.TimeoutError:
-            future.cancel()
-            raise DeviceTimeout(f"{what}: no answer within {budget:.2f} s", device=self.device) from None
-        except concurrent.futures.CancelledError:
-            raise DeviceUnavailable(f"{what}: link closed while the call was in flight", device=self.device) from None
+        return self._executor.submit(self._run(what, fn, now), budget, what)
 
     # --- on the loop -----------------------------------------------------------------------------
     async def _connect_now(self) -> None:
-        self._next_attempt = 0.0
+        self._reconnect.try_now()
         await self._ensure("connect")
 
     async def _shutdown(self) -> None:
@@ -258,11 +208,8 @@ class ModbusLink:
 
     def _down(self, why: str) -> None:
         self._drop()
-        if self._why_down is None:
+        if self._reconnect.failed(why):
             _log.warning("modbus link down", device=self.device, host=self.host, port=self.port, why=why)
-        self._why_down = why
-        self._next_attempt = time.monotonic() + self._backoff
-        self._backoff = min(self._backoff * 2, self.options.backoff_max)
 
     async def _ensure(self, what: str) -> ModbusIO:
         async with self.lock("connect"):
@@ -270,10 +217,10 @@ class ModbusLink:
                 return ModbusIO(self, self._client)
             if self._client is not None:
                 self._down("the device closed the connection")
-            wait = self._next_attempt - time.monotonic()
+            wait = self._reconnect.wait_left()
             if wait > 0:
                 raise DeviceUnavailable(
-                    f"{what}: no link to {self.host}:{self.port} ({self._why_down}); next attempt in {wait:.2f} s",
+                    f"{what}: no link to {self.host}:{self.port} ({self._reconnect.why_down}); next attempt in {wait:.2f} s",
                     device=self.device,
                 )
             lost = asyncio.Event()
@@ -307,16 +254,14 @@ class ModbusLink:
                 except DeviceError as exc:
                     self._down(f"safe-state step after connecting failed: {exc}")
                     raise DeviceUnavailable(f"{what}: connected, but the safe-state step failed: {exc}", device=self.device) from None
-            if self._why_down is not None or self.connects == 0:
+            if self._reconnect.succeeded() or self.connects == 0:
                 _log.info("modbus link up", device=self.device, host=self.host, port=self.port, unit=self.unit)
-            self._why_down = None
-            self._backoff = self.options.backoff_min
             self.connects += 1
             return io
 
     async def _run(self, what: str, fn: Callable[[ModbusIO], Awaitable[T]], now: bool = False) -> T:
         if now:
-            self._next_attempt = 0.0
+            self._reconnect.try_now()
         io = await self._ensure(what)
         lost = self._lost
         work = asyncio.ensure_future(fn(io))

@@ -15,7 +15,7 @@ import json
 import threading
 import time
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, ClassVar, Literal
 
 import numpy as np
 import structlog
@@ -119,7 +119,10 @@ class RealSenseCamera:
         """``[driver.camera]`` for realsense:// and realsense+file://; sizes are (width, height)."""
 
         model_config = ConfigDict(extra="forbid", frozen=True)
+        CELL_SETTINGS: ClassVar = {"width": "camera.width", "height": "camera.height"}
 
+        width: int = Field(1024, gt=0)  # live: the colour size when color_size is not given ([camera] width)
+        height: int = Field(768, gt=0)  # ([camera] height)
         depth_size: tuple[int, int] | None = None  # live: depth stream; None = the camera's default
         color_size: tuple[int, int] | None = None  # live: colour stream = capture size; None = [camera] width, height
         fps: int = Field(30, gt=0)  # live
@@ -141,7 +144,7 @@ class RealSenseCamera:
                 raise ConfigError(
                     f"{url.raw}: give the camera's serial number, e.g. realsense://f1230450 (rs-enumerate-devices lists them)"
                 )
-            self._default_size = (ctx.config.camera.width, ctx.config.camera.height)
+            self._default_size = (self.options.width, self.options.height)
         self._init_state()
 
     @classmethod

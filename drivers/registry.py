@@ -2,53 +2,70 @@
 
 A device is named in the config by a URL-like string (``fake://``, ``ur-rtde://10.0.0.2``,
 ``modbus-tcp://10.0.0.5:502?unit=1``, ``serial:///dev/ttyUSB0?baud=57600``, ...). The scheme picks
-the driver class from the table below, imported only when chosen, so an SDK that is not installed
-is reported by name when its driver is configured and never breaks start-up otherwise. Fakes are
-reached the same way, through ``fake://``; nothing in the runtime imports ``fakes`` directly.
+the driver class, imported only when chosen, so an SDK that is not installed is reported by name
+when its driver is configured and never breaks start-up otherwise.
+
+The real drivers are the table below. Anything else (the simulated devices of ``fakes``, a site's
+own driver) plugs in through the ``cellctl.drivers`` entry-point group, one entry per kind and
+scheme, named ``KIND.SCHEME``::
+
+    [project.entry-points."cellctl.drivers"]
+    "robot.fake" = "fakes.robot:FakeRobot"
+
+as python-can finds its interfaces: the runtime never names a plug-in, by import or by string.
+
+A driver class takes ``(url: DriverURL, options: Options | None, ctx: DriverContext)``. Its
+``Options`` (a pydantic model, or None for none) is everything it is told: the user's
+``[driver.<kind>]`` table, plus the cell-wide settings the model lists in ``CELL_SETTINGS``
+(option field -> dotted config key), which whoever composes the cell fills in
+(``cellctl.config.driver_options``). The registry validates what it is given.
 """
 
 from __future__ import annotations
 
+import functools
 import importlib
 from collections.abc import Mapping
 from dataclasses import dataclass, field
+from importlib import metadata
 from pathlib import Path
 from types import ModuleType
-from typing import TYPE_CHECKING, Any
+from typing import Any
 from urllib.parse import parse_qsl, unquote, urlsplit
 
+import structlog
 from pydantic import BaseModel, ValidationError
 
+from cellctl.core.clock import REAL_CLOCK, Clock
 from cellctl.core.errors import ConfigError, DeviceUnavailable
 
-if TYPE_CHECKING:
-    from cellctl.config import CellConfig
+_log = structlog.get_logger(__name__)
 
+DEVICE_KINDS: tuple[str, ...] = ("robot", "laser", "laser_source", "enclosure", "camera")
+
+# the real drivers: kind -> scheme -> "module:Class"
 DRIVERS: dict[str, dict[str, str]] = {
     "robot": {
-        "fake": "fakes.robot:FakeRobot",
-        "ur-rtde": "drivers.ur_robot:URRobot",
+        "ur-rtde": "drivers.ur:URRobot",
     },
     "laser": {
-        "fake": "fakes.laser:FakeLaser",
         "modbus-tcp": "drivers.modbus_scanhead:ModbusScanHead",
     },
     "laser_source": {
         "none": "drivers.null:NoLaserSource",
-        "fake": "fakes.laser:FakeLaserSource",
         "serial": "drivers.serial_laser:SerialLaserSource",
     },
     "enclosure": {
-        "fake": "fakes.enclosure:FakeEnclosure",
         "modbus-tcp": "drivers.modbus_enclosure:ModbusEnclosure",
     },
     "camera": {
-        "fake": "fakes.camera:FakeCamera",
         "realsense": "drivers.realsense:RealSenseCamera",
         "realsense+file": "drivers.realsense:RealSenseCamera",
         "capture": "drivers.capture_folder:CaptureFolderCamera",
     },
 }
+
+ENTRY_POINT_GROUP = "cellctl.drivers"
 
 # import name -> what to install, for errors that tell a person what to do
 SDK_PACKAGES: dict[str, str] = {
@@ -105,17 +122,30 @@ def parse_url(raw: str) -> DriverURL:
     )
 
 
-@dataclass
+@dataclass(frozen=True)
 class DriverContext:
-    """What a driver may know of the cell beyond its own URL and options."""
+    """What a driver may know of the cell beyond its URL and options: where relative paths
+    start, the cell's clock, and state that the devices of one cell share (the simulated world
+    of the fakes, under ``"sim_world"``)."""
 
-    config: "CellConfig"
     base_dir: Path = Path(".")
-    shared: dict[str, Any] = field(default_factory=dict)  # fakes of one cell share a simulated world
+    clock: Clock = REAL_CLOCK
+    shared: dict[str, Any] = field(default_factory=dict)
 
     def resolve(self, path: str) -> Path:
         p = Path(path).expanduser()
         return p if p.is_absolute() else (self.base_dir / p)
+
+
+class OptionsError(ConfigError):
+    """A driver's options do not validate. ``error`` is pydantic's first error, its location
+    starting at ``("driver", kind)``, for the config side to word as it words its own."""
+
+    def __init__(self, kind: str, error: Mapping[str, Any]):
+        self.kind = kind
+        self.error = dict(error)
+        loc = ".".join(str(p) for p in self.error["loc"])
+        super().__init__(f"{loc}: {self.error['msg']}")
 
 
 def require(module: str) -> ModuleType:
@@ -127,10 +157,32 @@ def require(module: str) -> ModuleType:
         raise DeviceUnavailable(f"driver needs the Python package {package}: {exc}") from None
 
 
-def driver_class(kind: str, url: DriverURL) -> type:
-    table = DRIVERS.get(kind)
-    if table is None:
+@functools.cache
+def plugin_drivers() -> dict[str, dict[str, str]]:
+    """kind -> scheme -> "module:Class" from the ``cellctl.drivers`` entry points. A plug-in
+    never replaces a real driver's scheme; a malformed entry is logged and skipped."""
+    table: dict[str, dict[str, str]] = {}
+    for ep in metadata.entry_points(group=ENTRY_POINT_GROUP):
+        kind, _, scheme = ep.name.partition(".")
+        if kind not in DEVICE_KINDS or not scheme:
+            _log.warning("driver plugin skipped", entry_point=ep.name, reason=f"name must be KIND.SCHEME, KIND one of {DEVICE_KINDS}")
+            continue
+        if scheme in DRIVERS.get(kind, {}):
+            _log.warning("driver plugin skipped", entry_point=ep.name, reason="a real driver has that scheme")
+            continue
+        table.setdefault(kind, {})[scheme] = ep.value
+    return table
+
+
+def drivers_for(kind: str) -> dict[str, str]:
+    """Every scheme known for ``kind``: the real drivers, then the plug-ins."""
+    if kind not in DEVICE_KINDS:
         raise ConfigError(f"unknown device kind {kind!r}")
+    return {**DRIVERS.get(kind, {}), **plugin_drivers().get(kind, {})}
+
+
+def driver_class(kind: str, url: DriverURL) -> type:
+    table = drivers_for(kind)
     target = table.get(url.scheme)
     if target is None:
         raise ConfigError(
@@ -148,38 +200,28 @@ def driver_class(kind: str, url: DriverURL) -> type:
     return getattr(module, attr)
 
 
-def driver_options(kind: str, cls: type, config: "CellConfig", source: str = "config") -> BaseModel | None:
+def cell_settings(cls: type) -> Mapping[str, str]:
+    """Option field -> dotted key of the cell-wide setting it is filled from, for ``cls``'s Options."""
     model = getattr(cls, "Options", None)
-    raw = config.driver.get(kind, {})
+    return getattr(model, "CELL_SETTINGS", {}) if model is not None else {}
+
+
+def validate_options(kind: str, cls: type, options: Mapping[str, Any]) -> BaseModel | None:
+    """``cls``'s Options from ``options``, or OptionsError naming the first bad key."""
+    model = getattr(cls, "Options", None)
     if model is None:
-        if raw:
-            raise ConfigError(f"{source}: driver.{kind}: the {cls.__name__} driver takes no options")
+        if options:
+            raise ConfigError(f"driver.{kind}: the {cls.__name__} driver takes no options")
         return None
     try:
-        return model.model_validate(raw)
+        return model.model_validate(dict(options))
     except ValidationError as exc:
-        from cellctl.config import format_error
-
         err = exc.errors()[0]
-        err = {**err, "loc": ("driver", kind, *err["loc"])}
-        raise ConfigError(f"{source}: {format_error(err)}") from None
+        raise OptionsError(kind, {**err, "loc": ("driver", kind, *err["loc"])}) from None
 
 
-def validate_driver_options(config: "CellConfig", source: str) -> None:
-    """Check each chosen driver's own options table, so `config check` catches them too."""
-    for kind in DRIVERS:
-        url = parse_url(getattr(config.devices, kind))
-        try:
-            cls = driver_class(kind, url)
-        except DeviceUnavailable:
-            continue  # reported when the device is opened; the config itself may be fine
-        except ConfigError as exc:
-            raise ConfigError(f"{source}: {exc}") from None
-        driver_options(kind, cls, config, source)
-
-
-def open_device(kind: str, ctx: DriverContext) -> Any:
-    """Construct (not connect) the device of ``kind`` that the config names."""
-    url = parse_url(getattr(ctx.config.devices, kind))
-    cls = driver_class(kind, url)
-    return cls(url, driver_options(kind, cls, ctx.config), ctx)
+def open_device(kind: str, url: str, options: Mapping[str, Any], ctx: DriverContext) -> Any:
+    """Construct (not connect) the ``kind`` device at ``url`` with ``options``."""
+    parsed = parse_url(url)
+    cls = driver_class(kind, parsed)
+    return cls(parsed, validate_options(kind, cls, options), ctx)

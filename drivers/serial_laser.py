@@ -36,6 +36,7 @@ from cellctl.core.errors import (
     ProtocolError,
 )
 from cellctl.core.types import SourceState
+from drivers.link import Reconnect
 from drivers.registry import require
 
 _log = structlog.get_logger(__name__)
@@ -178,15 +179,13 @@ class SerialLaserSource:
         self._port: Any = None
         self._open_once = False
         self._safe_pending = True  # emission off goes out before anything else at the next contact
-        self._backoff = o.backoff_min
-        self._next_attempt = 0.0
-        self._why_down: str | None = None
+        self._reconnect = Reconnect(o.backoff_min, o.backoff_max)
 
     # --- Device ------------------------------------------------------------------------------------
     def connect(self) -> None:
         self._serial = require("serial")
         with self._locked("connect"):
-            self._next_attempt = 0.0
+            self._reconnect.try_now()
             self._open()
             try:
                 self._exchange("emission_off", None, self.options.connect_timeout)
@@ -201,7 +200,7 @@ class SerialLaserSource:
         try:
             with self._locked("close"):
                 if self._open_once:
-                    self._next_attempt = 0.0  # the last chance to leave the source safe: no back-off
+                    self._reconnect.try_now()  # the last chance to leave the source safe: no back-off
                     try:
                         self._open()
                         self._exchange("emission_off", None, self.options.timeout)
@@ -283,9 +282,10 @@ class SerialLaserSource:
     def _open(self) -> None:
         if self._port is not None:
             return
-        wait = self._next_attempt - time.monotonic()
+        wait = self._reconnect.wait_left()
         if wait > 0:
-            raise DeviceUnavailable(f"no link to {self.path} ({self._why_down}); next attempt in {wait:.2f} s", device="laser_source")
+            raise DeviceUnavailable(f"no link to {self.path} ({self._reconnect.why_down}); next attempt in {wait:.2f} s",
+                                    device="laser_source")
         s, o = self._serial, self.options
         try:
             self._port = s.Serial(
@@ -302,10 +302,8 @@ class SerialLaserSource:
             self._drop(str(exc))
             raise DeviceUnavailable(f"cannot open the serial line: {exc}", device="laser_source") from None
         self._safe_pending = True
-        if self._why_down is not None:
+        if self._reconnect.succeeded():
             _log.info("serial link up", device="laser_source", path=self.path)
-        self._why_down = None
-        self._backoff = o.backoff_min
 
     def _drop(self, why: str | None) -> None:
         port, self._port = self._port, None
@@ -314,12 +312,8 @@ class SerialLaserSource:
                 port.close()
             except Exception:
                 pass
-        if why is not None:
-            if self._why_down is None:
-                _log.warning("serial link down", device="laser_source", path=self.path, why=why)
-            self._why_down = why
-            self._next_attempt = time.monotonic() + self._backoff
-            self._backoff = min(self._backoff * 2, self.options.backoff_max)
+        if why is not None and self._reconnect.failed(why):
+            _log.warning("serial link down", device="laser_source", path=self.path, why=why)
 
     def _exchange(self, name: str, value: float | None, timeout: float) -> re.Match[str]:
         """Send one command and parse its reply; on failure apply the safe-state rule and raise."""

@@ -2,23 +2,32 @@
 
 from __future__ import annotations
 
+from typing import ClassVar
+
 import numpy as np
+from pydantic import Field
 
 from cellctl.core.errors import CaptureError, DeviceTimeout
 from cellctl.core.types import Capture
 from fakes.scenes import L515_DEPTH_SCALE, intrinsics_for, render
-from fakes.world import Faults, SimWorld
+from fakes.world import FakeOptions, Faults, SimWorld
 
 CAMERA_FAULTS = ("camera_timeout",)
 
 
-class FakeCamera:
-    Options = None
+class FakeCameraOptions(FakeOptions):
+    CELL_SETTINGS: ClassVar = {**FakeOptions.CELL_SETTINGS, "width": "camera.width", "height": "camera.height"}
+    width: int = Field(1024, gt=0)  # pixels of a rendered frame
+    height: int = Field(768, gt=0)
 
-    def __init__(self, url, options, ctx) -> None:
-        self.world = SimWorld.of(ctx)
-        cam = ctx.config.camera
-        self.intrinsics = intrinsics_for(cam.width, cam.height)
+
+class FakeCamera:
+    Options = FakeCameraOptions
+
+    def __init__(self, url, options: FakeCameraOptions | None, ctx) -> None:
+        self.options = options or FakeCameraOptions()
+        self.world = SimWorld.of(ctx, self.options.world)
+        self.intrinsics = intrinsics_for(self.options.width, self.options.height)
         self.faults = Faults(self.world.clock, "camera", CAMERA_FAULTS)
         self._count = 0
         self.world.register("camera", self)

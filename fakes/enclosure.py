@@ -9,11 +9,11 @@ from __future__ import annotations
 import threading
 import time
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import Field
 
 from cellctl.core.errors import DeviceUnavailable
 from cellctl.core.types import INTERLOCK_INPUTS, InterlockReading
-from fakes.world import Faults, SimWorld
+from fakes.world import FakeOptions, Faults, SimWorld
 
 # fault kind -> the inputs it breaks
 ENCLOSURE_FAULTS: dict[str, tuple[str, ...]] = {
@@ -27,8 +27,7 @@ ENCLOSURE_FAULTS: dict[str, tuple[str, ...]] = {
 }
 
 
-class FakeEnclosureOptions(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+class FakeEnclosureOptions(FakeOptions):
     heartbeat_timeout: float = Field(0.5, gt=0)  # real seconds without a heartbeat: it watches cellctl, not the cell
     # tests only: the simulated PLC grants laser enable on cellctl's permit and heartbeat alone, ignoring
     # the interlock inputs, so a test sees what cellctl's own layer does without the hardwired chain
@@ -40,7 +39,7 @@ class FakeEnclosure:
 
     def __init__(self, url, options: FakeEnclosureOptions | None, ctx) -> None:
         self.options = options or FakeEnclosureOptions()
-        self.world = SimWorld.of(ctx)
+        self.world = SimWorld.of(ctx, self.options.world)
         self.clock = self.world.clock
         self.faults = Faults(self.clock, "enclosure", tuple(ENCLOSURE_FAULTS))
         self._lock = threading.Lock()

@@ -10,11 +10,13 @@ from __future__ import annotations
 import threading
 import time
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, ClassVar
+
+from pydantic import Field
 
 from cellctl.core.errors import DeviceFault, DeviceTimeout
 from cellctl.core.types import LaserState, SourceState, TilePattern
-from fakes.world import Faults, SimWorld
+from fakes.world import FakeOptions, Faults, SimWorld
 
 LASER_FAULTS = ("laser_fault", "laser_no_reply")
 SOURCE_FAULTS = ("source_fault", "source_no_reply")
@@ -35,14 +37,21 @@ class Shot:
         return self.truth.get("pose")
 
 
-class FakeLaser:
-    Options = None
+class FakeLaserOptions(FakeOptions):
+    CELL_SETTINGS: ClassVar = {**FakeOptions.CELL_SETTINGS, "tile_time": "laser.tile_time", "tile_size": "laser.tile_size"}
+    tile_time: float = Field(2.0, gt=0)  # simulated seconds one full tile takes
+    tile_size: float = Field(0.05, gt=0)  # metres, the side of a full tile
 
-    def __init__(self, url, options, ctx) -> None:
-        self.world = SimWorld.of(ctx)
+
+class FakeLaser:
+    Options = FakeLaserOptions
+
+    def __init__(self, url, options: FakeLaserOptions | None, ctx) -> None:
+        self.options = options or FakeLaserOptions()
+        self.world = SimWorld.of(ctx, self.options.world)
         self.clock = self.world.clock
-        self.tile_time = ctx.config.laser.tile_time
-        self.tile_size = ctx.config.laser.tile_size
+        self.tile_time = self.options.tile_time
+        self.tile_size = self.options.tile_size
         self.faults = Faults(self.clock, "laser", LASER_FAULTS)
         self._lock = threading.Lock()
         self._pattern: TilePattern | None = None
@@ -179,10 +188,11 @@ class FakeLaser:
 
 
 class FakeLaserSource:
-    Options = None
+    Options = FakeOptions
 
-    def __init__(self, url, options, ctx) -> None:
-        self.world = SimWorld.of(ctx)
+    def __init__(self, url, options: FakeOptions | None, ctx) -> None:
+        self.options = options or FakeOptions()
+        self.world = SimWorld.of(ctx, self.options.world)
         self.faults = Faults(self.world.clock, "laser_source", SOURCE_FAULTS)
         self._lock = threading.Lock()
         self._emission = False

@@ -36,8 +36,8 @@ from pydantic import ValidationError
 from cellctl import log
 from cellctl.core.errors import CellError, ConfigError
 from cellctl.core.types import INTERLOCK_INPUTS, TilePattern
+from drivers.link import run_loop
 from drivers.modbus_enclosure import EnclosureOutputs, ModbusEnclosureOptions
-from drivers.modbus_link import run_loop
 from drivers.modbus_map import BIT_TABLES, Number, Signal, from_registers, to_registers
 from drivers.modbus_scanhead import ModbusScanHeadOptions
 from drivers.registry import parse_url

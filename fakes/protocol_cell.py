@@ -16,9 +16,9 @@ from typing import Any
 
 from cellctl.config import CellConfig, load_config
 from cellctl.core.errors import DeviceError
-from drivers.registry import DriverContext, driver_options, parse_url
+from fakes.compose import open_configured, sim_context
 from fakes.servers import start_servers, stop_servers
-from fakes.world import SimClock, SimWorld
+from fakes.world import SimWorld
 
 # short deadlines, so tests of failures stay fast; the defaults are for a real cell's network
 QUICK: tuple[str, ...] = (
@@ -52,29 +52,19 @@ class ProtocolCell:
 
     def __init__(self, config: CellConfig, world: SimWorld | None = None, connect: bool = True) -> None:
         self.config = config
-        self.world = world or SimWorld(clock=SimClock(config.sim.time_scale), sim=config.sim)
+        self.world = world or SimWorld.build(config.sim)
         self.servers: list[Any] = []
         self.devices: list[Any] = []
         self._connect = connect
 
     def start(self) -> "ProtocolCell":
-        from drivers.modbus_enclosure import ModbusEnclosure
-        from drivers.modbus_scanhead import ModbusScanHead
-        from drivers.serial_laser import SerialLaserSource
-
         try:
             self.servers = start_servers(self.config, self.world)
             self.plc_sim, self.serial_sim = self.servers
-            ctx = DriverContext(self.config)
-            self.enclosure = ModbusEnclosure(
-                parse_url(self.plc_sim.url("enclosure")), driver_options("enclosure", ModbusEnclosure, self.config), ctx
-            )
-            self.laser = ModbusScanHead(
-                parse_url(self.plc_sim.url("laser")), driver_options("laser", ModbusScanHead, self.config), ctx
-            )
-            self.laser_source = SerialLaserSource(
-                parse_url(self.config.devices.laser_source), driver_options("laser_source", SerialLaserSource, self.config), ctx
-            )
+            ctx = sim_context(self.config, world=self.world)
+            self.enclosure = open_configured("enclosure", self.config, ctx, url=self.plc_sim.url("enclosure"))
+            self.laser = open_configured("laser", self.config, ctx, url=self.plc_sim.url("laser"))
+            self.laser_source = open_configured("laser_source", self.config, ctx)
             self.devices = [self.enclosure, self.laser, self.laser_source]
             if self._connect:
                 for device in self.devices:

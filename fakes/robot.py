@@ -11,18 +11,17 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import Field
 
 from cellctl.core import geometry
 from cellctl.core.errors import DeviceFault, DeviceUnavailable
 from cellctl.core.types import RobotState
-from fakes.world import Faults, SimWorld
+from fakes.world import FakeOptions, Faults, SimWorld
 
 ROBOT_FAULTS = ("robot_protective_stop", "robot_estop", "robot_link_down", "move_stall", "not_remote")
 
 
-class FakeRobotOptions(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+class FakeRobotOptions(FakeOptions):
     reach: float = Field(1.3, gt=0)  # metres from the shoulder (UR10e)
     min_reach: float = Field(0.2, ge=0)
     shoulder_height: float = 0.181
@@ -44,7 +43,7 @@ class FakeRobot:
 
     def __init__(self, url, options: FakeRobotOptions | None, ctx) -> None:
         self.options = options or FakeRobotOptions()
-        self.world = SimWorld.of(ctx)
+        self.world = SimWorld.of(ctx, self.options.world)
         self.clock = self.world.clock
         self.faults = Faults(self.clock, "robot", ROBOT_FAULTS)
         self._lock = threading.Lock()
@@ -83,7 +82,8 @@ class FakeRobot:
             raise DeviceFault("robot is not in remote control", device="robot")
         reason = self.check_reachable(pose)
         if reason:
-            raise DeviceFault(f"move refused: {reason}", device="robot")
+            target = ", ".join(f"{v:.4f}" for v in pose)
+            raise DeviceFault(f"move to [{target}] refused: {reason}", device="robot")
         with self._lock:
             self._update_locked()
             if self._latched:

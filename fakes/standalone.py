@@ -32,7 +32,7 @@ def cell(args: argparse.Namespace) -> tuple[Any, SimWorld]:
     configure("info")
     config = load_config(args.config, args.overrides).config
     scale = config.sim.time_scale if args.time_scale is None else args.time_scale
-    return config, SimWorld(clock=SimClock(scale), sim=config.sim)
+    return config, SimWorld.build(config.sim, SimClock(scale))
 
 
 def parse_fault(spec: str) -> tuple[str, float, float | None]:

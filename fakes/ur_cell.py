@@ -13,8 +13,7 @@ from contextlib import contextmanager
 from typing import Any
 
 from cellctl.config import LoadedConfig, load_config
-from drivers.registry import DriverContext, open_device
-from fakes.world import SimWorld
+from fakes.compose import open_configured, sim_context
 
 TIME_SCALE = 0.25  # simulated motion four times faster than real time: short tests, real handshakes
 UNLOCK_DELAY = 0.4  # simulated seconds before a protective stop may be unlocked (UR: 5)
@@ -35,8 +34,8 @@ class URCell:
                  time_scale: float = TIME_SCALE, **emulator: Any) -> None:
         self.loaded = ur_config(overrides, host, time_scale)
         self.config = self.loaded.config
-        self.ctx = DriverContext(self.config, base_dir=self.loaded.base_dir)
-        self.world = SimWorld.of(self.ctx)
+        self.ctx = sim_context(self.config, self.loaded.base_dir)
+        self.world = self.ctx.shared["sim_world"]
         self.host = host
         self._connect = connect
         self._emulator_settings = {"unlock_delay": UNLOCK_DELAY, **emulator}
@@ -49,7 +48,7 @@ class URCell:
         try:
             self.emulator = URControllerEmulator(self.config, self.world, host=self.host, **self._emulator_settings)
             self.emulator.start()
-            self.robot = open_device("robot", self.ctx)
+            self.robot = open_configured("robot", self.config, self.ctx)
             if self._connect:
                 self.robot.connect()
         except BaseException:
@@ -105,7 +104,7 @@ def link_held(robot: Any) -> Iterator[None]:
     held, release = threading.Event(), threading.Event()
 
     def hold() -> None:
-        with robot._lock:
+        with robot.session.lock:
             held.set()
             release.wait(10)
 

@@ -2,26 +2,51 @@
 
 Fakes model behaviour lazily from the clock (a move's pose is computed when it is read, a tile's
 raster completes when its time has passed), so they need no threads and leave none behind.
+
+Whoever composes a simulated cell builds its world (``SimWorld.build``) and hands it to the fakes
+in ``DriverContext.shared["sim_world"]``; a fake opened without one builds it from the
+``world`` settings of its own options (filled from the config's ``[sim]`` section) on first use,
+and every later fake of the cell shares it.
 """
 
 from __future__ import annotations
 
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any, Protocol
+from typing import TYPE_CHECKING, Any, ClassVar, Protocol
+
+from pydantic import BaseModel, ConfigDict, Field
 
 from cellctl.core.errors import CellError
 
 if TYPE_CHECKING:
-    from cellctl.config import SimSection
     from drivers.registry import DriverContext
     from fakes.scenes import Scene
 
 
+class WorldSettings(BaseModel):
+    """What the simulated world is made of: the fields of the config's ``[sim]`` section that the fakes use."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+    time_scale: float = Field(1.0, ge=0)  # real seconds per simulated second; 0 = no waiting at all
+    scene: str = "bent_coupon"
+    depth_noise: float = Field(0.0005, ge=0)  # metres, standard deviation
+    seed: int = 0
+
+
+class FakeOptions(BaseModel):
+    """Options every fake takes: the world it lives in, from the config's ``[sim]``."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+    CELL_SETTINGS: ClassVar[Mapping[str, str]] = {"world": "sim"}
+    world: WorldSettings = WorldSettings()
+
+
 class SimClock:
-    """Simulated seconds on top of time.monotonic(); ``scale`` real seconds per simulated one."""
+    """Simulated seconds on top of time.monotonic(); ``scale`` real seconds per simulated one.
+    A ``cellctl.core.clock.Clock``: ``now()`` is real monotonic seconds, ``real(s)`` is s * scale."""
 
     def __init__(self, scale: float = 1.0):
         self.scale = scale
@@ -110,7 +135,7 @@ class FaultTarget(Protocol):
 @dataclass
 class SimWorld:
     clock: SimClock
-    sim: "SimSection"
+    sim: WorldSettings = WorldSettings()
     devices: dict[str, Any] = field(default_factory=dict)
     _scene: "Scene | None" = None
     # ground truth for tests and fault runs: called with each Shot as the beam comes on, on the
@@ -119,11 +144,20 @@ class SimWorld:
     observer_errors: list[str] = field(default_factory=list)
 
     @classmethod
-    def of(cls, ctx: "DriverContext") -> "SimWorld":
-        """The world shared by every fake opened with this context (one per cell)."""
+    def build(cls, sim: Any = None, clock: SimClock | None = None) -> "SimWorld":
+        """A world from ``sim`` (WorldSettings, a mapping, or anything with its attributes, such as
+        the config's ``[sim]`` section), on ``clock`` or a SimClock at its time scale."""
+        settings = _settings(sim)
+        return cls(clock=clock or SimClock(settings.time_scale), sim=settings)
+
+    @classmethod
+    def of(cls, ctx: "DriverContext", sim: Any = None) -> "SimWorld":
+        """The world shared by every fake opened with this context (one per cell): the composer's,
+        or one built from ``sim`` on the context's clock if that is a SimClock."""
         world = ctx.shared.get("sim_world")
         if world is None:
-            world = cls(clock=SimClock(ctx.config.sim.time_scale), sim=ctx.config.sim)
+            clock = ctx.clock if isinstance(ctx.clock, SimClock) else None
+            world = cls.build(sim, clock)
             ctx.shared["sim_world"] = world
         return world
 
@@ -182,3 +216,13 @@ class SimWorld:
             faults = getattr(device, "faults", None)
             if faults is not None:
                 faults.clear()
+
+
+def _settings(sim: Any) -> WorldSettings:
+    if sim is None:
+        return WorldSettings()
+    if isinstance(sim, WorldSettings):
+        return sim
+    if isinstance(sim, Mapping):
+        return WorldSettings.model_validate({k: v for k, v in sim.items() if k in WorldSettings.model_fields})
+    return WorldSettings.model_validate({k: getattr(sim, k) for k in WorldSettings.model_fields if hasattr(sim, k)})

@@ -9,12 +9,11 @@ from typing import Any
 
 import pytest
 
-from cellctl.config import apply_overrides, read_toml, validate
+from cellctl.config import apply_overrides, check_driver_options, read_toml, validate
 from drivers.modbus_enclosure import ModbusEnclosureOptions
 from drivers.modbus_scanhead import ModbusScanHeadOptions
-from drivers.registry import validate_driver_options
 from drivers.serial_laser import SerialLaserOptions
-from drivers.ur_robot import URRobotOptions
+from drivers.ur import URRobotOptions
 from fakes.protocol_cell import ProtocolCell
 
 CONFIG = Path(__file__).resolve().parents[2] / "config"
@@ -40,7 +39,8 @@ def test_the_example_documents_every_key_at_its_default(kind):
     table = tomllib.loads(EXAMPLE.read_text())["driver"][kind]
     model = MODELS[kind]
     assert model.model_validate(table) == model()
-    defaults = model().model_dump(mode="json")
+    # the cell-wide settings a driver is given come from their own keys ([limits], [interlocks], ...)
+    defaults = {k: v for k, v in model().model_dump(mode="json").items() if k not in getattr(model, "CELL_SETTINGS", {})}
     assert _keys(table) >= _keys(defaults), sorted(_keys(defaults) - _keys(table))
 
 
@@ -64,7 +64,7 @@ def test_the_sim_protocol_config_runs_the_drivers_on_the_simulators(tmp_path):
     data = read_toml(CONFIG / "sim-protocol.toml")
     fragment = data
     assert {"plc", "laser"} <= set(data["sim"]["servers"])
-    validate_driver_options(validate(data, "sim-protocol"), "sim-protocol")
+    check_driver_options(validate(data, "sim-protocol"), "sim-protocol")
     # the fragment's fixed port and link, moved out of the way of anything else on this machine
     data = apply_overrides(data, [
         'devices.enclosure="modbus-tcp://127.0.0.1:0?unit=1"',

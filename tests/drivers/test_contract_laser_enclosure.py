@@ -16,9 +16,7 @@ from cellctl.core.errors import (
 )
 from cellctl.core.types import TilePattern
 from drivers.base import Enclosure, Laser, LaserSource
-from drivers.registry import DriverContext, parse_url
-from fakes.enclosure import FakeEnclosure, FakeEnclosureOptions
-from fakes.laser import FakeLaser, FakeLaserSource
+from fakes.compose import open_configured, sim_context
 from fakes.protocol_cell import (
     QUICK,
     ProtocolCell,
@@ -26,21 +24,18 @@ from fakes.protocol_cell import (
     protocol_config,
     wait_until,
 )
-from fakes.world import SimWorld
 
 
 @pytest.fixture(params=["fake", "protocol"])
 def devices(request, tmp_path):
     if request.param == "fake":
-        config = load_config(None).config
-        ctx = DriverContext(config)
-        world = SimWorld.of(ctx)
-        fake = parse_url("fake://")
-        # heartbeat_timeout is in simulated seconds: 0.5 s real at the simulated cell's time scale
-        hb = FakeEnclosureOptions(heartbeat_timeout=0.5 / config.sim.time_scale)
+        scale = load_config(None).config.sim.time_scale
+        # the fake PLC's heartbeat watchdog: 0.5 s real at the simulated cell's time scale, as before
+        config = load_config(None, [f"driver.enclosure.heartbeat_timeout={0.5 / scale}"]).config
+        ctx = sim_context(config)
         ns = SimpleNamespace(
-            enclosure=FakeEnclosure(fake, hb, ctx), laser=FakeLaser(fake, None, ctx),
-            source=FakeLaserSource(fake, None, ctx), world=world, config=config,
+            enclosure=open_configured("enclosure", config, ctx), laser=open_configured("laser", config, ctx),
+            source=open_configured("laser_source", config, ctx), world=ctx.shared["sim_world"], config=config,
         )
         for d in (ns.enclosure, ns.laser, ns.source):
             d.connect()

@@ -20,7 +20,7 @@ from fakes.protocol_cell import heartbeat, ready_for_laser, wait_until
 def test_constructing_does_not_connect(make_cell):
     cell = make_cell(connect=False)
     before = threading.active_count()
-    ModbusEnclosure(parse_url(cell.plc_sim.url("enclosure")), None, DriverContext(cell.config))
+    ModbusEnclosure(parse_url(cell.plc_sim.url("enclosure")), None, DriverContext())
     assert threading.active_count() == before
     with pytest.raises(DeviceUnavailable, match="not connected"):
         cell.enclosure.read_interlocks()
@@ -116,7 +116,7 @@ def test_connect_to_nothing_is_unavailable_quickly_and_leaves_nothing_behind(cel
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
-    dead = ModbusEnclosure(parse_url(f"modbus-tcp://127.0.0.1:{port}?unit=1"), None, DriverContext(cell.config))
+    dead = ModbusEnclosure(parse_url(f"modbus-tcp://127.0.0.1:{port}?unit=1"), None, DriverContext())
     t0 = time.monotonic()
     with pytest.raises(DeviceUnavailable, match=f"cannot connect to 127.0.0.1:{port}"):
         dead.connect()
@@ -155,7 +155,7 @@ def _refused(port: int) -> bool:
 
 def test_an_exception_response_is_quoted(cell):
     wrong = ModbusEnclosureOptions.model_validate({"laser_enable": {"address": 300}})
-    enc = ModbusEnclosure(parse_url(cell.plc_sim.url("enclosure")), wrong, DriverContext(cell.config))
+    enc = ModbusEnclosure(parse_url(cell.plc_sim.url("enclosure")), wrong, DriverContext())
     enc.connect()
     try:
         with pytest.raises(ProtocolError, match=r"ExceptionResponse\(.*exception_code=2\).*illegal data address"):
@@ -167,7 +167,7 @@ def test_an_exception_response_is_quoted(cell):
 
 def test_a_missing_sdk_is_named(cell, monkeypatch):
     monkeypatch.setitem(sys.modules, "pymodbus", None)
-    enc = ModbusEnclosure(parse_url(cell.plc_sim.url("enclosure")), None, DriverContext(cell.config))
+    enc = ModbusEnclosure(parse_url(cell.plc_sim.url("enclosure")), None, DriverContext())
     with pytest.raises(DeviceUnavailable, match="Python package pymodbus"):
         enc.connect()
 

@@ -26,6 +26,7 @@ from drivers.realsense import (
     read_recording,
     sidecar_path,
 )
+from fakes.compose import open_configured
 from fakes.recording import scene_capture, write_recording
 from fakes.scenes import intrinsics_for, make_scene, render
 
@@ -34,7 +35,7 @@ DATA = Path(__file__).resolve().parent.parent / "data"
 
 def open_camera(url: str, tmp_path: Path, *overrides: str):
     loaded = load_config(None, [f"devices.camera={url}", *overrides])
-    return registry.open_device("camera", registry.DriverContext(loaded.config, base_dir=tmp_path))
+    return open_configured("camera", loaded.config, registry.DriverContext(tmp_path))
 
 
 def cloud(capture) -> np.ndarray:

@@ -13,10 +13,10 @@ import pytest
 
 from cellctl.config import load_config
 from cellctl.core import geometry
-from cellctl.core.errors import CellError, DeviceFault, DeviceUnavailable, Unreachable
+from cellctl.core.errors import CellError, DeviceFault, DeviceUnavailable
 from cellctl.core.types import RobotState
 from drivers.base import Robot
-from drivers.registry import DriverContext, open_device
+from fakes.compose import open_configured, sim_context
 from fakes.ur_cell import TIME_SCALE, offset, ur_cells
 from fakes.ur_cell import wait_for as wait_until
 
@@ -47,7 +47,7 @@ class Cell:
 def cell(request) -> Any:
     if request.param == "fake":
         loaded = load_config(None, [f"sim.time_scale={TIME_SCALE}", 'devices.robot="fake://"'])
-        robot = open_device("robot", DriverContext(loaded.config, base_dir=loaded.base_dir))
+        robot = open_configured("robot", loaded.config, sim_context(loaded.config, loaded.base_dir))
         robot.connect()
         yield Cell("fake", robot, robot.inject, loaded.config.limits, wait_until, TIME_SCALE)
         robot.close()
@@ -94,8 +94,9 @@ def test_unreachable_poses_are_reported_and_refused_before_any_motion(cell):
     far = (3.0, 0.0, 0.5, 0.0, math.pi, 0.0)
     reason = cell.robot.check_reachable(far)
     assert isinstance(reason, str) and reason
-    with pytest.raises((Unreachable, DeviceFault)):
+    with pytest.raises(DeviceFault, match="refused") as refused:
         cell.robot.move_linear(far, cell.limits.speed, cell.limits.acceleration)
+    assert type(refused.value) is DeviceFault, "the same error from every Robot: the supervisor handles DeviceFault"
     time.sleep(0.1)
     s = cell.state()
     assert not s.moving and geometry.pose_distance(start, s.tcp_pose)[0] < 1e-6

@@ -161,7 +161,7 @@ def test_emission_off_from_another_thread_while_reads_are_in_flight(cell):
 
 
 def test_connect_to_a_missing_port_is_unavailable(cell, tmp_path):
-    src = SerialLaserSource(parse_url(f"serial://{tmp_path}/nothing"), None, DriverContext(cell.config))
+    src = SerialLaserSource(parse_url(f"serial://{tmp_path}/nothing"), None, DriverContext())
     with pytest.raises(DeviceUnavailable, match="No such file"):
         src.connect()
     with pytest.raises(DeviceUnavailable, match="not connected"):
@@ -171,7 +171,7 @@ def test_connect_to_a_missing_port_is_unavailable(cell, tmp_path):
 def test_connect_to_a_source_that_does_not_answer_is_unavailable(cell):
     cell.serial_sim.inject("source_no_reply")
     quick = SerialLaserOptions(connect_timeout=0.2)
-    src = SerialLaserSource(parse_url(cell.config.devices.laser_source), quick, DriverContext(cell.config))
+    src = SerialLaserSource(parse_url(cell.config.devices.laser_source), quick, DriverContext())
     cell.laser_source.close()  # the port is opened exclusively
     with pytest.raises(DeviceUnavailable, match="no usable answer from the laser source"):
         src.connect()
@@ -179,8 +179,8 @@ def test_connect_to_a_source_that_does_not_answer_is_unavailable(cell):
 
 def test_the_url_baud_wins_over_the_option(cell):
     url = parse_url("serial:///dev/ttyUSB0?baud=115200")
-    assert SerialLaserSource(url, SerialLaserOptions(baud=9600), DriverContext(cell.config)).baud == 115200
-    assert SerialLaserSource(parse_url("serial:///dev/ttyUSB0"), SerialLaserOptions(baud=9600), DriverContext(cell.config)).baud == 9600
+    assert SerialLaserSource(url, SerialLaserOptions(baud=9600), DriverContext()).baud == 115200
+    assert SerialLaserSource(parse_url("serial:///dev/ttyUSB0"), SerialLaserOptions(baud=9600), DriverContext()).baud == 9600
 
 
 # another vendor's dialect: other words, CR LF, a status word with other bits, power in watts

@@ -17,10 +17,10 @@ from cellctl.core.errors import (
     DeviceFault,
     DeviceTimeout,
     DeviceUnavailable,
-    Unreachable,
 )
 from drivers import ur_robot
-from drivers.registry import DriverContext, open_device, parse_url
+from drivers.registry import DriverContext, parse_url
+from fakes.compose import open_configured
 from fakes.ur_cell import TIME_SCALE, link_held, offset, ur_cells
 from fakes.ur_cell import wait_for as wait_until
 
@@ -33,6 +33,9 @@ def ur_cell():
         yield make
 
 
+CELL = load_config(None).config  # the simulated cell: the laser TCP and the limits the driver is given
+
+
 def emu_pose(emu) -> np.ndarray:
     return np.asarray(emu.state()["tcp_pose"])
 
@@ -43,7 +46,7 @@ def emu_pose(emu) -> np.ndarray:
 def test_options_come_from_the_driver_table_and_are_checked():
     loaded = load_config(None, ['devices.robot="ur-rtde://10.0.0.2"', "driver.robot.watchdog_min_frequency=5",
                                 'driver.robot.flags=["upload_script", "verbose"]'])
-    robot = open_device("robot", DriverContext(loaded.config))
+    robot = open_configured("robot", loaded.config)
     assert robot.host == "10.0.0.2"
     assert robot.options.watchdog_min_frequency == 5 and robot.options.flags == ("upload_script", "verbose")
     assert robot.payload == loaded.config.limits.payload
@@ -55,14 +58,13 @@ def test_options_come_from_the_driver_table_and_are_checked():
 
 
 def test_a_url_without_host_is_a_config_error():
-    loaded = load_config(None, [])
     with pytest.raises(ConfigError, match="address"):
-        ur_robot.URRobot(parse_url("ur-rtde://"), None, DriverContext(loaded.config))
+        ur_robot.URRobot(parse_url("ur-rtde://"), None, DriverContext())
 
 
 def test_a_missing_sdk_names_the_package(monkeypatch):
     loaded = load_config(None, ['devices.robot="ur-rtde://127.0.0.1"'])
-    robot = open_device("robot", DriverContext(loaded.config))
+    robot = open_configured("robot", loaded.config)
     monkeypatch.setitem(sys.modules, "rtde_control", None)
     with pytest.raises(DeviceUnavailable, match="ur-rtde"):
         robot.connect()
@@ -70,7 +72,7 @@ def test_a_missing_sdk_names_the_package(monkeypatch):
 
 def test_connect_fails_fast_when_no_controller_answers():
     loaded = load_config(None, ['devices.robot="ur-rtde://127.0.0.5"', "driver.robot.connect_timeout=1.0"])
-    robot = open_device("robot", DriverContext(loaded.config))
+    robot = open_configured("robot", loaded.config)
     t0 = time.monotonic()
     with pytest.raises(DeviceUnavailable, match="dashboard"):
         robot.connect()
@@ -86,8 +88,8 @@ def test_connect_starts_the_control_script_with_the_laser_tcp_and_close_releases
     state = emu.state()
     assert state["program"] == "rtde_control" and state["runtime_state"] == "PLAYING"
     assert state["connections"]["rtde"] == 2 and state["connections"]["script"] == 1
-    assert state["tcp_offset"] == pytest.approx(geometry.matrix_to_pose(robot.ctx.config.T_flange_laser), abs=1e-9)
-    assert state["payload"] == pytest.approx(robot.ctx.config.limits.payload)
+    assert state["tcp_offset"] == pytest.approx(geometry.matrix_to_pose(CELL.T_flange_laser), abs=1e-9)
+    assert state["payload"] == pytest.approx(robot.limits.payload)
     robot.close()
     robot.close()
     state = wait_until(lambda: (lambda s: s if s["connections"]["rtde"] == 0 else None)(emu.state()), 5,
@@ -105,7 +107,7 @@ def test_set_tool_moves_the_reported_tcp_along_the_flange_z(ur_cell):
     robot.set_tool(T, 3.5)
     state = emu.state()
     assert state["tcp_offset"] == pytest.approx([0, 0, 0.2, 0, 0, 0]) and state["payload"] == pytest.approx(3.5)
-    old_z = robot.ctx.config.T_flange_laser[2, 3]
+    old_z = CELL.T_flange_laser[2, 3]
     tool_z = geometry.pose_to_matrix(before)[:3, 2]
     expected = before[:3] + (0.20 - old_z) * tool_z
     wait_until(lambda: np.allclose(robot.read_state().tcp_pose[:3], expected, atol=1e-6), 2, what="the new TCP in RTDE data")
@@ -157,7 +159,7 @@ def test_unreachable_poses_are_refused_before_any_motion(ur_cell):
     moves = emu.state()["counters"]["moves"]
     cases = {
         "out of reach": (3.0, 0.0, 0.5, 0.0, math.pi, 0.0),
-        "below the safety plane": offset(start, dz=-(start[2] - robot.limits.workspace_min[2]) - 0.05),
+        "below the safety plane": offset(start, dz=-(start[2] - CELL.limits.workspace_min[2]) - 0.05),
         # same point, tool turned 90 degrees about its axis: wrist 3 must swing more than 1 rad
         "joint swing": tuple(start[:3]) + tuple(geometry.matrix_to_rotvec(
             geometry.pose_to_matrix(start)[:3, :3] @ geometry.rotvec_to_matrix([0, 0, math.pi / 2]))),
@@ -167,7 +169,7 @@ def test_unreachable_poses_are_refused_before_any_motion(ur_cell):
     assert "safety limits" in reasons["below the safety plane"]
     assert "joint 6" in reasons["joint swing"]
     for pose in cases.values():
-        with pytest.raises(Unreachable):
+        with pytest.raises(DeviceFault, match="refused"):
             robot.move_linear(pose, robot.limits.speed, robot.limits.acceleration)
     state = emu.state()
     assert state["counters"]["moves"] == moves and not state["moving"]
@@ -197,7 +199,7 @@ def test_a_protective_stop_mid_move_is_reported_and_recover_waits_out_the_unlock
     assert time.monotonic() - t0 > 0.2, "UR refuses the unlock until the delay has passed"
     state = emu.state()
     assert state["safety_mode"] == "NORMAL" and state["runtime_state"] == "PLAYING"
-    assert state["tcp_offset"] == pytest.approx(geometry.matrix_to_pose(robot.ctx.config.T_flange_laser), abs=1e-9)
+    assert state["tcp_offset"] == pytest.approx(geometry.matrix_to_pose(CELL.T_flange_laser), abs=1e-9)
     robot.move_to(start)
 
 
@@ -220,7 +222,7 @@ def test_a_dropped_link_is_reported_and_reconnect_restores_the_session(ur_cell):
     robot.reconnect()
     state = emu.state()
     assert state["program_log"].count("started rtde_control") == started + 1
-    assert state["tcp_offset"] == pytest.approx(geometry.matrix_to_pose(robot.ctx.config.T_flange_laser), abs=1e-9)
+    assert state["tcp_offset"] == pytest.approx(geometry.matrix_to_pose(CELL.T_flange_laser), abs=1e-9)
     start = robot.read_state().tcp_pose
     robot.move_to(offset(start, dz=-0.02))
     robot.set_digital_output(2, True)
@@ -239,7 +241,7 @@ def test_after_a_drop_the_driver_reconnects_by_itself(ur_cell):
     assert state.mode == "running"
     emu_state = emu.state()
     assert emu_state["program_log"].count("started rtde_control") == started + 1
-    assert emu_state["tcp_offset"] == pytest.approx(geometry.matrix_to_pose(robot.ctx.config.T_flange_laser), abs=1e-9)
+    assert emu_state["tcp_offset"] == pytest.approx(geometry.matrix_to_pose(CELL.T_flange_laser), abs=1e-9)
     robot.move_to(offset(state.tcp_pose, dz=-0.02))
 
 
@@ -263,11 +265,11 @@ def test_a_command_caught_by_a_lost_link_gives_up_at_its_deadline_and_the_rest_f
     time.sleep(0.02)
     t0 = time.monotonic()
     with pytest.raises(DeviceTimeout, match="did not return within 0.3"):
-        robot._lock.acquire()
+        robot.session.lock.acquire()
         try:
-            robot._reach_reason_locked(offset(start, dz=-0.01), robot._raw())
+            robot._reach_reason_locked(offset(start, dz=-0.01), robot.session.sample())
         finally:
-            robot._lock.release()
+            robot.session.lock.release()
     assert time.monotonic() - t0 < 1.0
     t0 = time.monotonic()
     with pytest.raises(DeviceUnavailable):
@@ -278,7 +280,7 @@ def test_a_command_caught_by_a_lost_link_gives_up_at_its_deadline_and_the_rest_f
         robot.kick_watchdog()  # reported to the interlock monitor, not blocked
     assert time.monotonic() - t0 < 2.0, "nothing queues behind the stuck call"
     wait_until(lambda: not _raises(robot.read_state), 5, poll=0.05, what="the link to return")
-    wait_until(lambda: robot._x is not None and robot._x.wedged_since is None, 5, poll=0.05,
+    wait_until(lambda: robot.session.calls is not None and robot.session.calls.wedged_since is None, 5, poll=0.05,
                what="the stuck call to return")
     robot.move_to(offset(start, dz=-0.01))
 

@@ -18,7 +18,7 @@ from cellctl.core.errors import CellError, ConfigError
 from fakes.modbus_sim import ModbusCellSimulator, main
 from fakes.protocol_cell import wait_until
 from fakes.standalone import parse_fault
-from fakes.world import SimClock, SimWorld
+from fakes.world import SimWorld
 
 
 @pytest.fixture
@@ -30,7 +30,7 @@ def config():
 
 @pytest.fixture
 def world(config):
-    return SimWorld(clock=SimClock(config.sim.time_scale), sim=config.sim)
+    return SimWorld.build(config.sim)
 
 
 @pytest.fixture

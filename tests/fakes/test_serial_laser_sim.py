@@ -13,7 +13,7 @@ import pytest
 from cellctl.config import load_config
 from cellctl.core.errors import CellError
 from fakes.serial_laser_sim import SerialLaserSimulator, _garble, main
-from fakes.world import SimClock, SimWorld
+from fakes.world import SimWorld
 
 
 @pytest.fixture
@@ -24,7 +24,7 @@ def link(tmp_path):
 @pytest.fixture
 def world():
     config = load_config(None).config
-    return SimWorld(clock=SimClock(config.sim.time_scale), sim=config.sim)
+    return SimWorld.build(config.sim)
 
 
 @pytest.fixture

@@ -18,7 +18,7 @@ import pytest
 
 from cellctl.config import load_config
 from cellctl.core import geometry
-from drivers.registry import DriverContext
+from fakes.compose import open_configured, sim_context
 from fakes.ur_controller import URControllerEmulator
 from fakes.ur_controller.model import (
     CMD,
@@ -29,7 +29,6 @@ from fakes.ur_controller.model import (
     Controller,
     Settings,
 )
-from fakes.world import SimWorld
 
 CONTROL_SCRIPT = """def rtde_control():
     global reg_offset_float = 0
@@ -252,8 +251,8 @@ def test_not_remote_answers_false_and_refuses_programs(ctl):
 @pytest.fixture
 def emulator():
     loaded = load_config(None, ["sim.time_scale=1.0"])
-    ctx = DriverContext(loaded.config, base_dir=loaded.base_dir)
-    emu = URControllerEmulator(loaded.config, SimWorld.of(ctx))
+    ctx = sim_context(loaded.config, loaded.base_dir)
+    emu = URControllerEmulator(loaded.config, ctx.shared["sim_world"])
     emu.start()
     try:
         yield emu
@@ -404,12 +403,12 @@ def test_real_rtde_receive_with_its_default_variables(emulator):
 
 def test_stop_is_idempotent_and_start_reports_a_busy_port():
     loaded = load_config(None, [])
-    ctx = DriverContext(loaded.config, base_dir=loaded.base_dir)
+    ctx = sim_context(loaded.config, loaded.base_dir)
     blocker = socket.socket()
     blocker.bind(("127.0.0.4", 30004))
     blocker.listen(1)
     try:
-        emu = URControllerEmulator(loaded.config, SimWorld.of(ctx), host="127.0.0.4")
+        emu = URControllerEmulator(loaded.config, ctx.shared["sim_world"], host="127.0.0.4")
         with pytest.raises(Exception, match="cannot listen"):
             emu.start()
         emu.stop()
@@ -444,14 +443,13 @@ def test_cellctl_fake_robot_runs_in_the_foreground_until_sigint():
 
 def test_sim_servers_start_the_emulator_and_the_world_routes_its_faults():
     pytest.importorskip("rtde_control")
-    from drivers.registry import open_device
     from fakes.servers import start_servers, stop_servers
 
     loaded = load_config(None, ['sim.servers=["robot"]', 'devices.robot="ur-rtde://127.0.0.1"', "sim.time_scale=0.25"])
-    ctx = DriverContext(loaded.config, base_dir=loaded.base_dir)
-    world = SimWorld.of(ctx)
+    ctx = sim_context(loaded.config, loaded.base_dir)
+    world = ctx.shared["sim_world"]
     servers = start_servers(loaded.config, world)
-    robot = open_device("robot", ctx)
+    robot = open_configured("robot", loaded.config, ctx)
     try:
         robot.connect()
         assert world.inject("robot_protective_stop") == "server:robot"
