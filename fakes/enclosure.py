@@ -1,30 +1,18 @@
-"""A simulated enclosure PLC: interlock inputs, stack light, door lock, laser permit, heartbeat.
+"""The enclosure PLC in process: ``fakes.models.plc.EnclosurePLC`` behind the Enclosure Protocol.
 
-Like a real PLC it grants laser enable only while every input is OK, cellctl asks for it, and
-cellctl's heartbeat keeps arriving, so a hung cellctl leaves the laser disabled.
+The same PLC model is served over Modbus TCP by ``fakes.modbus_sim`` for the real driver.
 """
 
 from __future__ import annotations
 
-import threading
-import time
-
 from pydantic import Field
 
 from cellctl.core.errors import DeviceUnavailable
-from cellctl.core.types import INTERLOCK_INPUTS, InterlockReading
+from cellctl.core.types import InterlockReading
+from fakes.models.plc import PLC_FAULTS, EnclosurePLC
 from fakes.world import FakeOptions, Faults, SimWorld
 
-# fault kind -> the inputs it breaks
-ENCLOSURE_FAULTS: dict[str, tuple[str, ...]] = {
-    "door_open": ("door_closed", "door_locked"),
-    "estop": ("estop_ok",),
-    "fume_fail": ("fume_extraction_ok",),
-    "air_low": ("air_pressure_ok",),
-    "light_curtain": ("light_curtain_ok",),
-    "key_off": ("laser_key_on",),
-    "plc_link_down": (),
-}
+ENCLOSURE_FAULTS = PLC_FAULTS  # the name the fault catalogue and older code know
 
 
 class FakeEnclosureOptions(FakeOptions):
@@ -41,13 +29,9 @@ class FakeEnclosure:
         self.options = options or FakeEnclosureOptions()
         self.world = SimWorld.of(ctx, self.options.world)
         self.clock = self.world.clock
-        self.faults = Faults(self.clock, "enclosure", tuple(ENCLOSURE_FAULTS))
-        self._lock = threading.Lock()
-        self._last_heartbeat: float | None = None
-        self.heartbeats = 0
-        self.permit = False
-        self.door_lock_requested = False
-        self.stack_light = (False, False, False)
+        self.faults = Faults(self.clock, "enclosure", tuple(PLC_FAULTS))
+        self.plc = EnclosurePLC(self.faults, watchdog_timeout=self.options.heartbeat_timeout,
+                                bypass_chain=self.options.bypass_chain)
         self.permit_commands: list[tuple[float, bool]] = []  # ground truth: (instant, on) of each permit write
         self.world.register("enclosure", self)
 
@@ -58,56 +42,60 @@ class FakeEnclosure:
         self._link()
 
     def close(self) -> None:
-        self.permit = False
+        self.plc.set_output("laser_permit", False)
+
+    # --- ground truth, for the world and for tests -------------------------------------------------
+    @property
+    def permit(self) -> bool:
+        return self.plc.outputs["laser_permit"]
+
+    @property
+    def door_lock_requested(self) -> bool:
+        return self.plc.outputs["door_lock"]
+
+    @property
+    def stack_light(self) -> tuple[bool, bool, bool]:
+        o = self.plc.outputs
+        return o["stack_red"], o["stack_amber"], o["stack_green"]
+
+    @property
+    def heartbeats(self) -> int:
+        return self.plc.heartbeats
 
     def inputs(self) -> dict[str, bool]:
-        values = {name: True for name in INTERLOCK_INPUTS}
-        for kind, broken in ENCLOSURE_FAULTS.items():
-            if broken and self.faults.active(kind):
-                for name in broken:
-                    values[name] = False
-        if not self.door_lock_requested:
-            values["door_locked"] = False
-        return values
+        return self.plc.inputs()
 
     def heartbeat_ok(self) -> bool:
-        if self._last_heartbeat is None:
-            return False
-        return time.monotonic() - self._last_heartbeat <= self.options.heartbeat_timeout
+        return self.plc.heartbeat_ok()
 
     def laser_enable(self) -> bool:
-        """The hardwired chain as the PLC evaluates it; a cut link does not change the PLC's mind."""
-        return self.permit and self.heartbeat_ok() and (self.options.bypass_chain or all(self.inputs().values()))
+        return self.plc.laser_enable()
 
     def inputs_bad_since(self) -> float | None:
-        """Ground truth: real instant since which some interlock input has been broken by a fault
-        (the door lock cellctl has not asked for does not count), or None while all are OK."""
-        starts = [self.faults.since(kind) for kind, broken in ENCLOSURE_FAULTS.items() if broken]
-        starts = [t for t in starts if t is not None]
-        return min(starts) if starts else None
+        return self.plc.inputs_bad_since()
 
+    # --- Enclosure ---------------------------------------------------------------------------------
     def read_interlocks(self) -> InterlockReading:
         self._link()
-        return InterlockReading(inputs=self.inputs(), laser_enable=self.laser_enable(), timestamp=self.clock.now())
+        return InterlockReading(inputs=self.plc.inputs(), laser_enable=self.plc.laser_enable(), timestamp=self.clock.now())
 
     def set_stack_light(self, red: bool, amber: bool, green: bool) -> None:
         self._link()
-        self.stack_light = (red, amber, green)
+        for name, on in (("stack_red", red), ("stack_amber", amber), ("stack_green", green)):
+            self.plc.set_output(name, on)
 
     def lock_door(self, locked: bool) -> None:
         self._link()
-        self.door_lock_requested = locked
+        self.plc.set_output("door_lock", locked)
 
     def set_laser_permit(self, on: bool) -> None:
         self.permit_commands.append((self.clock.now(), bool(on)))  # sent, whether or not the link carries it
         self._link()
-        self.permit = on
+        self.plc.set_output("laser_permit", on)
 
     def write_heartbeat(self) -> None:
         self._link()
-        with self._lock:
-            self._last_heartbeat = self.clock.now()
-            self.heartbeats += 1
+        self.plc.heartbeat()
 
     def _link(self) -> None:
         if self.faults.active("plc_link_down"):

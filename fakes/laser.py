@@ -1,13 +1,14 @@
-"""A simulated scan head and laser source.
+"""The scan head and the laser source in process: the behaviour models of ``fakes.models``
+(``ScanHead``, ``LaserSourceModel``) behind the Laser and LaserSource Protocols.
 
 A fired tile takes the pattern's raster time (``laser.tile_time`` scaled by the pattern's area);
 emission needs the hardwired laser enable that the simulated enclosure grants, so a door opened
-mid-tile interrupts the tile even if the software did nothing.
+mid-tile interrupts the tile even if the software did nothing. The Modbus and serial simulators
+serve the same models to the real drivers.
 """
 
 from __future__ import annotations
 
-import threading
 import time
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
@@ -16,10 +17,12 @@ from pydantic import Field
 
 from cellctl.core.errors import DeviceFault, DeviceTimeout
 from cellctl.core.types import LaserState, SourceState, TilePattern
+from fakes.models.scanhead import RESULTS, SCANHEAD_FAULTS, ScanHead
+from fakes.models.source import LaserSourceModel
 from fakes.world import FakeOptions, Faults, SimWorld
 
-LASER_FAULTS = ("laser_fault", "laser_no_reply")
-SOURCE_FAULTS = ("source_fault", "source_no_reply")
+LASER_FAULTS: tuple[str, ...] = tuple(SCANHEAD_FAULTS)
+SOURCE_FAULTS: tuple[str, ...] = ("source_fault", "source_no_reply")  # the in-process line cannot garble or unplug
 
 
 @dataclass
@@ -43,7 +46,15 @@ class FakeLaserOptions(FakeOptions):
     tile_size: float = Field(0.05, gt=0)  # metres, the side of a full tile
 
 
+# what a refused command says, by command and result (the Modbus driver words the same results)
+_REFUSALS: dict[str, str] = {"load": "cannot load the pattern", "arm": "cannot arm", "fire": "cannot fire",
+                             "reset_fault": "cannot reset the fault"}
+
+
 class FakeLaser:
+    """The scan head in process: ``fakes.models.scanhead.ScanHead`` behind the Laser Protocol,
+    with the ground truth fault runs check (``shots``, ``off_commands``)."""
+
     Options = FakeLaserOptions
 
     def __init__(self, url, options: FakeLaserOptions | None, ctx) -> None:
@@ -53,19 +64,20 @@ class FakeLaser:
         self.tile_time = self.options.tile_time
         self.tile_size = self.options.tile_size
         self.faults = Faults(self.clock, "laser", LASER_FAULTS)
-        self._lock = threading.Lock()
-        self._pattern: TilePattern | None = None
-        self._armed = False
-        self._fire_t0: float | None = None
-        self._fire_duration = 0.0
-        self._done = False
-        self._interrupted = False
-        self._fault: str | None = None
-        self.fired: list[TilePattern] = []
-        self.emission_log: list[tuple[float, float | None]] = []  # (start, end) real instants
-        self.shots: list[Shot] = []  # the same emissions with the world's state at each start
+        self.head = ScanHead(self.faults, self.clock, self.world.laser_enable, self.tile_time, self.tile_size,
+                             on_fire=self._beam_on, on_end=self._beam_off)
+        self.shots: list[Shot] = []  # every emission with the world's state at its start
+        self._new_shot: Shot | None = None  # the shot fire() just started, for the world's observers
         self.off_commands: list[float] = []  # instants emission_off() was called (answered or not)
         self.world.register("laser", self)
+
+    @property
+    def fired(self) -> list[TilePattern]:
+        return self.head.fired
+
+    @property
+    def emission_log(self) -> list[tuple[float, float | None]]:
+        return self.head.emission_log
 
     def inject(self, kind: str, at: float = 0.0, duration: float | None = None) -> None:
         self.faults.inject(kind, at=at, duration=duration)
@@ -77,128 +89,81 @@ class FakeLaser:
         self.emission_off()
 
     def load_pattern(self, pattern: TilePattern) -> None:
-        self._reply()
-        with self._lock:
-            self._update_locked()
-            if self._fire_t0 is not None:
-                raise DeviceFault("cannot load a pattern while a tile is firing", device="laser")
-            self._pattern = pattern
-            self._done = False
+        self._command("load", pattern)
 
     def arm(self) -> None:
-        self._reply()
-        with self._lock:
-            self._update_locked()
-            if self._fault:
-                raise DeviceFault(f"cannot arm: fault {self._fault}", device="laser")
-            if not self.world.laser_enable():
-                raise DeviceFault("cannot arm: laser enable is off", device="laser")
-            self._armed = True
+        self._command("arm")
 
     def fire(self) -> None:
-        self._reply()
-        with self._lock:
-            self._update_locked()
-            if not self._armed:
-                raise DeviceFault("cannot fire: not armed", device="laser")
-            if self._pattern is None:
-                raise DeviceFault("cannot fire: no pattern loaded", device="laser")
-            if not self.world.laser_enable():  # the hardwired enable gates the beam itself, not only arming
-                self._armed = False
-                raise DeviceFault("cannot fire: laser enable is off", device="laser")
-            p = self._pattern
-            self._fire_duration = self.tile_time * p.passes * p.area() / (self.tile_size**2)
-            self._fire_t0 = self.clock.now()
-            self._done = False
-            self._interrupted = False
-            self.fired.append(p)
-            self.emission_log.append((self._fire_t0, None))
-            shot = Shot(self._fire_t0, p, self.world.truth())
-            self.shots.append(shot)
-        self.world.notify_emission(shot)
+        self._command("fire")
+        shot = self._new_shot
+        if shot is not None:
+            self._new_shot = None
+            self.world.notify_emission(shot)  # outside the model's lock: an observer may read the world
 
     def emission_off(self) -> None:
         self.off_commands.append(self.clock.now())
         self._reply()
-        with self._lock:
-            self._update_locked()
-            if self._fire_t0 is not None:
-                self._end_fire_locked(self.clock.now(), completed=False)
-            self._armed = False
+        self.head.execute("stop")
 
     def reset_fault(self) -> None:
-        self._reply()
-        with self._lock:
-            self._update_locked()
-            if self.faults.active("laser_fault"):
-                raise DeviceFault("fault still present", device="laser")
-            self._fault = None
+        self._command("reset_fault")
 
     def read_state(self) -> LaserState:
         self._reply()
-        with self._lock:
-            self._update_locked()
+        head = self.head
+        with head._lock:
+            head.update()
             return LaserState(
                 enabled=self.world.laser_enable(),
-                armed=self._armed,
-                emitting=self._fire_t0 is not None,
-                busy=self._fire_t0 is not None,
-                tile_done=self._done,
-                fault=self._fault,
+                armed=head.armed,
+                emitting=head.emitting_now,
+                busy=head.emitting_now,
+                tile_done=head.tile_done,
+                fault=head.fault_text(),
                 timestamp=self.clock.now(),
             )
 
     def emitting(self) -> bool:
         """Ground truth for tests: is the beam on right now (no fault can hide it)."""
-        with self._lock:
-            self._update_locked()
-            return self._fire_t0 is not None
+        return self.head.emitting()
 
-    # --- model -----------------------------------------------------------------------------------
+    # --- adapter ---------------------------------------------------------------------------------
+    def _command(self, name: str, pattern: TilePattern | None = None) -> None:
+        self._reply()
+        result = self.head.execute(name, pattern)
+        if result != "ok":
+            detail = f" ({self.head.fault_text()})" if result == "fault" and self.head.fault_code else ""
+            raise DeviceFault(f"{_REFUSALS.get(name, name)}: {RESULTS[result]}{detail}", device="laser")
+
     def _reply(self) -> None:
         if self.faults.active("laser_no_reply"):
             # no answer at all: the scan head keeps doing what it did, which may be emitting
             raise DeviceTimeout("no reply from the scan head controller", device="laser")
 
-    def _update_locked(self) -> None:
-        now = self.clock.now()
-        since = self.faults.since("laser_fault")
-        if since is not None and self._fault is None:
-            self._fault = "E42 galvo servo error"
-            if self._fire_t0 is not None:
-                self._end_fire_locked(min(since, now), completed=False)
-            self._armed = False
-        if self._fire_t0 is None:
-            return
-        if not self.world.laser_enable():
-            self._end_fire_locked(now, completed=False)
-            self._armed = False
-        elif self.clock.elapsed(self._fire_t0) >= self._fire_duration:
-            self._end_fire_locked(self._fire_t0 + self.clock.real(self._fire_duration), completed=True)
+    def _beam_on(self, pattern: TilePattern, t0: float) -> None:
+        shot = Shot(t0, pattern, self.world.truth())
+        self.shots.append(shot)
+        self._new_shot = shot
 
-    def _end_fire_locked(self, t: float, completed: bool) -> None:
-        self._fire_t0 = None
-        self._done = completed
-        self._interrupted = not completed
-        if self.emission_log and self.emission_log[-1][1] is None:
-            self.emission_log[-1] = (self.emission_log[-1][0], t)
+    def _beam_off(self, t: float, completed: bool) -> None:
         if self.shots and self.shots[-1].end is None:
             self.shots[-1].end = t
             self.shots[-1].completed = completed
 
 
 class FakeLaserSource:
+    """The laser source in process: ``fakes.models.source.LaserSourceModel`` behind the
+    LaserSource Protocol (the serial simulator serves the same model on a pty)."""
+
     Options = FakeOptions
 
     def __init__(self, url, options: FakeOptions | None, ctx) -> None:
         self.options = options or FakeOptions()
         self.world = SimWorld.of(ctx, self.options.world)
         self.faults = Faults(self.world.clock, "laser_source", SOURCE_FAULTS)
-        self._lock = threading.Lock()
-        self._emission = False
-        self._power = 0.0
-        self._aiming = False
-        self.nominal_power = 100.0  # watts
+        self.source = LaserSourceModel(self.faults, self.world.laser_enable)
+        self.nominal_power = self.source.nominal_power
         self.off_commands: list[float] = []
         self.world.register("laser_source", self)
 
@@ -209,44 +174,44 @@ class FakeLaserSource:
         self._reply()
 
     def close(self) -> None:
-        with self._lock:
-            self._emission = False
+        self.source.emission_off()
 
     def set_power(self, fraction: float) -> None:
         self._reply()
-        if not 0.0 <= fraction <= 1.0:
-            raise DeviceFault(f"power set-point {fraction} outside 0..1", device="laser_source")
-        self._power = fraction
+        refused = self.source.set_power(fraction)
+        if refused:
+            raise DeviceFault(f"power {refused}", device="laser_source")
 
     def emission_on(self) -> None:
         self._reply()
-        if self.faults.active("source_fault"):
-            raise DeviceFault("source reports fault: back reflection", device="laser_source")
-        with self._lock:
-            self._emission = True
+        refused = self.source.emission_on()
+        if refused:
+            raise DeviceFault(f"the source refused emission on: {refused}", device="laser_source")
 
     def emission_off(self) -> None:
         self.off_commands.append(time.monotonic())
         self._reply()
-        with self._lock:
-            self._emission = False
+        self.source.emission_off()
 
     def aiming_beam(self, on: bool) -> None:
         self._reply()
-        self._aiming = on
+        self.source.set_aiming(on)
 
     def read_state(self) -> SourceState:
         self._reply()
-        fault = "back reflection" if self.faults.active("source_fault") else None
-        on = self._emission and fault is None and self.world.laser_enable()
+        m = self.source
         return SourceState(
-            emission=on,
-            power_setpoint=self._power,
-            output_power=self._power * self.nominal_power if on else 0.0,
-            aiming_beam=self._aiming,
-            fault=fault,
+            emission=m.emitting(),
+            power_setpoint=m.setpoint,
+            output_power=m.output_power(),
+            aiming_beam=m.aiming,
+            fault=m.fault(),
             timestamp=time.monotonic(),
         )
+
+    def emitting(self) -> bool:
+        """Ground truth: is the source emitting right now."""
+        return self.source.emitting()
 
     def _reply(self) -> None:
         if self.faults.active("source_no_reply"):

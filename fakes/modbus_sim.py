@@ -2,8 +2,9 @@
 
 It serves the PLC map and the scan-head map that the config gives the drivers (``[driver.enclosure]``
 and ``[driver.laser]``; the defaults when a device is not on ``modbus-tcp://``), each as its own unit
-id, on the host and port of the devices' URLs, so driver and simulator agree by construction. Both
-maps have behaviour, mirroring ``fakes.enclosure`` and ``fakes.laser``:
+id, on the host and port of the devices' URLs, so driver and simulator agree by construction. The
+behaviour behind both maps is the models the in-process fakes use (``fakes.models.plc.EnclosurePLC``
+and ``fakes.models.scanhead.ScanHead``); this module is only their register maps and the network:
 
 - laser enable = cellctl's permit AND a fresh heartbeat AND every interlock input OK; the
   heartbeat watchdog runs in real seconds (``watchdog_timeout``), because the heartbeat crosses a
@@ -24,8 +25,6 @@ from __future__ import annotations
 import asyncio
 import math
 import threading
-import time
-from collections import deque
 from collections.abc import Callable, Sequence
 from contextlib import suppress
 from dataclasses import dataclass, field
@@ -42,38 +41,55 @@ from drivers.modbus_map import BIT_TABLES, Number, Signal, from_registers, to_re
 from drivers.modbus_scanhead import ModbusScanHeadOptions
 from drivers.registry import parse_url
 from fakes import standalone
-from fakes.enclosure import ENCLOSURE_FAULTS
-from fakes.laser import LASER_FAULTS
-from fakes.world import Faults, SimClock, SimWorld
+from fakes.models.plc import PLC_FAULTS, EnclosurePLC
+from fakes.models.scanhead import SCANHEAD_FAULTS, ScanHead
+from fakes.world import Faults, SimWorld
 
 _log = log.get(__name__)
 
-SIM_FAULTS: tuple[str, ...] = tuple(ENCLOSURE_FAULTS) + LASER_FAULTS
+SIM_FAULTS: tuple[str, ...] = tuple(PLC_FAULTS) + tuple(SCANHEAD_FAULTS)
 DEFAULT_HOST = "127.0.0.1"
 DEFAULT_PORT = 5020
-SIM_FAULT_CODE = 42  # the code laser_fault raises (galvo servo error in the default fault table)
 
 _FC_TABLE = {1: "coil", 5: "coil", 15: "coil", 2: "discrete_input", 3: "holding_register", 6: "holding_register",
              16: "holding_register", 22: "holding_register", 23: "holding_register", 4: "input_register"}
 _TABLE_INDEX = {"coil": 0, "discrete_input": 1, "holding_register": 2, "input_register": 3}
 
 
-class PlcModel:
-    """The enclosure PLC program: inputs, outputs cellctl writes, the heartbeat watchdog."""
+class PlcUnit:
+    """The enclosure PLC model (``fakes.models.plc.EnclosurePLC``) on its Modbus register map:
+    inputs as the map places them, outputs and the heartbeat counter as cellctl writes them."""
 
-    def __init__(self, options: ModbusEnclosureOptions, faults: Faults, lock: threading.RLock) -> None:
+    def __init__(self, options: ModbusEnclosureOptions, model: EnclosurePLC, lock: threading.RLock) -> None:
         self.options = options
-        self.faults = faults
+        self.model = model
         self._lock = lock
         self.coils: dict[int, bool] = {}
         self.holding: dict[int, int] = {}
-        self.outputs: dict[str, bool] = {name: False for name in EnclosureOutputs.model_fields}
-        self._heartbeat: int | float | None = None
-        self._heartbeat_at: float | None = None
-        self.heartbeats = 0
         self.signals: dict[str, Signal] = {n: getattr(options.inputs, n) for n in INTERLOCK_INPUTS}
         self.signals["laser_enable"] = options.laser_enable
-        self.forced: dict[str, bool] = {}  # inputs a test or an operator forced, name -> OK
+
+    # the model's state, by the names tests and tools use
+    @property
+    def outputs(self) -> dict[str, bool]:
+        return self.model.outputs
+
+    @property
+    def heartbeats(self) -> int:
+        return self.model.heartbeats
+
+    @property
+    def forced(self) -> dict[str, bool]:
+        return self.model.forced
+
+    def inputs(self) -> dict[str, bool]:
+        return self.model.inputs()
+
+    def heartbeat_ok(self) -> bool:
+        return self.model.heartbeat_ok()
+
+    def laser_enable(self) -> bool:
+        return self.model.laser_enable()
 
     def items(self) -> list[tuple[str, int, int]]:
         o = self.options
@@ -81,27 +97,6 @@ class PlcModel:
         return [(s.table, s.address, 1) for s in (*self.signals.values(), *outs)] + [
             (o.heartbeat.table, o.heartbeat.address, o.heartbeat.width)
         ]
-
-    def inputs(self) -> dict[str, bool]:
-        with self._lock:
-            values = {name: True for name in INTERLOCK_INPUTS}
-            for kind, broken in ENCLOSURE_FAULTS.items():
-                if broken and self.faults.active(kind):
-                    for name in broken:
-                        values[name] = False
-            values.update(self.forced)
-            if not (self.outputs["door_lock"] and values["door_closed"]):
-                values["door_locked"] = False
-            return values
-
-    def heartbeat_ok(self) -> bool:
-        with self._lock:
-            at = self._heartbeat_at
-            return at is not None and time.monotonic() - at <= self.options.watchdog_timeout
-
-    def laser_enable(self) -> bool:
-        with self._lock:
-            return self.outputs["laser_permit"] and self.heartbeat_ok() and all(self.inputs().values())
 
     def write(self, table: str, address: int, values: Sequence[Any]) -> None:
         with self._lock:
@@ -111,65 +106,60 @@ class PlcModel:
             for name in EnclosureOutputs.model_fields:
                 out = getattr(self.options.outputs, name)
                 if out.table == table and address <= out.address < address + len(values):
-                    self.outputs[name] = out.decode(store[out.address])
+                    self.model.set_output(name, out.decode(store[out.address]))
             hb = self.options.heartbeat
             if table == "holding_register" and address < hb.address + hb.width and hb.address < address + len(values):
                 value = from_registers([self.holding.get(hb.address + i, 0) for i in range(hb.width)], hb.type, self.options.word_order)
-                if value != self._heartbeat:
-                    self._heartbeat, self._heartbeat_at = value, time.monotonic()
-                    self.heartbeats += 1
+                self.model.heartbeat(value)
 
     def image(self) -> dict[tuple[str, int], bool | int]:
         with self._lock:
             out: dict[tuple[str, int], bool | int] = {("coil", a): v for a, v in self.coils.items()}
             out.update({("holding_register", a): v for a, v in self.holding.items()})
-            values = {**self.inputs(), "laser_enable": self.laser_enable()}
+            values = {**self.model.inputs(), "laser_enable": self.model.laser_enable()}
             for name, s in self.signals.items():
                 _put_signal(out, s, values[name])
             return out
 
 
-class ScanHeadModel:
-    """The scan-head controller: pattern registers, the command handshake, tile timing."""
+class ScanHeadUnit:
+    """The scan-head model (``fakes.models.scanhead.ScanHead``) on its Modbus register map:
+    pattern registers, the command handshake with result codes, the status word."""
 
-    def __init__(self, options: ModbusScanHeadOptions, faults: Faults, world: SimWorld, tile_time: float,
-                 tile_size: float, lock: threading.RLock) -> None:
+    def __init__(self, options: ModbusScanHeadOptions, model: ScanHead, lock: threading.RLock) -> None:
         self.options = options
-        self.faults = faults
-        self.world = world
-        self.clock: SimClock = world.clock
-        self.tile_time = tile_time
-        self.tile_size = tile_size
+        self.model = model
         self._lock = lock
         self.holding: dict[int, int] = {}
-        self.pattern: TilePattern | None = None
-        self.armed = False
-        self._fire_t0: float | None = None
-        self._fire_duration = 0.0
-        self.tile_done = False
-        self.fault_code = 0
         self.result = options.results.ok
         self.result_sequence = 0
-        self.fired: list[TilePattern] = []
-        self.emission_log: list[tuple[float, float | None]] = []  # (start, end) real instants
-        self.commands: deque[tuple[float, str]] = deque(maxlen=1000)  # (real instant, command name) executed
-        self.command_latency = 0.0  # real seconds a command waits for the controller's next cycle
-        self._pending: tuple[float, int, int] | None = None  # (due instant, code, sequence)
+        c = options.commands
+        self._command_names = {c.load: "load", c.arm: "arm", c.fire: "fire", c.stop: "stop", c.reset_fault: "reset_fault"}
+        self._result_codes = options.results.model_dump()
+
+    # the model's state, by the names tests and tools use
+    pattern = property(lambda self: self.model.pattern)
+    armed = property(lambda self: self.model.armed)
+    fired = property(lambda self: self.model.fired)
+    emission_log = property(lambda self: self.model.emission_log)
+    commands = property(lambda self: self.model.commands)
+
+    @property
+    def command_latency(self) -> float:
+        return self.model.command_latency
+
+    @command_latency.setter
+    def command_latency(self, seconds: float) -> None:
+        self.model.command_latency = seconds
+
+    def emitting(self) -> bool:
+        return self.model.emitting()
 
     def items(self) -> list[tuple[str, int, int]]:
         r, o = self.options.registers, self.options
         numbers = [r.command, r.sequence, r.size, r.passes, r.vertex_count, r.status, r.fault_code, r.result, r.result_sequence]
         corners = ("holding_register", r.vertices, 2 * r.size.width * o.max_vertices)
         return [(n.table, n.address, n.width) for n in numbers] + [corners]
-
-    def enabled(self) -> bool:
-        return self.world.laser_enable()
-
-    def emitting(self) -> bool:
-        """Ground truth for tests: is the beam on right now."""
-        with self._lock:
-            self._update()
-            return self._fire_t0 is not None
 
     def write(self, table: str, address: int, values: Sequence[Any]) -> None:
         r = self.options.registers
@@ -178,52 +168,46 @@ class ScanHeadModel:
                 self.holding[address + i] = int(v) & 0xFFFF
             if address <= r.command.address < address + len(values):
                 code, seq = int(self._number(r.command)), int(self._number(r.sequence))
-                if self.command_latency > 0:
-                    self._pending = (time.monotonic() + self.command_latency, code, seq)
-                else:
-                    self._execute(code, seq)
+                name = self._command_names.get(code, "unknown")
+                pattern = self._pattern() if name == "load" else None
+
+                def done(result: str, seq: int = seq) -> None:
+                    self.result, self.result_sequence = self._result_codes[result], seq
+
+                self.model.request(name, pattern, done)
 
     def image(self) -> dict[tuple[str, int], bool | int]:
         r, b, o = self.options.registers, self.options.status_bits, self.options
+        m = self.model
         with self._lock:
-            self._update()
+            m.update()
             out: dict[tuple[str, int], bool | int] = {("holding_register", a): v for a, v in self.holding.items()}
             bits = {
-                b.enabled: self.enabled(),
-                b.armed: self.armed,
-                b.emitting: self._fire_t0 is not None,
-                b.busy: self._fire_t0 is not None,
-                b.tile_done: self.tile_done,
-                b.fault: self.fault_code != 0,
+                b.enabled: m.enabled(),
+                b.armed: m.armed,
+                b.emitting: m.emitting_now,
+                b.busy: m.emitting_now,
+                b.tile_done: m.tile_done,
+                b.fault: m.fault_code != 0,
             }
             word = sum(1 << n for n, on in bits.items() if on)
-            for n, value in ((r.status, word), (r.fault_code, self.fault_code), (r.result, self.result),
+            for n, value in ((r.status, word), (r.fault_code, m.fault_code), (r.result, self.result),
                              (r.result_sequence, self.result_sequence)):
                 _put_number(out, n, value, o.word_order)
             return out
 
-    # --- behaviour (call with the lock held) ---------------------------------------------------------
+    # --- the pattern registers ---------------------------------------------------------------------
     def _number(self, n: Number) -> float | int:
         return from_registers([self.holding.get(n.address + i, 0) for i in range(n.width)], n.type, self.options.word_order)
 
-    def _execute(self, code: int, seq: int) -> None:
-        c, res = self.options.commands, self.options.results
-        self._update()
-        names = {c.load: "load", c.arm: "arm", c.fire: "fire", c.stop: "stop", c.reset_fault: "reset_fault"}
-        name = names.get(code, "unknown")
-        result = getattr(self, f"_cmd_{name}")() if name != "unknown" else res.unknown_command
-        self.result, self.result_sequence = result, seq
-        self.commands.append((time.monotonic(), name))
-
-    def _cmd_load(self) -> int:
-        r, o, res = self.options.registers, self.options, self.options.results
-        if self._fire_t0 is not None:
-            return res.busy
+    def _pattern(self) -> TilePattern | None:
+        """The tile the pattern registers hold, or None where they hold no valid one."""
+        r, o = self.options.registers, self.options
         size = float(self._number(r.size)) * o.length_unit
         passes = int(self._number(r.passes))
         count = int(self._number(r.vertex_count))
         if not (math.isfinite(size) and size > 0) or passes < 1 or count > o.max_vertices or 0 < count < 3:
-            return res.bad_pattern
+            return None
         clip = None
         if count:
             width = r.size.width
@@ -234,72 +218,7 @@ class ScanHeadModel:
                 y = self._number(Number(table="holding_register", address=base + width, type=r.size.type))
                 corners.append((float(x) * o.length_unit, float(y) * o.length_unit))
             clip = tuple(corners)
-        self.pattern = TilePattern(size=size, clip=clip, passes=passes)
-        self.tile_done = False
-        return res.ok
-
-    def _cmd_arm(self) -> int:
-        res = self.options.results
-        if self.fault_code:
-            return res.fault
-        if not self.enabled():
-            return res.not_enabled
-        self.armed = True
-        return res.ok
-
-    def _cmd_fire(self) -> int:
-        res = self.options.results
-        if self._fire_t0 is not None:
-            return res.busy
-        if not self.armed:
-            return res.not_armed
-        if self.pattern is None:
-            return res.no_pattern
-        p = self.pattern
-        self._fire_duration = self.tile_time * p.passes * p.area() / (self.tile_size**2)
-        self._fire_t0 = self.clock.now()
-        self.tile_done = False
-        self.fired.append(p)
-        self.emission_log.append((self._fire_t0, None))
-        return res.ok
-
-    def _cmd_stop(self) -> int:
-        if self._fire_t0 is not None:
-            self._end_fire(self.clock.now(), completed=False)
-        self.armed = False
-        return self.options.results.ok
-
-    def _cmd_reset_fault(self) -> int:
-        if self.faults.active("laser_fault"):
-            return self.options.results.fault
-        self.fault_code = 0
-        return self.options.results.ok
-
-    def _update(self) -> None:
-        if self._pending is not None and time.monotonic() >= self._pending[0]:
-            _, code, seq = self._pending
-            self._pending = None
-            self._execute(code, seq)
-        now = self.clock.now()
-        since = self.faults.since("laser_fault")
-        if since is not None and not self.fault_code:
-            self.fault_code = SIM_FAULT_CODE
-            if self._fire_t0 is not None:
-                self._end_fire(min(since, now), completed=False)
-            self.armed = False
-        if self._fire_t0 is None:
-            return
-        if not self.enabled():
-            self._end_fire(now, completed=False)
-            self.armed = False
-        elif self.clock.elapsed(self._fire_t0) >= self._fire_duration:
-            self._end_fire(self._fire_t0 + self.clock.real(self._fire_duration), completed=True)
-
-    def _end_fire(self, t: float, completed: bool) -> None:
-        self._fire_t0 = None
-        self.tile_done = completed
-        if self.emission_log and self.emission_log[-1][1] is None:
-            self.emission_log[-1] = (self.emission_log[-1][0], t)
+        return TilePattern(size=size, clip=clip, passes=passes)
 
 
 def _put_signal(out: dict[tuple[str, int], bool | int], s: Signal, on: bool) -> None:
@@ -352,8 +271,10 @@ class ModbusCellSimulator:
             enc_host = las_host = host
         if port is not None:
             enc_port = las_port = port
-        self.plc = PlcModel(enc_opts, self.faults, self._lock)
-        self.scanhead = ScanHeadModel(las_opts, self.faults, world, config.laser.tile_time, config.laser.tile_size, self._lock)
+        plc = EnclosurePLC(self.faults, watchdog_timeout=enc_opts.watchdog_timeout, lock=self._lock)
+        head = ScanHead(self.faults, world.clock, world.laser_enable, config.laser.tile_time, config.laser.tile_size, self._lock)
+        self.plc = PlcUnit(enc_opts, plc, self._lock)
+        self.scanhead = ScanHeadUnit(las_opts, head, self._lock)
         units = [_Unit("enclosure", enc_host, enc_port, enc_unit, self.plc),
                  _Unit("laser", las_host, las_port, las_unit, self.scanhead)]
         self._listeners: list[_Listener] = []
@@ -375,8 +296,23 @@ class ModbusCellSimulator:
     def inject(self, kind: str, at: float = 0.0, duration: float | None = None) -> None:
         self.faults.inject(kind, at=at, duration=duration)
 
+    # ground truth, as the in-process enclosure gives it (the world asks whichever is the enclosure)
     def laser_enable(self) -> bool:
-        return self.plc.laser_enable()
+        return self.plc.model.laser_enable()
+
+    def inputs(self) -> dict[str, bool]:
+        return self.plc.model.inputs()
+
+    def inputs_bad_since(self) -> float | None:
+        return self.plc.model.inputs_bad_since()
+
+    @property
+    def permit(self) -> bool:
+        return self.plc.model.outputs["laser_permit"]
+
+    @property
+    def door_lock_requested(self) -> bool:
+        return self.plc.model.outputs["door_lock"]
 
     @property
     def port(self) -> int:

@@ -6,11 +6,13 @@ by path as it would ``/dev/ttyUSB0``. It speaks the command set of ``[driver.las
 recognises each command's ``send`` line and answers with the command's ``example`` reply, so the
 driver and the simulator agree by construction, for the default set and any other.
 
-Behaviour mirrors ``fakes.laser.FakeLaserSource``: emission shows in the status word and the output
-power only while the hardwired laser enable of the simulated cell is on (``SimWorld.laser_enable``).
-Faults: ``source_fault`` sets a fault bit and latches emission off (emission on is refused while it
-lasts), ``source_no_reply`` ignores every line, ``source_garbled`` carries out commands but garbles
-the replies, ``source_unplugged`` closes the pty and removes the link until the fault ends.
+The behaviour is ``fakes.models.source.LaserSourceModel``, the model the in-process
+``fakes.laser.FakeLaserSource`` uses: emission shows in the status word and the output power only
+while the hardwired laser enable of the simulated cell is on (``SimWorld.laser_enable``);
+``source_fault`` sets a fault bit and latches emission off (emission on is refused while it lasts).
+The line's own faults are this module's: ``source_no_reply`` ignores every line, ``source_garbled``
+carries out commands but garbles the replies, ``source_unplugged`` closes the pty and removes the
+link until the fault ends.
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ import re
 import select
 import threading
 import tty
+from collections.abc import Callable
 from pathlib import Path
 
 from pydantic import ValidationError
@@ -29,13 +32,13 @@ from cellctl.core.errors import CellError, ConfigError
 from drivers.registry import parse_url
 from drivers.serial_laser import SerialCommand, SerialLaserOptions
 from fakes import standalone
+from fakes.models.source import NOMINAL_POWER, SOURCE_FAULTS, LaserSourceModel
 from fakes.world import Faults, SimWorld
 
 _log = log.get(__name__)
 
-SERIAL_FAULTS: tuple[str, ...] = ("source_fault", "source_no_reply", "source_garbled", "source_unplugged")
+SERIAL_FAULTS: tuple[str, ...] = tuple(SOURCE_FAULTS)
 DEFAULT_LINK = "/tmp/cellctl-sim/laser"
-NOMINAL_POWER = 100.0  # watts at full set-point
 
 
 def _matcher(cmd: SerialCommand) -> re.Pattern[str]:
@@ -64,11 +67,8 @@ class SerialLaserSimulator:
             path = DEFAULT_LINK
         self.path = Path(link or path)
         self.faults = Faults(world.clock, "laser_source", SERIAL_FAULTS)
-        self._lock = threading.Lock()
+        self.source = LaserSourceModel(self.faults, world.laser_enable, NOMINAL_POWER)
         self._matchers = {name: _matcher(cmd) for name, cmd in self.options.commands}
-        self._emission = False
-        self._setpoint = 0.0  # in set-point units (percent by default)
-        self._aiming = False
         self.received: list[str] = []  # every line the driver sent, for tests
         self._master: int | None = None
         self._slave: int | None = None
@@ -84,15 +84,11 @@ class SerialLaserSimulator:
 
     def emitting(self) -> bool:
         """Ground truth: is the source emitting right now."""
-        with self._lock:
-            self._update()
-            return self._emission and not self.faults.active("source_fault") and self.world.laser_enable()
+        return self.source.emitting()
 
     @property
     def emission_requested(self) -> bool:
-        with self._lock:
-            self._update()
-            return self._emission
+        return self.source.emission_requested
 
     # --- lifecycle -----------------------------------------------------------------------------------
     def start(self) -> None:
@@ -199,49 +195,68 @@ class SerialLaserSimulator:
             _log.warning("sim laser: reply not sent", error=str(exc))
 
     def handle(self, line: str) -> str:
-        """The reply to one command line."""
-        o, c = self.options, self.options.commands
+        """The reply to one command line: the command set as a table of handlers."""
+        o = self.options
         found = next(((n, m) for n, p in self._matchers.items() if (m := p.fullmatch(line))), None)
         if found is None:
             return o.error_example.format(value=f"unknown command {line}")
         name, m = found
-        with self._lock:
-            self._update()
-            fault = self.faults.active("source_fault")
-            if name == "emission_on":
-                if fault:
-                    return o.error_example.format(value="emission not possible, fault present")
-                self._emission = True
-            elif name == "emission_off":
-                self._emission = False
-            elif name == "set_power":
-                value = float(m.group("value"))
-                if not 0.0 <= value <= o.power_full_scale:
-                    return o.error_example.format(value=f"set-point {value} out of range")
-                self._setpoint = value
-                return c.set_power.example.format(value=f"{value:.1f}")
-            elif name == "read_setpoint":
-                return c.read_setpoint.example.format(value=f"{self._setpoint:.1f}")
-            elif name == "aiming_on":
-                self._aiming = True
-            elif name == "aiming_off":
-                self._aiming = False
-            elif name == "status":
-                on = self._emission and not fault and self.world.laser_enable()
-                word = (int(on) << o.emission_bit) | (int(self._aiming) << o.aiming_bit)
-                if fault and self.fault_bit is not None:
-                    word |= 1 << self.fault_bit
-                return c.status.example.format(value=word)
-            elif name == "output_power":
-                on = self._emission and not fault and self.world.laser_enable()
-                watts = self._setpoint / o.power_full_scale * NOMINAL_POWER if on else 0.0
-                text = f"{watts:.1f}" if watts > 0 or not o.off_words else o.off_words[0]
-                return c.output_power.example.format(value=text)
-            return getattr(c, name).example.format(value="")
+        return self._handlers[name](self, m)
 
-    def _update(self) -> None:
-        if self.faults.active("source_fault"):
-            self._emission = False  # a source fault latches emission off until commanded on again
+    # --- the command set: command name -> reply, from the model ----------------------------------
+    def _emission_on(self, m: re.Match[str]) -> str:
+        refused = self.source.emission_on()
+        if refused:
+            return self.options.error_example.format(value="emission not possible, fault present")
+        return self.options.commands.emission_on.example.format(value="")
+
+    def _emission_off(self, m: re.Match[str]) -> str:
+        self.source.emission_off()
+        return self.options.commands.emission_off.example.format(value="")
+
+    def _set_power(self, m: re.Match[str]) -> str:
+        o = self.options
+        value = float(m.group("value"))
+        if not 0.0 <= value <= o.power_full_scale:
+            return o.error_example.format(value=f"set-point {value} out of range")
+        self.source.set_power(value / o.power_full_scale)
+        return o.commands.set_power.example.format(value=f"{value:.1f}")
+
+    def _read_setpoint(self, m: re.Match[str]) -> str:
+        o = self.options
+        return o.commands.read_setpoint.example.format(value=f"{self.source.setpoint * o.power_full_scale:.1f}")
+
+    def _aiming_on(self, m: re.Match[str]) -> str:
+        self.source.set_aiming(True)
+        return self.options.commands.aiming_on.example.format(value="")
+
+    def _aiming_off(self, m: re.Match[str]) -> str:
+        self.source.set_aiming(False)
+        return self.options.commands.aiming_off.example.format(value="")
+
+    def _status(self, m: re.Match[str]) -> str:
+        o = self.options
+        word = (int(self.source.emitting()) << o.emission_bit) | (int(self.source.aiming) << o.aiming_bit)
+        if self.source.fault() is not None and self.fault_bit is not None:
+            word |= 1 << self.fault_bit
+        return o.commands.status.example.format(value=word)
+
+    def _output_power(self, m: re.Match[str]) -> str:
+        o = self.options
+        watts = self.source.output_power()
+        text = f"{watts:.1f}" if watts > 0 or not o.off_words else o.off_words[0]
+        return o.commands.output_power.example.format(value=text)
+
+    _handlers: dict[str, Callable[["SerialLaserSimulator", re.Match[str]], str]] = {
+        "emission_on": _emission_on,
+        "emission_off": _emission_off,
+        "set_power": _set_power,
+        "read_setpoint": _read_setpoint,
+        "aiming_on": _aiming_on,
+        "aiming_off": _aiming_off,
+        "status": _status,
+        "output_power": _output_power,
+    }
 
 
 def _garble(data: bytes, terminator: bytes) -> bytes:

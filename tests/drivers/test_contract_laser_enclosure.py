@@ -1,5 +1,9 @@
 """One contract for the Enclosure, Laser and LaserSource Protocols, run against the in-memory fakes
-and against the real Modbus and serial drivers on their protocol simulators."""
+and against the real Modbus and serial drivers on their protocol simulators.
+
+Both sides serve the same behaviour models (``fakes.models``): the cases here that pin a rule of
+the model (the door lock's feedback, firing without enable, a source fault's latch) are the ones
+on which the fakes and the simulators used to disagree."""
 
 from __future__ import annotations
 
@@ -37,6 +41,7 @@ def devices(request, tmp_path):
             enclosure=open_configured("enclosure", config, ctx), laser=open_configured("laser", config, ctx),
             source=open_configured("laser_source", config, ctx), world=ctx.shared["sim_world"], config=config,
         )
+        ns.plc = ns.enclosure.plc
         for d in (ns.enclosure, ns.laser, ns.source):
             d.connect()
         yield ns
@@ -46,7 +51,7 @@ def devices(request, tmp_path):
         cell = ProtocolCell(protocol_config(tmp_path / "laser", QUICK)).start()
         try:
             yield SimpleNamespace(enclosure=cell.enclosure, laser=cell.laser, source=cell.laser_source,
-                                  world=cell.world, config=cell.config)
+                                  world=cell.world, config=cell.config, plc=cell.plc_sim.plc.model)
         finally:
             cell.close()
 
@@ -155,3 +160,54 @@ def test_source_contract(devices):
         with pytest.raises(DeviceTimeout):
             src.read_state()
         world.clear()
+
+
+def test_the_door_reads_locked_only_while_closed_and_asked_to_lock(devices):
+    enc = devices.enclosure
+    assert "door_locked" in enc.read_interlocks().failed(), "not asked to lock"
+    enc.lock_door(True)
+    assert enc.read_interlocks().all_ok()
+    devices.plc.forced["door_closed"] = False  # someone forces the door open against the bolt
+    assert enc.read_interlocks().failed() == ("door_closed", "door_locked")
+    devices.plc.forced.clear()
+    assert enc.read_interlocks().all_ok()
+    enc.lock_door(False)
+    assert enc.read_interlocks().failed() == ("door_locked",)
+
+
+def test_the_scan_head_refuses_what_a_controller_refuses(devices):
+    laser, world = devices.laser, devices.world
+    size = devices.config.laser.tile_size
+    laser.load_pattern(TilePattern(size=size, passes=40))
+    _ready(devices)
+    with heartbeat(devices.enclosure):
+        laser.arm()
+        laser.fire()
+        with pytest.raises(DeviceFault, match="a tile is firing"):
+            laser.fire()
+        with pytest.raises(DeviceFault, match="a tile is firing"):
+            laser.load_pattern(TilePattern(size=size))
+        laser.emission_off()
+        laser.arm()
+        world.inject("estop")  # enable drops between arming and firing: the beam never comes on
+        with pytest.raises(DeviceFault, match="laser enable is off"):
+            laser.fire()
+        s = laser.read_state()
+        assert not s.emitting and not s.armed
+        world.clear()
+
+
+def test_a_source_fault_latches_emission_off(devices):
+    src, world = devices.source, devices.world
+    _ready(devices)
+    with heartbeat(devices.enclosure):
+        src.emission_on()
+        assert src.read_state().emission
+        world.inject("source_fault", duration=0.5)
+        s = src.read_state()
+        assert s.fault == "high back reflection" and not s.emission
+        assert wait_until(lambda: src.read_state().fault is None, timeout=5.0)
+        assert not src.read_state().emission, "latched off until commanded on again"
+        src.emission_on()
+        assert src.read_state().emission
+        src.emission_off()
