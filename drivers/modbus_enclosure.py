@@ -33,39 +33,39 @@ from drivers.modbus_map import (
 _log = structlog.get_logger(__name__)
 
 
-def _di(address: int) -> Signal:
+def discrete_input(address: int) -> Signal:
     return Signal(table="discrete_input", address=address)
 
 
-def _coil(address: int) -> Output:
+def coil(address: int) -> Output:
     return Output(table="coil", address=address)
 
 
 class EnclosureInputs(MapModel):
     """Where each interlock input is; the driver reports each as True = OK after polarity."""
 
-    door_closed: Signal = _di(0)
-    door_locked: Signal = _di(1)
-    estop_ok: Signal = _di(2)
-    light_curtain_ok: Signal = _di(3)
-    fume_extraction_ok: Signal = _di(4)
-    air_pressure_ok: Signal = _di(5)
-    laser_key_on: Signal = _di(6)
+    door_closed: Signal = discrete_input(0)
+    door_locked: Signal = discrete_input(1)
+    estop_ok: Signal = discrete_input(2)
+    light_curtain_ok: Signal = discrete_input(3)
+    fume_extraction_ok: Signal = discrete_input(4)
+    air_pressure_ok: Signal = discrete_input(5)
+    laser_key_on: Signal = discrete_input(6)
 
 
 class EnclosureOutputs(MapModel):
-    stack_red: Output = _coil(0)
-    stack_amber: Output = _coil(1)
-    stack_green: Output = _coil(2)
-    door_lock: Output = _coil(3)  # request to lock the door; the lock's feedback is the door_locked input
-    laser_permit: Output = _coil(4)  # cellctl's request for laser enable, ANDed into the chain by the PLC
+    stack_red: Output = coil(0)
+    stack_amber: Output = coil(1)
+    stack_green: Output = coil(2)
+    door_lock: Output = coil(3)  # request to lock the door; the lock's feedback is the door_locked input
+    laser_permit: Output = coil(4)  # cellctl's request for laser enable, ANDed into the chain by the PLC
 
 
 class ModbusEnclosureOptions(LinkOptions):
     CELL_SETTINGS: ClassVar = {"heartbeat_rate": "interlocks.heartbeat_rate"}
     heartbeat_rate: float = Field(10.0, gt=0)  # Hz cellctl writes the heartbeat at (interlocks.heartbeat_rate)
     inputs: EnclosureInputs = EnclosureInputs()
-    laser_enable: Signal = _di(7)  # what the PLC grants the laser right now (the chain's output)
+    laser_enable: Signal = discrete_input(7)  # what the PLC grants the laser right now (the chain's output)
     outputs: EnclosureOutputs = EnclosureOutputs()
     heartbeat: Number = Number(table="holding_register", address=0, type="uint16")  # a counter cellctl bumps
     watchdog_timeout: float = Field(0.5, gt=0)  # seconds the PLC program waits for a new heartbeat value
@@ -110,7 +110,7 @@ class ModbusEnclosure:
     def connect(self) -> None:
         if self.heartbeat_period > self.options.watchdog_timeout / 2:
             _log.warning(
-                "heartbeat too slow for the PLC watchdog",
+                "enclosure heartbeat too slow", note="slower than half the PLC watchdog",
                 period=self.heartbeat_period,
                 watchdog_timeout=self.options.watchdog_timeout,
             )
@@ -121,7 +121,7 @@ class ModbusEnclosure:
             try:
                 self._write("withdraw laser permit", [(self.options.outputs.laser_permit, False)], now=True)
             except DeviceError as exc:
-                _log.warning("could not withdraw the laser permit on close", error=str(exc))
+                _log.warning("enclosure permit withdrawal on close failed", error=str(exc))
         self._link.close()
 
     # --- Enclosure ---------------------------------------------------------------------------------

@@ -35,25 +35,25 @@ from drivers.modbus_map import (
 _log = structlog.get_logger(__name__)
 
 
-def _hr(address: int, type_: str = "uint16") -> Number:
+def holding_register(address: int, type_: str = "uint16") -> Number:
     return Number(table="holding_register", address=address, type=type_)  # type: ignore[arg-type]
 
 
-def _ir(address: int) -> Number:
+def input_register(address: int) -> Number:
     return Number(table="input_register", address=address)
 
 
 class ScanHeadRegisters(MapModel):
-    command: Number = _hr(0)  # command code, see [driver.laser.commands]
-    sequence: Number = _hr(1)  # cellctl's command number; the controller echoes it in result_sequence
-    size: Number = _hr(2, "float32")  # tile side in length_unit (also the type of every coordinate)
-    passes: Number = _hr(4)
-    vertex_count: Number = _hr(5)  # clip polygon corners; 0 = the full square
+    command: Number = holding_register(0)  # command code, see [driver.laser.commands]
+    sequence: Number = holding_register(1)  # cellctl's command number; the controller echoes it in result_sequence
+    size: Number = holding_register(2, "float32")  # tile side in length_unit (also the type of every coordinate)
+    passes: Number = holding_register(4)
+    vertex_count: Number = holding_register(5)  # clip polygon corners; 0 = the full square
     vertices: int = Field(6, ge=0, le=65535)  # first register of the corners: x, y per corner, type of `size`
-    status: Number = _ir(0)  # status word, bits in [driver.laser.status_bits]
-    fault_code: Number = _ir(1)  # 0 = no fault, else a key of fault_codes
-    result: Number = _ir(2)  # result of the last command, see [driver.laser.results]
-    result_sequence: Number = _ir(3)  # the sequence number of the command that result belongs to
+    status: Number = input_register(0)  # status word, bits in [driver.laser.status_bits]
+    fault_code: Number = input_register(1)  # 0 = no fault, else a key of fault_codes
+    result: Number = input_register(2)  # result of the last command, see [driver.laser.results]
+    result_sequence: Number = input_register(3)  # the sequence number of the command that result belongs to
 
 
 class StatusBits(MapModel):
@@ -147,7 +147,7 @@ class ModbusScanHeadOptions(LinkOptions):
             raise ValueError("the corner registers run past register 65535")
         written = {name: getattr(r, name) for name in ("command", "sequence", "size", "passes", "vertex_count")}
         # the corner block as one entry per register, so overlaps with the others are caught
-        written.update({f"vertices[{i}]": _hr(r.vertices + i) for i in range(span)})
+        written.update({f"vertices[{i}]": holding_register(r.vertices + i) for i in range(span)})
         check_distinct(written, "driver.laser registers")
         check_distinct({n: getattr(r, n) for n in ("status", "fault_code", "result", "result_sequence")}, "driver.laser registers")
         codes = self.results.model_dump()
@@ -191,7 +191,7 @@ class ModbusScanHead:
             try:
                 self._stop_now(now=True)
             except DeviceError as exc:
-                _log.warning("could not stop the scan head on close", error=str(exc))
+                _log.warning("scan head stop on close failed", error=str(exc))
         self._link.close()
 
     # --- Laser -------------------------------------------------------------------------------------

@@ -161,7 +161,7 @@ class RealSenseCamera:
     def _init_state(self) -> None:
         self.source = str(self.file) if self.file is not None else f"realsense://{self.serial}"
         self._lock = threading.Lock()
-        self._rs: Any = None
+        self._pyrealsense: Any = None
         self._pipeline: Any = None
         self._started = False
         self._resumer: threading.Thread | None = None
@@ -198,7 +198,7 @@ class RealSenseCamera:
         """Start streaming; every SDK object is kept on self, so _release() can drop them all."""
         if self.file is not None:
             self._check_file()
-        rs = self._rs = require("pyrealsense2")
+        rs = self._pyrealsense = require("pyrealsense2")
         self._pipeline = rs.pipeline()
         profile = self._start(rs, self._pipeline)
         self._started = True
@@ -347,7 +347,7 @@ class RealSenseCamera:
             return self._to_capture(frames, T)
 
     def _next_frameset(self, timeout: float) -> Any:
-        rs = self._rs
+        rs = self._pyrealsense
         deadline = time.monotonic() + timeout
         while True:
             # read before waiting: once playback has stopped, its last frameset is already queued
@@ -380,7 +380,7 @@ class RealSenseCamera:
                 self._resumer = None
 
     def _to_capture(self, frames: Any, T_base_camera: np.ndarray) -> Capture:
-        rs = self._rs
+        rs = self._pyrealsense
         if self._align is not None:
             frames = self._align.process(frames)
         depth_frame, color_frame = frames.get_depth_frame(), frames.get_color_frame()

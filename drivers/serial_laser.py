@@ -205,11 +205,11 @@ class SerialLaserSource:
                         self._open()
                         self._exchange("emission_off", None, self.options.timeout)
                     except DeviceError as exc:
-                        _log.warning("could not switch emission off on close", error=str(exc))
+                        _log.warning("laser source emission off on close failed", error=str(exc))
                 self._drop(None)
                 self._open_once = False
         except DeviceTimeout:
-            _log.warning("laser source busy at close; closing the port anyway")
+            _log.warning("laser source busy at close", note="closing the port anyway")
             port, self._port = self._port, None
             if port is not None:
                 port.close()
@@ -354,7 +354,7 @@ class SerialLaserSource:
             self._exchange("emission_off", None, self.options.timeout)
             self._safe_pending = False
         except DeviceError as exc:
-            _log.warning("emission off after a garbled reply failed too", error=str(exc))
+            _log.warning("laser source emission off after garbled reply failed", error=str(exc))
 
     def _read_line(self, line: str, timeout: float) -> bytes:
         deadline = time.monotonic() + timeout

@@ -424,15 +424,15 @@ class ModbusCellSimulator:
         while True:
             down = self.faults.active("plc_link_down")
             if down and not plc.cut:
-                _log.info("sim plc: link cut", port=plc.port)
+                _log.info("plc simulator link cut", port=plc.port)
                 plc.cut = True
                 await self._close(plc)
             elif not down and plc.cut:
                 try:
                     await self._listen(plc)
-                    _log.info("sim plc: link restored", port=plc.port)
+                    _log.info("plc simulator link restored", port=plc.port)
                 except CellError as exc:  # the port may be briefly unavailable; try again next tick
-                    _log.warning("sim plc: cannot restore the link yet", error=str(exc))
+                    _log.warning("plc simulator link restore failed", error=str(exc))
             for lst in self._listeners:
                 self._sweep(lst)
             await asyncio.sleep(0.005)

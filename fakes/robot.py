@@ -1,4 +1,5 @@
-"""A simulated robot arm: linear moves that take distance / speed, a reach model, faults.
+"""A simulated robot arm in process: linear moves that take distance / speed, a reach model,
+the arm faults of ``fakes.models.arm`` (where its relation to the emulated UR controller is told).
 
 The pose is computed from the clock when it is read, so a protective stop injected mid-move
 freezes the arm where it was at that instant.
@@ -16,9 +17,10 @@ from pydantic import Field
 from cellctl.core import geometry
 from cellctl.core.errors import DeviceFault, DeviceUnavailable
 from cellctl.core.types import RobotState
+from fakes.models.arm import ARM_FAULTS
 from fakes.world import FakeOptions, Faults, SimWorld
 
-ROBOT_FAULTS = ("robot_protective_stop", "robot_estop", "robot_link_down", "move_stall", "not_remote")
+ROBOT_FAULTS: tuple[str, ...] = tuple(ARM_FAULTS)
 
 
 class FakeRobotOptions(FakeOptions):

@@ -154,15 +154,15 @@ class SerialLaserSimulator:
         while not self._stopping.is_set():
             unplugged = self.faults.active("source_unplugged")
             if unplugged and self._master is not None:
-                _log.info("sim laser: unplugged")
+                _log.info("laser simulator unplugged")
                 self._close_pty()
                 buf.clear()
             elif not unplugged and self._master is None:
                 try:
                     self._open_pty()
-                    _log.info("sim laser: plugged in again")
+                    _log.info("laser simulator plugged in")
                 except (OSError, CellError) as exc:
-                    _log.warning("sim laser: cannot restore the pty", error=str(exc))
+                    _log.warning("laser simulator pty restore failed", error=str(exc))
             fds = [self._wake[0]] + ([self._master] if self._master is not None else [])
             ready, _, _ = select.select(fds, [], [], 0.01)
             if self._master is None or self._master not in ready:
@@ -192,7 +192,7 @@ class SerialLaserSimulator:
             if self._master is not None:
                 os.write(self._master, data + self.options.reply_terminator.encode(self.options.encoding))
         except OSError as exc:
-            _log.warning("sim laser: reply not sent", error=str(exc))
+            _log.warning("laser simulator reply failed", error=str(exc))
 
     def handle(self, line: str) -> str:
         """The reply to one command line: the command set as a table of handlers."""

@@ -3,8 +3,9 @@
 - ``plc.EnclosurePLC``: interlock inputs, outputs cellctl writes, the heartbeat watchdog, laser enable;
 - ``scanhead.ScanHead``: tile patterns, arm / fire / stop / reset, raster timing, its fault latch;
 - ``source.LaserSourceModel``: emission, set-point, aiming beam, its fault latch;
-- the arm is the emulated UR controller's ``fakes.ur_controller.model.Controller`` for the RTDE
-  simulator, and ``fakes.robot.FakeRobot``'s own straight-line model in process (see its docstring).
+- the arm: two models held to one Robot contract and sharing their fault table (``arm``): the
+  emulated UR controller (``fakes.ur_controller``) behind RTDE, and ``fakes.robot.FakeRobot``'s
+  straight-line model in process, which stays cheap enough for thousand-tile runs.
 
 Adapters carry a model over a transport: in process for the fast tests (``fakes.enclosure``,
 ``fakes.laser``) and over Modbus TCP (``fakes.modbus_sim``) or a serial pty

@@ -19,7 +19,7 @@ import time
 from typing import TYPE_CHECKING, Any
 
 from cellctl.core.errors import CellError
-from fakes.robot import ROBOT_FAULTS
+from fakes.models.arm import ARM_FAULTS, RTDE_FAULTS
 from fakes.ur_controller.app import settings_from_config
 from fakes.ur_controller.model import Settings
 from fakes.world import Faults, SimClock
@@ -29,8 +29,8 @@ if TYPE_CHECKING:
     from fakes.world import SimWorld
 
 
-EMULATOR_FAULTS = ROBOT_FAULTS + ("robot_link_silent",)
-"""The fake robot's faults, plus a link that goes silent instead of closing (a pulled cable)."""
+EMULATOR_FAULTS: tuple[str, ...] = tuple(ARM_FAULTS) + tuple(RTDE_FAULTS)
+"""The arm's faults, plus a link that goes silent instead of closing (a pulled cable)."""
 
 
 class _ForwardingFaults(Faults):

@@ -95,7 +95,7 @@ class _RTDEConn(_Conn):
         try:
             frames = p.parse_frames(self.inbuf)
         except ValueError as exc:
-            log.warning("ur_emulator.rtde_bad_frame", error=str(exc))
+            log.warning("emulator rtde bad frame", error=str(exc))
             self.close()
             return
         for command, body in frames:
@@ -127,7 +127,7 @@ class _RTDEConn(_Conn):
                 recipe.divisor = max(1, int(round(ctl.settings.rate / frequency)))
                 self.outputs[rid] = recipe
             else:
-                log.warning("ur_emulator.output_recipe_refused", frequency=frequency,
+                log.warning("emulator output recipe refused", frequency=frequency,
                             unknown=[n for n, t in zip(names, types, strict=True) if t not in p.TYPE_FORMAT])
             self.send(p.frame(command, bytes([rid]) + ",".join(types).encode()))
         elif command == p.CONTROL_PACKAGE_SETUP_INPUTS:
@@ -140,7 +140,7 @@ class _RTDEConn(_Conn):
                 self.inputs[rid] = p.Recipe(rid, names, types)
                 self.loop.claim_inputs(self, names)
             else:
-                log.warning("ur_emulator.input_recipe_refused", names=names, types=types)
+                log.warning("emulator input recipe refused", names=names, types=types)
             self.send(p.frame(command, bytes([rid]) + ",".join(types).encode()))
         elif command == p.CONTROL_PACKAGE_START:
             self.started = bool(self.outputs) or bool(self.inputs)
@@ -153,19 +153,19 @@ class _RTDEConn(_Conn):
                 return
             recipe = self.inputs.get(body[0])
             if recipe is None:
-                log.warning("ur_emulator.unknown_input_recipe", recipe_id=body[0])
+                log.warning("emulator unknown input recipe", recipe_id=body[0])
                 return
             try:
                 values = recipe.unpack(body[1:])
             except struct.error as exc:
-                log.warning("ur_emulator.bad_input_package", recipe_id=body[0], size=len(body) - 1,
+                log.warning("emulator bad input package", recipe_id=body[0], size=len(body) - 1,
                             expected=recipe.struct.size, error=str(exc))
                 return
             ctl.apply_inputs(values)
         elif command == p.TEXT_MESSAGE:
             pass  # a client's log message; nothing to do
         else:
-            log.warning("ur_emulator.rtde_unknown_command", command=command)
+            log.warning("emulator rtde unknown command", command=command)
 
     def on_close(self) -> None:
         self.loop.release_inputs(self)
@@ -400,7 +400,7 @@ class Loop:
     def _set_silent(self, silent: bool) -> None:
         """A black-holed link (a pulled cable): sessions stay open, nothing is read or sent; what
         the clients wrote meanwhile waits in the socket buffers and arrives when the link returns."""
-        log.info("ur_emulator.link_silent" if silent else "ur_emulator.link_audible", connections=self.connection_counts())
+        log.info("emulator link silent" if silent else "emulator link audible", connections=self.connection_counts())
         self._silent = silent
         for conn in self.conns.values():
             if silent:
@@ -418,11 +418,11 @@ class Loop:
         ctl.tick()
         down = ctl.link_down()
         if down and not self._link_was_down:
-            log.info("ur_emulator.link_down", connections=self.connection_counts())
+            log.info("emulator link down", connections=self.connection_counts())
             for conn in list(self.conns.values()):
                 conn.close()
         elif self._link_was_down and not down:
-            log.info("ur_emulator.link_up")
+            log.info("emulator link up")
         self._link_was_down = down
         silent = ctl.fault_active("robot_link_silent") is not None
         if silent != self._silent:

@@ -133,7 +133,7 @@ def test_async_movel_follows_a_trapezoid_and_reports_progress(ctl):
     assert progress(ctl) == (False, op)
     commanded = geometry.pose_to_matrix(geometry.matrix_to_pose(target))
     assert np.allclose(ctl.T_tcp, commanded, atol=1e-9)
-    assert np.allclose(ctl._fk(ctl.q), commanded, atol=1e-6), "joint positions follow the TCP"
+    assert np.allclose(ctl.forward_tcp(ctl.q), commanded, atol=1e-6), "joint positions follow the TCP"
 
 
 def test_stopl_decelerates_over_v_squared_over_2a(ctl):
