@@ -7,12 +7,15 @@ as `cellctl sim` would; one call closes both again.
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from typing import Any
 
 from cellctl.config import LoadedConfig, load_config
+from cellctl.core import geometry
+from cellctl.core.errors import DeviceFault, DeviceTimeout
 from fakes.compose import open_configured, sim_context
 
 TIME_SCALE = 0.25  # simulated motion four times faster than real time: short tests, real handshakes
@@ -116,6 +119,52 @@ def link_held(robot: Any) -> Iterator[None]:
     finally:
         release.set()
         t.join()
+
+
+def move_to(robot: Any, pose: Any, speed: float | None = None, acceleration: float | None = None,
+            timeout: float | None = None, settle: bool = True) -> Any:
+    """Blocking linear move, as the supervisor's tile loop moves: start it, wait until the arm
+    stands still within ``timeout`` (default ``limits.move_timeout``), then (``settle``) require
+    the settle tolerance; returns the RobotState it settled in."""
+    limits = robot.limits
+    robot.move_linear(pose, limits.speed if speed is None else speed, limits.acceleration if acceleration is None else acceleration)
+    deadline = time.monotonic() + (limits.move_timeout if timeout is None else timeout)
+    still_since: float | None = None
+    while True:
+        state = robot.read_state()
+        now = time.monotonic()
+        if state.protective_stop or state.emergency_stop:
+            raise DeviceFault(f"move interrupted: {state.safety.replace('_', ' ')}", device="robot")
+        if not state.moving:
+            error = settle_error(robot, pose, state) if settle else None
+            if error is None:
+                return state
+            # rtde_receive and rtde_control are separate streams: the pose may lag the "done"
+            # of the move by a package or two, so "stopped short" needs to persist a moment
+            still_since = now if still_since is None else still_since
+            if now - still_since > robot.options.settle_grace:
+                raise DeviceFault(f"arm stopped {error} from the target", device="robot")
+        else:
+            still_since = None
+        if now > deadline:
+            robot.stop()
+            raise DeviceTimeout(f"move to {list(pose)} did not finish within its deadline; stopped", device="robot")
+        time.sleep(0.002)
+
+
+def settle_error(robot: Any, target: Any = None, state: Any = None) -> str | None:
+    """None when the arm stands still within ``limits.settle_tolerance`` and ``settle_angle`` of
+    ``target`` (default: the last pose commanded), else what is off."""
+    target = robot.target if target is None else tuple(target)
+    if target is None:
+        return "no target commanded"
+    state = robot.read_state() if state is None else state
+    if state.moving:
+        return "still moving"
+    dp, angle = geometry.pose_distance(state.tcp_pose, target)
+    if dp > robot.limits.settle_tolerance or math.degrees(angle) > robot.limits.settle_angle:
+        return f"{dp * 1000:.2f} mm / {math.degrees(angle):.3f} deg"
+    return None
 
 
 def wait_for(pred: Callable[[], Any], timeout: float = 5.0, poll: float = 0.01, what: str = "condition") -> Any:

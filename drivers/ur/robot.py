@@ -45,7 +45,7 @@ class URRobot:
         self.T_flange_tool = np.asarray(self.options.T_flange_tool, dtype=float)
         self.payload = float(self.limits.payload)
         self.session = URSession(self.host, self.options, on_restored=self._restore_locked, on_closed=self._forget_motion)
-        self._target: Pose | None = None
+        self.target: Pose | None = None  # the last pose commanded, until the arm is recovered or closed
         self._pending_op: tuple[int, float] | None = None  # (operation id before the move, give-up time)
         self._progress = MoveProgress(False, 0, 0)
         self._reach_ok: tuple[Pose, tuple[float, ...]] | None = None  # last pose found reachable, and q then
@@ -70,7 +70,7 @@ class URRobot:
         self._apply_tool_locked()
 
     def _forget_motion(self) -> None:
-        self._target = None
+        self.target = None
         self._pending_op = None
         self._reach_ok = None
         self._watchdog_armed = False
@@ -118,7 +118,7 @@ class URRobot:
             control = self.session.control
             if not self.session.command("start the linear move", control.moveL, list(target), float(speed), float(acceleration), True):
                 raise self.session.command_failed("start the linear move")
-            self._target = target
+            self.target = target
             self._pending_op = (before.operation_id, time.monotonic() + self.options.start_timeout)
             self._read_progress_locked()
 
@@ -259,7 +259,7 @@ class URRobot:
                 session.wait_script(time.monotonic() + o.script_start_timeout)
                 self._watchdog_armed = False
                 self._apply_tool_locked()
-            self._target = None
+            self.target = None
             _log.info("robot recovered")
 
     def kick_watchdog(self) -> None:
@@ -292,35 +292,6 @@ class URRobot:
             session.lock.release()
 
     # --- extras ----------------------------------------------------------------------------------
-    def move_to(self, pose: Sequence[float], speed: float | None = None, acceleration: float | None = None,
-                timeout: float | None = None, settle: bool = True) -> RobotState:
-        """Blocking linear move: start it, wait until the arm stands still within ``timeout``
-        (default ``limits.move_timeout``), then (``settle``) require the settle tolerance."""
-        self.move_linear(pose, self.limits.speed if speed is None else speed,
-                         self.limits.acceleration if acceleration is None else acceleration)
-        deadline = time.monotonic() + (self.limits.move_timeout if timeout is None else timeout)
-        still_since: float | None = None
-        while True:
-            state = self.read_state()
-            now = time.monotonic()
-            if state.protective_stop or state.emergency_stop:
-                raise DeviceFault(f"move interrupted: {state.safety.replace('_', ' ')}", device=DEVICE)
-            if not state.moving:
-                error = self.settle_error(pose, state) if settle else None
-                if error is None:
-                    return state
-                # rtde_receive and rtde_control are separate streams: the pose may lag the "done"
-                # of the move by a package or two, so "stopped short" needs to persist a moment
-                still_since = now if still_since is None else still_since
-                if now - still_since > self.options.settle_grace:
-                    raise DeviceFault(f"arm stopped {error} from the target", device=DEVICE)
-            else:
-                still_since = None
-            if now > deadline:
-                self.stop()
-                raise DeviceTimeout(f"move to {_fmt(as_pose(pose))} did not finish within its deadline; stopped", device=DEVICE)
-            time.sleep(0.002)
-
     def move_progress(self) -> MoveProgress:
         """Async operation status of the control script (``getAsyncOperationProgressEx``)."""
         with self.session.lock:
@@ -334,21 +305,6 @@ class URRobot:
             if status is not None:
                 self._progress = MoveProgress.decode(status.value())
         return self._progress
-
-    def settle_error(self, target: Sequence[float] | None = None, state: RobotState | None = None) -> str | None:
-        """None when the arm stands still within ``limits.settle_tolerance`` and ``settle_angle``
-        of ``target`` (default: the last commanded pose), else what is off. The laser may fire
-        only on None."""
-        target = self._target if target is None else as_pose(target)
-        if target is None:
-            return "no target commanded"
-        state = self.read_state() if state is None else state
-        if state.moving:
-            return "still moving"
-        dp, angle = geometry.pose_distance(state.tcp_pose, target)
-        if dp > self.limits.settle_tolerance or math.degrees(angle) > self.limits.settle_angle:
-            return f"{dp * 1000:.2f} mm / {math.degrees(angle):.3f} deg"
-        return None
 
     def set_digital_output(self, n: int, on: bool) -> None:
         """Standard digital output ``n`` (0-7) through rtde_io, confirmed from the controller's
@@ -380,9 +336,6 @@ class URRobot:
         if self.options.laser_output is None:
             raise DeviceFault("no laser_output is configured for this robot", device=DEVICE)
         self.set_digital_output(self.options.laser_output, on)
-
-    def program_running(self) -> bool:
-        return self.session.sample().program_running
 
     def reconnect(self) -> None:
         """After a dropped link: reconnect every interface that lost it, retried until

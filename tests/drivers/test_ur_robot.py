@@ -21,7 +21,7 @@ from cellctl.core.errors import (
 from drivers import ur_robot
 from drivers.registry import DriverContext, parse_url
 from fakes.compose import open_configured
-from fakes.ur_cell import TIME_SCALE, link_held, offset, ur_cells
+from fakes.ur_cell import TIME_SCALE, link_held, move_to, offset, settle_error, ur_cells
 from fakes.ur_cell import wait_for as wait_until
 
 
@@ -119,9 +119,9 @@ def test_a_sequence_of_moves_settles_at_each_target(ur_cell):
     square = [offset(start, dy=0.04), offset(start, dy=0.04, dz=-0.04), offset(start, dz=-0.04), start]
     for target in square:
         robot.move_linear(target, robot.limits.speed, robot.limits.acceleration)
-        assert robot.settle_error(target) == "still moving", "no firing while the arm moves"
-        state = robot.move_to(target)  # blocks until still, then checks the settle tolerance
-        assert robot.settle_error(target, state) is None
+        assert settle_error(robot, target) == "still moving", "no firing while the arm moves"
+        state = move_to(robot, target)  # blocks until still, then checks the settle tolerance
+        assert settle_error(robot, target, state) is None
         assert emu_pose(emu)[:3] == pytest.approx(target[:3], abs=robot.limits.settle_tolerance)
     assert emu.state()["counters"]["moves"] == 8
 
@@ -144,12 +144,12 @@ def test_a_pose_checked_just_before_the_move_is_not_checked_twice(ur_cell):
     commands = emu.state()["counters"]["commands"]
     assert robot.check_reachable(target) is None
     assert emu.state()["counters"]["commands"] == commands + 3  # safety limits, has-solution, IK
-    robot.move_to(target)
+    move_to(robot, target)
     assert emu.state()["counters"]["commands"] == commands + 4, "only the moveL itself"
-    robot.move_to(start)  # not checked beforehand: checked by move_linear itself
+    move_to(robot, start)  # not checked beforehand: checked by move_linear itself
     assert emu.state()["counters"]["commands"] == commands + 8
     robot.check_reachable(target)
-    robot.move_to(offset(start, dz=-0.01))  # another pose than the one checked
+    move_to(robot, offset(start, dz=-0.01))  # another pose than the one checked
     assert emu.state()["counters"]["commands"] == commands + 15
 
 
@@ -186,7 +186,7 @@ def test_a_protective_stop_mid_move_is_reported_and_recover_waits_out_the_unlock
     target = offset(start, dy=0.3)
     emu.inject("robot_protective_stop", at=0.5)
     with pytest.raises(DeviceFault, match="protective stop"):
-        robot.move_to(target, speed=0.1)
+        move_to(robot, target, speed=0.1)
     s = wait_until(lambda: (lambda s: s if not s.moving else None)(robot.read_state()), 2, what="the arm to stop")
     assert s.protective_stop and s.safety == "protective_stop"
     assert emu.state()["runtime_state"] == "STOPPED"
@@ -200,7 +200,7 @@ def test_a_protective_stop_mid_move_is_reported_and_recover_waits_out_the_unlock
     state = emu.state()
     assert state["safety_mode"] == "NORMAL" and state["runtime_state"] == "PLAYING"
     assert state["tcp_offset"] == pytest.approx(geometry.matrix_to_pose(CELL.T_flange_laser), abs=1e-9)
-    robot.move_to(start)
+    move_to(robot, start)
 
 
 def test_a_dropped_link_is_reported_and_reconnect_restores_the_session(ur_cell):
@@ -224,7 +224,7 @@ def test_a_dropped_link_is_reported_and_reconnect_restores_the_session(ur_cell):
     assert state["program_log"].count("started rtde_control") == started + 1
     assert state["tcp_offset"] == pytest.approx(geometry.matrix_to_pose(CELL.T_flange_laser), abs=1e-9)
     start = robot.read_state().tcp_pose
-    robot.move_to(offset(start, dz=-0.02))
+    move_to(robot, offset(start, dz=-0.02))
     robot.set_digital_output(2, True)
     assert emu.state()["digital_out"] & 0b100
 
@@ -242,7 +242,7 @@ def test_after_a_drop_the_driver_reconnects_by_itself(ur_cell):
     emu_state = emu.state()
     assert emu_state["program_log"].count("started rtde_control") == started + 1
     assert emu_state["tcp_offset"] == pytest.approx(geometry.matrix_to_pose(CELL.T_flange_laser), abs=1e-9)
-    robot.move_to(offset(state.tcp_pose, dz=-0.02))
+    move_to(robot, offset(state.tcp_pose, dz=-0.02))
 
 
 def test_a_silent_link_is_reported_as_stale_data_and_recovers_by_itself(ur_cell):
@@ -255,7 +255,7 @@ def test_a_silent_link_is_reported_as_stale_data_and_recovers_by_itself(ur_cell)
     assert emu.state()["connections"]["rtde"] == 2, "nothing was closed"
     time.sleep(0.6)
     start = robot.read_state().tcp_pose  # data flows again on the same sessions
-    robot.move_to(offset(start, dz=-0.02))
+    move_to(robot, offset(start, dz=-0.02))
 
 
 def test_a_command_caught_by_a_lost_link_gives_up_at_its_deadline_and_the_rest_fail_fast(ur_cell):
@@ -282,7 +282,7 @@ def test_a_command_caught_by_a_lost_link_gives_up_at_its_deadline_and_the_rest_f
     wait_until(lambda: not _raises(robot.read_state), 5, poll=0.05, what="the link to return")
     wait_until(lambda: robot.session.calls is not None and robot.session.calls.wedged_since is None, 5, poll=0.05,
                what="the stuck call to return")
-    robot.move_to(offset(start, dz=-0.01))
+    move_to(robot, offset(start, dz=-0.01))
 
 
 def test_reconnect_gives_up_within_its_timeout_while_the_link_stays_down(ur_cell):
@@ -326,7 +326,7 @@ def test_the_watchdog_stops_the_arm_when_kicks_stop_and_recover_restarts_the_scr
         robot.move_linear(start, robot.limits.speed, robot.limits.acceleration)
     robot.recover()
     assert emu.state()["runtime_state"] == "PLAYING" and emu.state()["watchdog"] is None
-    robot.move_to(start)
+    move_to(robot, start)
     robot.kick_watchdog()
     assert emu.state()["watchdog"] == ["input_int_register_0", 4.0], "armed again on the first kick"
 
@@ -382,7 +382,7 @@ def test_stop_from_another_thread_ends_a_blocking_move(ur_cell):
 
     def job():
         try:
-            robot.move_to(offset(start, dy=0.4), speed=0.1)
+            move_to(robot, offset(start, dy=0.4), speed=0.1)
         except BaseException as exc:
             errors.append(exc)
 
@@ -425,7 +425,7 @@ def test_a_stalled_move_times_out_and_is_stopped(ur_cell):
     robot, emu = ur_cell()
     emu.inject("move_stall", duration=400.0)
     with pytest.raises(DeviceTimeout, match="did not finish"):
-        robot.move_to(offset(robot.read_state().tcp_pose, dz=-0.02), timeout=0.4)
+        move_to(robot, offset(robot.read_state().tcp_pose, dz=-0.02), timeout=0.4)
     wait_until(lambda: not emu.state()["moving"], 2)
 
 
