@@ -5,12 +5,12 @@ A device is named in the config by a URL-like string (``fake://``, ``ur-rtde://1
 the driver class, imported only when chosen, so an SDK that is not installed is reported by name
 when its driver is configured and never breaks start-up otherwise.
 
-The real drivers are the table below. Anything else (the simulated devices of ``fakes``, a site's
-own driver) plugs in through the ``cellctl.drivers`` entry-point group, one entry per kind and
-scheme, named ``KIND.SCHEME``::
+The real drivers are the table below. Anything else (the simulated devices, whose ``fake://``
+entries are in this project's pyproject.toml, or a site's own driver) plugs in through the
+``cellctl.drivers`` entry-point group, one entry per kind and scheme, named ``KIND.SCHEME``::
 
     [project.entry-points."cellctl.drivers"]
-    "robot.fake" = "fakes.robot:FakeRobot"
+    "robot.acme" = "acme_cell.robot:AcmeRobot"
 
 as python-can finds its interfaces: the runtime never names a plug-in, by import or by string.
 
@@ -165,7 +165,8 @@ def plugin_drivers() -> dict[str, dict[str, str]]:
     for ep in metadata.entry_points(group=ENTRY_POINT_GROUP):
         kind, _, scheme = ep.name.partition(".")
         if kind not in DEVICE_KINDS or not scheme:
-            _log.warning("driver plugin skipped", entry_point=ep.name, reason=f"name must be KIND.SCHEME, KIND one of {DEVICE_KINDS}")
+            _log.warning("driver plugin skipped", entry_point=ep.name,
+                         reason=f"name must be KIND.SCHEME, KIND one of {DEVICE_KINDS}")
             continue
         if scheme in DRIVERS.get(kind, {}):
             _log.warning("driver plugin skipped", entry_point=ep.name, reason="a real driver has that scheme")
