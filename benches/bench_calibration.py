@@ -117,10 +117,8 @@ def laser(size: list[str]) -> None:
 def standoff() -> None:
     from cellctl.calibration.standoff import SensorGeometry, check_tile, expected_on_surface
     from cellctl.planning.planner import PlanParams, plan_surface
-    from drivers.registry import DriverContext, parse_url
-    from fakes.distance import FakeDistanceSensors
+    from fakes.compose import open_fake, sim_context
     from fakes.fixture import Fixture
-    from fakes.robot import FakeRobot
     from fakes.scenes import cast_rays
 
     print("\n== standoff checks before each tile, bent coupon bumped after the scan (DOF 4 mm, touch-up 1.5 mm) ==")
@@ -130,13 +128,13 @@ def standoff() -> None:
                          ("3 mm along the normal", [0, 0, -0.003, 0, 0, 0]),
                          ("0.6 deg about an edge", [0, 0, -0.0016, 0, 0.0105, 0])):
         c = load_config(None, ["sim.time_scale=0", f"sim.truth.part_shift={shift}"]).config
-        ctx = DriverContext(c)
-        robot = FakeRobot(parse_url("fake://"), None, ctx)
-        sensors = FakeDistanceSensors(parse_url("fake://"), None, ctx)
+        ctx = sim_context(c)
+        robot = open_fake("robot", c, ctx)
+        sensors = open_fake("distance_sensors", c, ctx)
         world = sensors.world
         surface = world.scene.surface_model()
         plan = plan_surface(surface, PlanParams.from_config(c))
-        Fixture.of(world, c).faults.inject("part_shifted")
+        Fixture.of(world).faults.inject("part_shifted")
         robot.set_tool(c.T_flange_laser, 1.0)
         geom = SensorGeometry.from_config(c.distance_sensors)
         tu = c.limits.touch_up
@@ -173,8 +171,7 @@ def reregistration() -> None:
     from cellctl.calibration.reregister import move_tiles, register_plan
     from cellctl.perception.pipeline import perceive
     from cellctl.planning.planner import PlanParams, plan_surface
-    from drivers.registry import DriverContext, parse_url
-    from fakes.camera import FakeCamera
+    from fakes.compose import open_fake
     from fakes.fixture import Fixture
 
     print("\n== re-registration of a part re-clamped 10 mm / 3 deg (one 1024x768 view per scan) ==")
@@ -182,7 +179,7 @@ def reregistration() -> None:
     reclamp = geometry.pose_to_matrix([0.007, -0.0065, 0.0025, 0.004, -0.006, np.radians(3.0)])
     for name in ("bent_coupon", "holes_panel", "saddle_panel"):
         c = load_config(None, [f"sim.scene={name}"]).config
-        cam = FakeCamera(parse_url("fake://"), None, DriverContext(c))
+        cam = open_fake("camera", c)
 
         def scan():
             caps = [cam.capture(geometry.look_at(v.eye, v.target, c.up), 5.0) for v in c.camera.views]
@@ -191,7 +188,7 @@ def reregistration() -> None:
         first = scan()
         plan = plan_surface(first.surface, PlanParams.from_config(c))
         T0 = cam.world.scene.T_base_part.copy()
-        Fixture.of(cam.world, c).reclamp(reclamp)
+        Fixture.of(cam.world).reclamp(reclamp)
         second = scan()
         T_true = cam.world.scene.T_base_part @ geometry.invert(T0)
         t0 = time.perf_counter()

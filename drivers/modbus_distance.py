@@ -20,6 +20,7 @@ import time
 from pydantic import Field, model_validator
 
 from cellctl.core.types import DistanceReading
+from drivers.distance import DistanceOptions
 from drivers.modbus_link import LinkOptions, ModbusIO, ModbusLink
 from drivers.modbus_map import Image, MapModel, Number, Signal, check_distinct, plan_reads
 
@@ -59,7 +60,7 @@ def _channel(address: int) -> AnalogChannel:
     return AnalogChannel(value=Number(table="input_register", address=address, type="uint16"))
 
 
-class ModbusDistanceOptions(LinkOptions):
+class ModbusDistanceOptions(LinkOptions, DistanceOptions):
     channels: tuple[AnalogChannel, ...] = Field(default_factory=lambda: (_channel(0), _channel(1), _channel(2)))
 
     @model_validator(mode="after")
@@ -77,13 +78,8 @@ class ModbusDistanceSensors:
 
     def __init__(self, url, options: ModbusDistanceOptions | None, ctx) -> None:
         self.options = options or ModbusDistanceOptions()
-        section = ctx.config.distance_sensors
-        self.min_range, self.max_range = section.min_range, section.max_range
-        if section.sensors and len(self.options.channels) != len(section.sensors):
-            from cellctl.core.errors import ConfigError
-
-            raise ConfigError(f"driver.distance_sensors: {len(self.options.channels)} channels for "
-                              f"{len(section.sensors)} sensors in [distance_sensors]")
+        self.options.check_channels(len(self.options.channels))
+        self.min_range, self.max_range = self.options.setup.min_range, self.options.setup.max_range
         items = []
         for c in self.options.channels:
             items.append((c.value.table, c.value.address, c.value.width))

@@ -15,7 +15,7 @@ import json
 import threading
 import time
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, ClassVar, Literal
 
 import numpy as np
 import structlog
@@ -119,7 +119,10 @@ class RealSenseCamera:
         """``[driver.camera]`` for realsense:// and realsense+file://; sizes are (width, height)."""
 
         model_config = ConfigDict(extra="forbid", frozen=True)
+        CELL_SETTINGS: ClassVar = {"width": "camera.width", "height": "camera.height"}
 
+        width: int = Field(1024, gt=0)  # live: the colour size when color_size is not given ([camera] width)
+        height: int = Field(768, gt=0)  # ([camera] height)
         depth_size: tuple[int, int] | None = None  # live: depth stream; None = the camera's default
         color_size: tuple[int, int] | None = None  # live: colour stream = capture size; None = [camera] width, height
         fps: int = Field(30, gt=0)  # live
@@ -141,7 +144,7 @@ class RealSenseCamera:
                 raise ConfigError(
                     f"{url.raw}: give the camera's serial number, e.g. realsense://f1230450 (rs-enumerate-devices lists them)"
                 )
-            self._default_size = (ctx.config.camera.width, ctx.config.camera.height)
+            self._default_size = (self.options.width, self.options.height)
         self._init_state()
 
     @classmethod
@@ -158,7 +161,7 @@ class RealSenseCamera:
     def _init_state(self) -> None:
         self.source = str(self.file) if self.file is not None else f"realsense://{self.serial}"
         self._lock = threading.Lock()
-        self._rs: Any = None
+        self._pyrealsense: Any = None
         self._pipeline: Any = None
         self._started = False
         self._resumer: threading.Thread | None = None
@@ -195,7 +198,7 @@ class RealSenseCamera:
         """Start streaming; every SDK object is kept on self, so _release() can drop them all."""
         if self.file is not None:
             self._check_file()
-        rs = self._rs = require("pyrealsense2")
+        rs = self._pyrealsense = require("pyrealsense2")
         self._pipeline = rs.pipeline()
         profile = self._start(rs, self._pipeline)
         self._started = True
@@ -344,7 +347,7 @@ class RealSenseCamera:
             return self._to_capture(frames, T)
 
     def _next_frameset(self, timeout: float) -> Any:
-        rs = self._rs
+        rs = self._pyrealsense
         deadline = time.monotonic() + timeout
         while True:
             # read before waiting: once playback has stopped, its last frameset is already queued
@@ -377,7 +380,7 @@ class RealSenseCamera:
                 self._resumer = None
 
     def _to_capture(self, frames: Any, T_base_camera: np.ndarray) -> Capture:
-        rs = self._rs
+        rs = self._pyrealsense
         if self._align is not None:
             frames = self._align.process(frames)
         depth_frame, color_frame = frames.get_depth_frame(), frames.get_color_frame()

@@ -26,8 +26,9 @@ from typing import Literal
 import structlog
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from cellctl.core.errors import ConfigError, DeviceFault, DeviceTimeout, DeviceUnavailable, ProtocolError
+from cellctl.core.errors import DeviceFault, DeviceTimeout, DeviceUnavailable, ProtocolError
 from cellctl.core.types import DistanceReading
+from drivers.distance import DistanceOptions
 
 _log = structlog.get_logger(__name__)
 DEVICE = "distance_sensors"
@@ -81,9 +82,7 @@ def _default_channels() -> tuple[RTDEChannel, ...]:
             RTDEChannel(input="standard_analog_input0"))
 
 
-class RTDEDistanceOptions(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
-
+class RTDEDistanceOptions(DistanceOptions):
     channels: tuple[RTDEChannel, ...] = Field(default_factory=_default_channels)
     frequency: float = Field(125.0, gt=0, le=500)  # packages per second asked of the controller
     connect_timeout: float = Field(2.0, gt=0, le=30)
@@ -108,14 +107,12 @@ class RTDEDistanceSensors:
 
     def __init__(self, url, options: RTDEDistanceOptions | None, ctx) -> None:
         self.options = options or RTDEDistanceOptions()
-        section = ctx.config.distance_sensors
-        if section.sensors and len(self.options.channels) != len(section.sensors):
-            raise ConfigError(f"driver.distance_sensors: {len(self.options.channels)} channels for "
-                              f"{len(section.sensors)} sensors in [distance_sensors]")
+        self.options.check_channels(len(self.options.channels))
         self.host = url.host or "127.0.0.1"
         self.port = url.port or self.options.port
-        self.min_range, self.max_range = section.min_range, section.max_range
-        self.read_timeout = section.read_timeout
+        setup = self.options.setup
+        self.min_range, self.max_range = setup.min_range, setup.max_range
+        self.read_timeout = setup.read_timeout
         self._names = ["timestamp", *(c.input for c in self.options.channels), "analog_io_types",
                        "tool_analog_input_types"]
         self._sock: socket.socket | None = None

@@ -21,7 +21,6 @@ from cellctl.calibration.captures import write_station
 from cellctl.calibration.poses import CalibrationPose, generate
 from cellctl.core import geometry
 from cellctl.core.errors import CellError
-from drivers.registry import DriverContext, parse_url
 
 
 def _with_truth(config, **truth):
@@ -31,13 +30,12 @@ def _with_truth(config, **truth):
 
 def simulated_cell(config):
     """(robot, camera) fakes of one simulated world, with the board standing in the cell."""
-    from fakes.camera import FakeCamera
-    from fakes.robot import FakeRobot
+    from fakes.compose import open_fake, sim_context
 
     config = _with_truth(config, board=True)
-    ctx = DriverContext(config)
-    robot = FakeRobot(parse_url("fake://"), None, ctx)
-    camera = FakeCamera(parse_url("fake://"), None, ctx)
+    ctx = sim_context(config)
+    robot = open_fake("robot", config, ctx)
+    camera = open_fake("camera", config, ctx)
     return config, robot, camera
 
 

@@ -10,47 +10,67 @@ believed pose but show the view from the true one, as a mis-calibrated camera do
 from __future__ import annotations
 
 from dataclasses import replace
+from typing import ClassVar
 
 import numpy as np
+from pydantic import Field
 
 from cellctl.core import geometry
 from cellctl.core.errors import CaptureError, CellError, DeviceTimeout
 from cellctl.core.types import Capture
+from cellctl.runtime.config import BoardSection, Transform
 from fakes.scenes import L515_DEPTH_SCALE, intrinsics_for, render
-from fakes.world import Faults, SimWorld
+from fakes.world import FakeOptions, Faults, SimWorld
 
 CAMERA_FAULTS = ("camera_timeout",)
+IDENTITY: Transform = ((1.0, 0.0, 0.0, 0.0), (0.0, 1.0, 0.0, 0.0), (0.0, 0.0, 1.0, 0.0), (0.0, 0.0, 0.0, 1.0))
+
+
+class FakeCameraOptions(FakeOptions):
+    """The frame size, and what the world's ``sim.truth`` needs to show the board and the marks:
+    the calibration board (``calibration.board``, standing at its ``pose``) and the nominal laser
+    frame and focal length the marks are traced from (``T_flange_laser``, ``laser.focal_length``)."""
+
+    CELL_SETTINGS: ClassVar = {**FakeOptions.CELL_SETTINGS, "width": "camera.width", "height": "camera.height",
+                               "board": "calibration.board", "T_flange_laser": "T_flange_laser",
+                               "focal_length": "laser.focal_length"}
+    width: int = Field(1024, gt=0)  # pixels of a rendered frame
+    height: int = Field(768, gt=0)
+    board: BoardSection = BoardSection()
+    T_flange_laser: Transform = IDENTITY
+    focal_length: float | None = Field(None, gt=0)  # metres; needed where sim.truth.record_marks
 
 
 class FakeCamera:
-    Options = None
+    Options = FakeCameraOptions
 
-    def __init__(self, url, options, ctx) -> None:
-        self.world = SimWorld.of(ctx)
-        config = ctx.config
-        cam = config.camera
-        self.intrinsics = intrinsics_for(cam.width, cam.height)
+    def __init__(self, url, options: FakeCameraOptions | None, ctx) -> None:
+        self.options = options = options or FakeCameraOptions()
+        self.world = SimWorld.of(ctx, options.world)
+        self.intrinsics = intrinsics_for(options.width, options.height)
         self.faults = Faults(self.world.clock, "camera", CAMERA_FAULTS)
         self._count = 0
-        truth = config.sim.truth
+        truth = self.world.sim.truth
         self.error = geometry.pose_to_matrix(truth.camera_error)
         self.board = self.T_base_board = None
         if truth.board:
             from cellctl.calibration.board import Board
 
-            if config.calibration.board.pose is None:
+            if options.board.pose is None:
                 raise CellError("sim.truth.board: the simulated board needs calibration.board.pose")
-            self.board = Board.from_config(config.calibration.board)
-            self.T_base_board = np.asarray(config.calibration.board.pose, dtype=float)
+            self.board = Board.from_config(options.board)
+            self.T_base_board = np.asarray(options.board.pose, dtype=float)
         from fakes.fixture import Fixture
 
-        Fixture.of(self.world, config)  # the part where it truly is, bumped or re-clamped
+        Fixture.of(self.world)  # the part where it truly is, bumped or re-clamped
         self.marks = None
         self.mark_contrast = truth.mark_contrast
         if truth.record_marks:
             from fakes.marks import MarkRecorder
 
-            self.marks = MarkRecorder.of(self.world, config)
+            if options.focal_length is None:
+                raise CellError("sim.truth.record_marks: the simulated marks need laser.focal_length")
+            self.marks = MarkRecorder.of(self.world, options.T_flange_laser, options.focal_length)
         self.world.register("camera", self)
 
     def inject(self, kind: str, at: float = 0.0, duration: float | None = None) -> None:

@@ -17,18 +17,19 @@ FIXTURE_FAULTS = ("part_shifted",)
 
 
 class Fixture:
-    def __init__(self, world: SimWorld, config) -> None:
+    def __init__(self, world: SimWorld) -> None:
         self.world = world
         self.faults = Faults(world.clock, "fixture", FIXTURE_FAULTS)
-        self.shift = geometry.pose_to_matrix(config.sim.truth.part_shift)
+        self.shift = geometry.pose_to_matrix(world.sim.truth.part_shift)
         self.T_moved = np.eye(4)  # re-clamping: applied to the part frame for good
         world.scene_hooks.append(self._hook)
         world.register("fixture", self)
 
     @classmethod
-    def of(cls, world: SimWorld, config) -> "Fixture":
+    def of(cls, world: SimWorld) -> "Fixture":
+        """The fixture of ``world``, made on first use."""
         fixture = world.devices.get("fixture")
-        return fixture if isinstance(fixture, cls) else cls(world, config)
+        return fixture if isinstance(fixture, cls) else cls(world)
 
     def inject(self, kind: str, at: float = 0.0, duration: float | None = None) -> None:
         self.faults.inject(kind, at=at, duration=duration)

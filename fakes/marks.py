@@ -34,29 +34,30 @@ class Ablation:
     spot: float  # beam diameter on the part, metres
 
 
-def true_frames(config) -> tuple[np.ndarray, float]:
-    """(true T_flange_laser, true focal length) of the simulated cell."""
-    truth = config.sim.truth
-    T = config.T_flange_laser @ geometry.pose_to_matrix(truth.laser_error)
-    return T, config.laser.focal_length + truth.focal_length_error
+def true_frames(truth, T_flange_laser, focal_length: float) -> tuple[np.ndarray, float]:
+    """(true T_flange_laser, true focal length) of the simulated cell, from the nominal ones and
+    ``sim.truth``."""
+    T = np.asarray(T_flange_laser, dtype=float) @ geometry.pose_to_matrix(truth.laser_error)
+    return T, float(focal_length) + truth.focal_length_error
 
 
 class MarkRecorder:
-    """An emission observer of the simulated world: records each shot's footprint on the part."""
+    """An emission observer of the simulated world: records each shot's footprint on the part.
+    ``T_flange_laser`` and ``focal_length`` are the nominal ones (the config's); the world's
+    ``sim.truth`` says how far the true ones are off."""
 
-    def __init__(self, world, config) -> None:
+    def __init__(self, world, T_flange_laser, focal_length: float) -> None:
         self.world = world
-        self.config = config
-        self.T_flange_laser, self.focal_length = true_frames(config)
+        self.T_flange_laser, self.focal_length = true_frames(world.sim.truth, T_flange_laser, focal_length)
         self.ablations: list[Ablation] = []
         self._lock = threading.Lock()
 
     @classmethod
-    def of(cls, world, config) -> "MarkRecorder":
+    def of(cls, world, T_flange_laser, focal_length: float) -> "MarkRecorder":
         """The recorder of ``world``, attached to its emissions on first use."""
         rec = getattr(world, "_mark_recorder", None)
         if rec is None:
-            rec = cls(world, config)
+            rec = cls(world, T_flange_laser, focal_length)
             world._mark_recorder = rec
             world.emission_observers.append(rec)
         return rec
@@ -70,7 +71,7 @@ class MarkRecorder:
         self.record(T_base_flange, shot.pattern)
 
     def record(self, T_base_flange: np.ndarray, pattern) -> Ablation | None:
-        truth = self.config.sim.truth
+        truth = self.world.sim.truth
         scene = self.world.scene
         T_laser = T_base_flange @ self.T_flange_laser
         o, z = T_laser[:3, 3], T_laser[:3, 2]

@@ -21,8 +21,8 @@ from pydantic import ValidationError
 
 from cellctl.core.errors import CellError, ConfigError
 from cellctl.runtime import log
+from drivers.link import run_loop
 from drivers.modbus_distance import ModbusDistanceOptions
-from drivers.modbus_link import run_loop
 from drivers.registry import parse_url
 from fakes import standalone
 from fakes.distance import DISTANCE_FAULTS, DistanceModel
@@ -54,7 +54,7 @@ class ModbusDistanceSimulator:
         self.config = config
         self.world = world
         self.faults = Faults(world.clock, "distance_sensors", SIM_FAULTS)
-        self.model = DistanceModel(world, config, self.faults)
+        self.model = DistanceModel(world, config.distance_sensors, self.faults)
         h, p, self.unit, self.options = _endpoint(config)
         self.host = host or h
         self._port = p if port is None else port
@@ -194,8 +194,7 @@ class ModbusDistanceSimulator:
 
 def main(argv: list[str] | None = None) -> int:
     """`cellctl fake distance`: serve the simulated analog input module until SIGINT or SIGTERM."""
-    from drivers.registry import DriverContext
-    from fakes.robot import FakeRobot
+    from fakes.compose import open_fake, sim_context
 
     p = standalone.parser("cellctl fake distance",
                           "Modbus TCP simulator of the distance sensors' analog input module, with the channel map "
@@ -204,8 +203,6 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--port", type=int, default=None, help=f"TCP port (default: from the config's URL, else {DEFAULT_PORT})")
     args = p.parse_args(argv)
     config, world = standalone.cell(args)
-    ctx = DriverContext(config)
-    ctx.shared["sim_world"] = world
-    FakeRobot(parse_url("fake://"), None, ctx)  # the sensors hang on its flange
+    open_fake("robot", config, sim_context(config, world=world))  # the sensors hang on its flange
     sim = ModbusDistanceSimulator(config, world, host=args.host, port=args.port)
     return standalone.serve(sim, args, lambda: [f"distance sensors  {sim.url()}"])

@@ -15,7 +15,6 @@ from typing import Any
 import structlog
 
 from cellctl.runtime.config import LoadedConfig
-from drivers.registry import DriverContext
 
 _log = structlog.get_logger(__name__)
 
@@ -41,8 +40,8 @@ class SimulatedParts:
         from fakes.world import SimWorld
 
         self.loaded = loaded
-        self.shared: dict[str, Any] = {}
-        self.world = SimWorld.of(DriverContext(loaded.config, loaded.base_dir, self.shared))
+        self.world = SimWorld.build(loaded.config.sim)
+        self.shared: dict[str, Any] = {"sim_world": self.world}  # DriverContext.shared: the fakes find the world there
         self.clock = self.world.clock
         self.servers: list[Any] = []
 

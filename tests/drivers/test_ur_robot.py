@@ -16,12 +16,12 @@ from cellctl.core.errors import (
     DeviceFault,
     DeviceTimeout,
     DeviceUnavailable,
-    Unreachable,
 )
 from cellctl.runtime.config import load_config
 from drivers import ur_robot
-from drivers.registry import DriverContext, open_device, parse_url
-from fakes.ur_cell import TIME_SCALE, link_held, offset, ur_cells
+from drivers.registry import DriverContext, parse_url
+from fakes.compose import open_configured
+from fakes.ur_cell import TIME_SCALE, link_held, move_to, offset, settle_error, ur_cells
 from fakes.ur_cell import wait_for as wait_until
 
 
@@ -31,6 +31,9 @@ def ur_cell():
     pytest.importorskip("rtde_control")
     with ur_cells() as make:
         yield make
+
+
+CELL = load_config(None).config  # the simulated cell: the laser TCP and the limits the driver is given
 
 
 def emu_pose(emu) -> np.ndarray:
@@ -43,7 +46,7 @@ def emu_pose(emu) -> np.ndarray:
 def test_options_come_from_the_driver_table_and_are_checked():
     loaded = load_config(None, ['devices.robot="ur-rtde://10.0.0.2"', "driver.robot.watchdog_min_frequency=5",
                                 'driver.robot.flags=["upload_script", "verbose"]'])
-    robot = open_device("robot", DriverContext(loaded.config))
+    robot = open_configured("robot", loaded.config)
     assert robot.host == "10.0.0.2"
     assert robot.options.watchdog_min_frequency == 5 and robot.options.flags == ("upload_script", "verbose")
     assert robot.payload == loaded.config.limits.payload
@@ -55,14 +58,13 @@ def test_options_come_from_the_driver_table_and_are_checked():
 
 
 def test_a_url_without_host_is_a_config_error():
-    loaded = load_config(None, [])
     with pytest.raises(ConfigError, match="address"):
-        ur_robot.URRobot(parse_url("ur-rtde://"), None, DriverContext(loaded.config))
+        ur_robot.URRobot(parse_url("ur-rtde://"), None, DriverContext())
 
 
 def test_a_missing_sdk_names_the_package(monkeypatch):
     loaded = load_config(None, ['devices.robot="ur-rtde://127.0.0.1"'])
-    robot = open_device("robot", DriverContext(loaded.config))
+    robot = open_configured("robot", loaded.config)
     monkeypatch.setitem(sys.modules, "rtde_control", None)
     with pytest.raises(DeviceUnavailable, match="ur-rtde"):
         robot.connect()
@@ -70,7 +72,7 @@ def test_a_missing_sdk_names_the_package(monkeypatch):
 
 def test_connect_fails_fast_when_no_controller_answers():
     loaded = load_config(None, ['devices.robot="ur-rtde://127.0.0.5"', "driver.robot.connect_timeout=1.0"])
-    robot = open_device("robot", DriverContext(loaded.config))
+    robot = open_configured("robot", loaded.config)
     t0 = time.monotonic()
     with pytest.raises(DeviceUnavailable, match="dashboard"):
         robot.connect()
@@ -86,8 +88,8 @@ def test_connect_starts_the_control_script_with_the_laser_tcp_and_close_releases
     state = emu.state()
     assert state["program"] == "rtde_control" and state["runtime_state"] == "PLAYING"
     assert state["connections"]["rtde"] == 2 and state["connections"]["script"] == 1
-    assert state["tcp_offset"] == pytest.approx(geometry.matrix_to_pose(robot.ctx.config.T_flange_laser), abs=1e-9)
-    assert state["payload"] == pytest.approx(robot.ctx.config.limits.payload)
+    assert state["tcp_offset"] == pytest.approx(geometry.matrix_to_pose(CELL.T_flange_laser), abs=1e-9)
+    assert state["payload"] == pytest.approx(robot.limits.payload)
     robot.close()
     robot.close()
     state = wait_until(lambda: (lambda s: s if s["connections"]["rtde"] == 0 else None)(emu.state()), 5,
@@ -105,7 +107,7 @@ def test_set_tool_moves_the_reported_tcp_along_the_flange_z(ur_cell):
     robot.set_tool(T, 3.5)
     state = emu.state()
     assert state["tcp_offset"] == pytest.approx([0, 0, 0.2, 0, 0, 0]) and state["payload"] == pytest.approx(3.5)
-    old_z = robot.ctx.config.T_flange_laser[2, 3]
+    old_z = CELL.T_flange_laser[2, 3]
     tool_z = geometry.pose_to_matrix(before)[:3, 2]
     expected = before[:3] + (0.20 - old_z) * tool_z
     wait_until(lambda: np.allclose(robot.read_state().tcp_pose[:3], expected, atol=1e-6), 2, what="the new TCP in RTDE data")
@@ -117,9 +119,9 @@ def test_a_sequence_of_moves_settles_at_each_target(ur_cell):
     square = [offset(start, dy=0.04), offset(start, dy=0.04, dz=-0.04), offset(start, dz=-0.04), start]
     for target in square:
         robot.move_linear(target, robot.limits.speed, robot.limits.acceleration)
-        assert robot.settle_error(target) == "still moving", "no firing while the arm moves"
-        state = robot.move_to(target)  # blocks until still, then checks the settle tolerance
-        assert robot.settle_error(target, state) is None
+        assert settle_error(robot, target) == "still moving", "no firing while the arm moves"
+        state = move_to(robot, target)  # blocks until still, then checks the settle tolerance
+        assert settle_error(robot, target, state) is None
         assert emu_pose(emu)[:3] == pytest.approx(target[:3], abs=robot.limits.settle_tolerance)
     assert emu.state()["counters"]["moves"] == 8
 
@@ -142,12 +144,12 @@ def test_a_pose_checked_just_before_the_move_is_not_checked_twice(ur_cell):
     commands = emu.state()["counters"]["commands"]
     assert robot.check_reachable(target) is None
     assert emu.state()["counters"]["commands"] == commands + 3  # safety limits, has-solution, IK
-    robot.move_to(target)
+    move_to(robot, target)
     assert emu.state()["counters"]["commands"] == commands + 4, "only the moveL itself"
-    robot.move_to(start)  # not checked beforehand: checked by move_linear itself
+    move_to(robot, start)  # not checked beforehand: checked by move_linear itself
     assert emu.state()["counters"]["commands"] == commands + 8
     robot.check_reachable(target)
-    robot.move_to(offset(start, dz=-0.01))  # another pose than the one checked
+    move_to(robot, offset(start, dz=-0.01))  # another pose than the one checked
     assert emu.state()["counters"]["commands"] == commands + 15
 
 
@@ -157,7 +159,7 @@ def test_unreachable_poses_are_refused_before_any_motion(ur_cell):
     moves = emu.state()["counters"]["moves"]
     cases = {
         "out of reach": (3.0, 0.0, 0.5, 0.0, math.pi, 0.0),
-        "below the safety plane": offset(start, dz=-(start[2] - robot.limits.workspace_min[2]) - 0.05),
+        "below the safety plane": offset(start, dz=-(start[2] - CELL.limits.workspace_min[2]) - 0.05),
         # same point, tool turned 90 degrees about its axis: wrist 3 must swing more than 1 rad
         "joint swing": tuple(start[:3]) + tuple(geometry.matrix_to_rotvec(
             geometry.pose_to_matrix(start)[:3, :3] @ geometry.rotvec_to_matrix([0, 0, math.pi / 2]))),
@@ -167,7 +169,7 @@ def test_unreachable_poses_are_refused_before_any_motion(ur_cell):
     assert "safety limits" in reasons["below the safety plane"]
     assert "joint 6" in reasons["joint swing"]
     for pose in cases.values():
-        with pytest.raises(Unreachable):
+        with pytest.raises(DeviceFault, match="refused"):
             robot.move_linear(pose, robot.limits.speed, robot.limits.acceleration)
     state = emu.state()
     assert state["counters"]["moves"] == moves and not state["moving"]
@@ -187,7 +189,7 @@ def test_a_protective_stop_mid_move_is_reported_and_recover_waits_out_the_unlock
     stop_mid_move.start()
     try:
         with pytest.raises(DeviceFault, match="protective stop"):
-            robot.move_to(target, speed=0.1)
+            move_to(robot, target, speed=0.1)
     finally:
         stop_mid_move.join()
     s = wait_until(lambda: (lambda s: s if not s.moving else None)(robot.read_state()), 2, what="the arm to stop")
@@ -202,8 +204,8 @@ def test_a_protective_stop_mid_move_is_reported_and_recover_waits_out_the_unlock
     assert time.monotonic() - t0 > 0.2, "UR refuses the unlock until the delay has passed"
     state = emu.state()
     assert state["safety_mode"] == "NORMAL" and state["runtime_state"] == "PLAYING"
-    assert state["tcp_offset"] == pytest.approx(geometry.matrix_to_pose(robot.ctx.config.T_flange_laser), abs=1e-9)
-    robot.move_to(start)
+    assert state["tcp_offset"] == pytest.approx(geometry.matrix_to_pose(CELL.T_flange_laser), abs=1e-9)
+    move_to(robot, start)
 
 
 def test_a_dropped_link_is_reported_and_reconnect_restores_the_session(ur_cell):
@@ -225,9 +227,9 @@ def test_a_dropped_link_is_reported_and_reconnect_restores_the_session(ur_cell):
     robot.reconnect()
     state = emu.state()
     assert state["program_log"].count("started rtde_control") == started + 1
-    assert state["tcp_offset"] == pytest.approx(geometry.matrix_to_pose(robot.ctx.config.T_flange_laser), abs=1e-9)
+    assert state["tcp_offset"] == pytest.approx(geometry.matrix_to_pose(CELL.T_flange_laser), abs=1e-9)
     start = robot.read_state().tcp_pose
-    robot.move_to(offset(start, dz=-0.02))
+    move_to(robot, offset(start, dz=-0.02))
     robot.set_digital_output(2, True)
     assert emu.state()["digital_out"] & 0b100
 
@@ -244,8 +246,8 @@ def test_after_a_drop_the_driver_reconnects_by_itself(ur_cell):
     assert state.mode == "running"
     emu_state = emu.state()
     assert emu_state["program_log"].count("started rtde_control") == started + 1
-    assert emu_state["tcp_offset"] == pytest.approx(geometry.matrix_to_pose(robot.ctx.config.T_flange_laser), abs=1e-9)
-    robot.move_to(offset(state.tcp_pose, dz=-0.02))
+    assert emu_state["tcp_offset"] == pytest.approx(geometry.matrix_to_pose(CELL.T_flange_laser), abs=1e-9)
+    move_to(robot, offset(state.tcp_pose, dz=-0.02))
 
 
 def test_a_silent_link_is_reported_as_stale_data_and_recovers_by_itself(ur_cell):
@@ -258,7 +260,7 @@ def test_a_silent_link_is_reported_as_stale_data_and_recovers_by_itself(ur_cell)
     assert emu.state()["connections"]["rtde"] == 2, "nothing was closed"
     time.sleep(0.6)
     start = robot.read_state().tcp_pose  # data flows again on the same sessions
-    robot.move_to(offset(start, dz=-0.02))
+    move_to(robot, offset(start, dz=-0.02))
 
 
 def test_a_command_caught_by_a_lost_link_gives_up_at_its_deadline_and_the_rest_fail_fast(ur_cell):
@@ -268,11 +270,11 @@ def test_a_command_caught_by_a_lost_link_gives_up_at_its_deadline_and_the_rest_f
     time.sleep(0.02)
     t0 = time.monotonic()
     with pytest.raises(DeviceTimeout, match="did not return within 0.3"):
-        robot._lock.acquire()
+        robot.session.lock.acquire()
         try:
-            robot._reach_reason_locked(offset(start, dz=-0.01), robot._raw())
+            robot._reach_reason_locked(offset(start, dz=-0.01), robot.session.sample())
         finally:
-            robot._lock.release()
+            robot.session.lock.release()
     assert time.monotonic() - t0 < 1.0
     t0 = time.monotonic()
     with pytest.raises(DeviceUnavailable):
@@ -283,9 +285,9 @@ def test_a_command_caught_by_a_lost_link_gives_up_at_its_deadline_and_the_rest_f
         robot.kick_watchdog()  # reported to the interlock monitor, not blocked
     assert time.monotonic() - t0 < 2.0, "nothing queues behind the stuck call"
     wait_until(lambda: not _raises(robot.read_state), 5, poll=0.05, what="the link to return")
-    wait_until(lambda: robot._x is not None and robot._x.wedged_since is None, 5, poll=0.05,
+    wait_until(lambda: robot.session.calls is not None and robot.session.calls.wedged_since is None, 5, poll=0.05,
                what="the stuck call to return")
-    robot.move_to(offset(start, dz=-0.01))
+    move_to(robot, offset(start, dz=-0.01))
 
 
 def test_reconnect_gives_up_within_its_timeout_while_the_link_stays_down(ur_cell):
@@ -329,7 +331,7 @@ def test_the_watchdog_stops_the_arm_when_kicks_stop_and_recover_restarts_the_scr
         robot.move_linear(start, robot.limits.speed, robot.limits.acceleration)
     robot.recover()
     assert emu.state()["runtime_state"] == "PLAYING" and emu.state()["watchdog"] is None
-    robot.move_to(start)
+    move_to(robot, start)
     robot.kick_watchdog()
     assert emu.state()["watchdog"] == ["input_int_register_0", 4.0], "armed again on the first kick"
 
@@ -386,7 +388,7 @@ def test_stop_from_another_thread_ends_a_blocking_move(ur_cell):
 
     def job():
         try:
-            robot.move_to(offset(start, dy=0.4), speed=0.1)
+            move_to(robot, offset(start, dy=0.4), speed=0.1)
         except BaseException as exc:
             errors.append(exc)
 
@@ -429,7 +431,7 @@ def test_a_stalled_move_times_out_and_is_stopped(ur_cell):
     robot, emu = ur_cell()
     emu.inject("move_stall", duration=400.0)
     with pytest.raises(DeviceTimeout, match="did not finish"):
-        robot.move_to(offset(robot.read_state().tcp_pose, dz=-0.02), timeout=0.4)
+        move_to(robot, offset(robot.read_state().tcp_pose, dz=-0.02), timeout=0.4)
     wait_until(lambda: not emu.state()["moving"], 2)
 
 

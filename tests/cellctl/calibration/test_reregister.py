@@ -11,8 +11,7 @@ from cellctl.core import geometry
 from cellctl.perception.pipeline import perceive
 from cellctl.planning.planner import PlanParams, plan_surface
 from cellctl.runtime.config import load_config
-from drivers.registry import DriverContext, parse_url
-from fakes.camera import FakeCamera
+from fakes.compose import open_configured
 from fakes.fixture import Fixture
 from fakes.scenes import L515_DEPTH_SCALE, intrinsics_for, make_scene, render
 
@@ -28,12 +27,12 @@ def _scan(config, camera):
 @pytest.fixture(scope="module", params=["bent_coupon", pytest.param("holes_panel", marks=pytest.mark.slow)])
 def job(request):
     config = load_config(None, [f"sim.scene={request.param}", "sim.depth_noise=0.0005"]).config
-    camera = FakeCamera(parse_url("fake://"), None, DriverContext(config))
+    camera = open_configured("camera", config)
     world = camera.world
     first = _scan(config, camera)
     plan = plan_surface(first.surface, PlanParams.from_config(config))
     T_part_before = world.scene.T_base_part.copy()
-    Fixture.of(world, config).reclamp(RECLAMP)
+    Fixture.of(world).reclamp(RECLAMP)
     second = _scan(config, camera)
     T_true = world.scene.T_base_part @ geometry.invert(T_part_before)  # base frame: where each part point went
     return config, plan, second, T_true

@@ -31,7 +31,7 @@ def test_a_reclamped_part_is_found_and_the_remaining_tiles_follow_it(sim_cell):
         # overnight: the part off the fixture and clamped again, 10 mm and 3 degrees from where it was
         T_part_moved = geometry.pose_to_matrix([0.006, -0.008, 0.0, 0.0, 0.0, np.radians(3.0)])
         T_base_part = world.scene.T_base_part
-        Fixture.of(world, cell.loaded.config).reclamp(T_part_moved)
+        Fixture.of(world).reclamp(T_part_moved)
         motion = T_base_part @ T_part_moved @ geometry.invert(T_base_part)
         assert sup.run_command("reregister", {}, operator="ola")["ok"]
         shots_before = len(world.devices["laser"].shots)
