@@ -34,7 +34,7 @@ def _imports(path: Path) -> set[str]:
 def test_drivers_import_neither_the_config_nor_the_fakes():
     for path in DRIVERS.rglob("*.py"):
         imported = _imports(path)
-        assert not any(n == "cellctl.runtime.config" or n.startswith("fakes") for n in imported), (path, imported)
+        assert not any(n.startswith(("cellctl.runtime", "fakes")) for n in imported), (path, imported)
         assert "fakes." not in path.read_text(), f"{path} names a fake"
 
 
@@ -99,3 +99,24 @@ def test_the_fakes_share_the_world_the_composer_hands_them():
     camera = open_device("camera", "fake://", options["camera"], ctx)
     assert ctx.shared["sim_world"] is camera.world and camera.world.clock is clock
     assert camera.world.sim.scene == config.sim.scene
+
+
+def test_the_distance_sensors_are_told_the_cells_sensor_setup_and_nothing_else():
+    config = load_config(None, ['devices.distance_sensors="modbus-tcp://10.0.0.6"', "distance_sensors.max_range=0.3"]).config
+    options = driver_options(config)
+    setup = options["distance_sensors"]["setup"]
+    assert [s["name"] for s in setup["sensors"]] == [s.name for s in config.distance_sensors.sensors]
+    assert setup["max_range"] == 0.3 and "stuck_readings" not in setup, "the supervisor's own key stays with it"
+    ctx = DriverContext()
+    dev = open_device("distance_sensors", config.devices.distance_sensors, options["distance_sensors"], ctx)
+    assert (dev.min_range, dev.max_range) == (config.distance_sensors.min_range, 0.3)
+    two = {**options["distance_sensors"], "channels": [{"value": {"table": "input_register", "address": k}} for k in (0, 1)]}
+    with pytest.raises(ConfigError, match="2 channels for 3 sensors"):
+        open_device("distance_sensors", config.devices.distance_sensors, two, ctx)
+    with pytest.raises(ConfigError, match=r"driver\.distance_sensors\.setup: set for the whole cell by distance_sensors"):
+        load_config(None, ['devices.distance_sensors="modbus-tcp://10.0.0.6"', "driver.distance_sensors.setup={}"])
+    # the fake casts its beams from the same set-up, in the world the composer hands it
+    world = SimWorld.build(load_config(None).config.sim, SimClock(0.0))
+    fake = open_device("distance_sensors", "fake://", driver_options(load_config(None).config)["distance_sensors"],
+                       DriverContext(Path("."), world.clock, {"sim_world": world}))
+    assert fake.world is world and fake.names == tuple(s.name for s in config.distance_sensors.sensors)
