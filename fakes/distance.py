@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import threading
 import time
+from typing import ClassVar
 
 import numpy as np
 
@@ -18,9 +19,10 @@ from cellctl.calibration.standoff import SensorGeometry
 from cellctl.core import geometry
 from cellctl.core.errors import DeviceUnavailable
 from cellctl.core.types import DistanceReading
+from drivers.distance import DistanceOptions
 from fakes.fixture import Fixture
 from fakes.scenes import cast_rays
-from fakes.world import Faults, SimWorld
+from fakes.world import FakeOptions, Faults, SimWorld
 
 DISTANCE_FAULTS = ("distance_no_reading", "distance_stuck")
 
@@ -41,14 +43,16 @@ def flange_pose(world: SimWorld) -> np.ndarray | None:
 class DistanceModel:
     """The sensors' physics in the simulated world; ``read()`` gives metres or None per sensor."""
 
-    def __init__(self, world: SimWorld, config, faults: Faults) -> None:
+    def __init__(self, world: SimWorld, sensors, faults: Faults) -> None:
+        """``sensors``: the cell's ``[distance_sensors]`` (the config's section, or the drivers'
+        ``SensorSetup``); the noise, the seed and the part's motion are the world's."""
         self.world = world
-        self.geom = SensorGeometry.from_config(config.distance_sensors)
-        self.noise = config.sim.truth.distance_noise
+        self.geom = SensorGeometry.from_config(sensors)
+        self.noise = world.sim.truth.distance_noise
         self.faults = faults
-        self.fixture = Fixture.of(world, config)
+        self.fixture = Fixture.of(world)
         self.faulty = 0  # index of the sensor the faults affect (the first, unless a test says)
-        self._rng = np.random.default_rng(config.sim.seed + 101)
+        self._rng = np.random.default_rng(world.sim.seed + 101)
         self._stuck_value: float | None = None
         self._lock = threading.Lock()
 
@@ -80,13 +84,20 @@ class DistanceModel:
         return tuple(values)
 
 
-class FakeDistanceSensors:
-    Options = None
+class FakeDistanceOptions(FakeOptions, DistanceOptions):
+    """The world, and the cell's sensor set-up (``[distance_sensors]``) the beams are cast from."""
 
-    def __init__(self, url, options, ctx) -> None:
-        self.world = SimWorld.of(ctx)
+    CELL_SETTINGS: ClassVar = {**FakeOptions.CELL_SETTINGS, **DistanceOptions.CELL_SETTINGS}
+
+
+class FakeDistanceSensors:
+    Options = FakeDistanceOptions
+
+    def __init__(self, url, options: FakeDistanceOptions | None, ctx) -> None:
+        self.options = options or FakeDistanceOptions()
+        self.world = SimWorld.of(ctx, self.options.world)
         self.faults = Faults(self.world.clock, "distance_sensors", DISTANCE_FAULTS)
-        self.model = DistanceModel(self.world, ctx.config, self.faults)
+        self.model = DistanceModel(self.world, self.options.setup, self.faults)
         self.names = self.model.geom.names
         self.world.register("distance_sensors", self)
 

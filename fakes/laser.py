@@ -1,24 +1,27 @@
-"""A simulated scan head and laser source.
+"""The scan head and the laser source in process: the behaviour models of ``fakes.models``
+(``ScanHead``, ``LaserSourceModel``) behind the Laser and LaserSource Protocols.
 
 A fired tile takes the pattern's raster time (``laser.tile_time`` scaled by the pattern's area);
 emission needs the hardwired laser enable that the simulated enclosure grants, so a door opened
-mid-tile interrupts the tile even if the software did nothing. On a scene with a paint stack, the
-raster (all of it, or the part done before it was cut short) ablates the simulated paint with the
-recipe the scan head and the source hold (fakes/coating.py).
+mid-tile interrupts the tile even if the software did nothing. The Modbus and serial simulators
+serve the same models to the real drivers.
+On a scene with a paint stack, the raster (all of it, or the part done before it was cut short)
+ablates the simulated paint with the recipe the scan head and the source hold (fakes/coating.py).
 
-Recipes: ``write_recipe`` stores the fields each device holds and reads them back; the faults
-``head_recipe_mismatch`` (scan head: its scan speed reads back 10 % low, as a controller clamping
-it) and ``recipe_mismatch`` (source: power and repetition rate read back low) make the read-back
-differ, and a device whose last write read back wrong refuses to arm (emission on, for the source).
+Recipes: ``write_recipe`` sets the fields each model holds and reads them back; the faults
+``head_recipe_mismatch`` (the head clamps its scan speed 10 % low) and ``recipe_mismatch`` (the
+source takes power and repetition rate 10 % low) make the read-back differ, and then, as the real
+drivers do, the adapter refuses to arm (emission on, for the source) until a recipe reads back right.
 """
 
 from __future__ import annotations
 
-import threading
 import time
 from dataclasses import dataclass, field
 from types import SimpleNamespace
-from typing import Any
+from typing import Any, ClassVar
+
+from pydantic import Field
 
 from cellctl.core import geometry
 from cellctl.core.errors import DeviceFault, DeviceTimeout, RecipeMismatch
@@ -33,18 +36,17 @@ from cellctl.core.types import (
     check_readback,
 )
 from fakes.coating import shot_from
-from fakes.world import Faults, SimWorld
+from fakes.models.scanhead import RESULTS, SCANHEAD_FAULTS, ScanHead
+from fakes.models.source import SOURCE_DEFAULTS, LaserSourceModel
+from fakes.world import FakeOptions, Faults, SimWorld
 
-LASER_FAULTS = ("laser_fault", "laser_no_reply", "head_recipe_mismatch")
-SOURCE_FAULTS = ("source_fault", "source_no_reply", "recipe_mismatch")
-
-# what the devices hold before any recipe is written (their power-on parameter sets)
-HEAD_DEFAULTS = {"scan_speed": 2.0, "line_pitch": 60e-6, "hatch_angle": 0.0, "passes": 1.0}
-SOURCE_DEFAULTS = {"power": 0.0, "prf": 100e3, "pulse_duration": 100e-9}
-MISMATCH_FACTOR = 0.9  # what a mismatch fault makes a device report (and hold) instead of what was written
+LASER_FAULTS: tuple[str, ...] = tuple(SCANHEAD_FAULTS)
+# the in-process line cannot garble or unplug
+SOURCE_FAULTS: tuple[str, ...] = ("source_fault", "source_no_reply", "recipe_mismatch")
 
 
 def _latched(bad: dict[str, str], device: str, what: str) -> None:
+    """A device whose last recipe read back wrong refuses to arm, as the real drivers do."""
     if bad:
         raise RecipeMismatch(f"cannot {what}: {next(iter(bad.values()))}", device=device)
 
@@ -64,35 +66,58 @@ class Shot:
         return self.truth.get("pose")
 
 
-class FakeLaser:
-    Options = None
+class FakeLaserOptions(FakeOptions):
+    CELL_SETTINGS: ClassVar = {**FakeOptions.CELL_SETTINGS, "tile_time": "laser.tile_time", "tile_size": "laser.tile_size",
+                               "focal_length": "laser.focal_length", "depth_of_field": "laser.depth_of_field"}
+    tile_time: float = Field(2.0, gt=0)  # simulated seconds one full tile takes
+    tile_size: float = Field(0.05, gt=0)  # metres, the side of a full tile
+    focal_length: float = Field(0.254, gt=0)  # metres: where the simulated paint sees the beam in focus
+    depth_of_field: float = Field(0.004, gt=0)
 
-    def __init__(self, url, options, ctx) -> None:
-        self.world = SimWorld.of(ctx)
+
+class FakeLaserSourceOptions(FakeOptions):
+    CELL_SETTINGS: ClassVar = {**FakeOptions.CELL_SETTINGS, "nominal_power": "laser_limits.nominal_power"}
+    nominal_power: float = Field(100.0, gt=0)  # watts at full set-point
+
+
+# what a refused command says, by command and result (the Modbus driver words the same results)
+_REFUSALS: dict[str, str] = {"load": "cannot load the pattern", "arm": "cannot arm", "fire": "cannot fire",
+                             "reset_fault": "cannot reset the fault"}
+
+
+class FakeLaser:
+    """The scan head in process: ``fakes.models.scanhead.ScanHead`` behind the Laser Protocol,
+    with the ground truth fault runs check (``shots``, ``off_commands``)."""
+
+    Options = FakeLaserOptions
+
+    def __init__(self, url, options: FakeLaserOptions | None, ctx) -> None:
+        self.options = options or FakeLaserOptions()
+        self.world = SimWorld.of(ctx, self.options.world)
         self.clock = self.world.clock
-        self.tile_time = ctx.config.laser.tile_time
-        self.tile_size = ctx.config.laser.tile_size
+        self.tile_time = self.options.tile_time
+        self.tile_size = self.options.tile_size
         self.faults = Faults(self.clock, "laser", LASER_FAULTS)
-        self._lock = threading.Lock()
-        self._pattern: TilePattern | None = None
-        self._armed = False
-        self._fire_t0: float | None = None
-        self._fire_duration = 0.0
-        self._done = False
-        self._interrupted = False
-        self._fault: str | None = None
-        self.fired: list[TilePattern] = []
-        self.emission_log: list[tuple[float, float | None]] = []  # (start, end) real instants
-        self.shots: list[Shot] = []  # the same emissions with the world's state at each start
+        self.head = ScanHead(self.faults, self.clock, self.world.laser_enable, self.tile_time, self.tile_size,
+                             on_fire=self._beam_on, on_end=self._beam_off)
+        self.shots: list[Shot] = []  # every emission with the world's state at its start
+        self._new_shot: Shot | None = None  # the shot fire() just started, for the world's observers
         self.off_commands: list[float] = []  # instants emission_off() was called (answered or not)
-        self.focal_length = ctx.config.laser.focal_length
-        self.depth_of_field = ctx.config.laser.depth_of_field
-        self.recipe: dict[str, float] = dict(HEAD_DEFAULTS)  # what the head holds and rasters with
+        self.focal_length = self.options.focal_length
+        self.depth_of_field = self.options.depth_of_field
         self.recipe_id: str | None = None
         self.recipes_written: list[RecipeReadback] = []
         self._bad: dict[str, str] = {}  # field -> why the last write read back wrong
         self._source_at_fire: tuple[float, float, float, bool] = (0.0, 0.0, 0.0, False)
         self.world.register("laser", self)
+
+    @property
+    def fired(self) -> list[TilePattern]:
+        return self.head.fired
+
+    @property
+    def emission_log(self) -> list[tuple[float, float | None]]:
+        return self.head.emission_log
 
     def inject(self, kind: str, at: float = 0.0, duration: float | None = None) -> None:
         self.faults.inject(kind, at=at, duration=duration)
@@ -104,141 +129,95 @@ class FakeLaser:
         self.emission_off()
 
     def load_pattern(self, pattern: TilePattern) -> None:
-        self._reply()
-        with self._lock:
-            self._update_locked()
-            if self._fire_t0 is not None:
-                raise DeviceFault("cannot load a pattern while a tile is firing", device="laser")
-            self._pattern = pattern
-            self._done = False
+        self._command("load", pattern)
 
     def write_recipe(self, recipe: LaserRecipe) -> RecipeReadback:
         self._reply()
-        with self._lock:
-            self._update_locked()
-            if self._fire_t0 is not None:
-                raise DeviceFault("cannot take a recipe while a tile is firing", device="laser")
-            held = recipe.values(HEAD_RECIPE_FIELDS)
-            if self.faults.active("head_recipe_mismatch"):
-                held["scan_speed"] *= MISMATCH_FACTOR
-            self.recipe, self.recipe_id = held, recipe.id
-            try:
-                rb = check_readback(recipe, held, device="laser")
-            except RecipeMismatch as exc:
-                self._bad = {exc.field: str(exc)}
-                raise
-            self._bad = {}
-            self.recipes_written.append(rb)
-            return rb
+        result = self.head.execute("set_recipe", recipe.values(HEAD_RECIPE_FIELDS))
+        if result != "ok":
+            raise DeviceFault(f"cannot take recipe {recipe.id}: {RESULTS[result]}", device="laser")
+        try:
+            rb = check_readback(recipe, dict(self.head.recipe), device="laser")
+        except RecipeMismatch as exc:
+            self._bad = {exc.field: str(exc)}
+            raise
+        self._bad = {}
+        self.recipe_id = recipe.id
+        self.recipes_written.append(rb)
+        return rb
+
+    @property
+    def recipe(self) -> dict[str, float]:
+        """What the head holds and rasters with (SI units)."""
+        return self.head.recipe
 
     def arm(self) -> None:
         self._reply()
-        with self._lock:
-            self._update_locked()
-            _latched(self._bad, "laser", "arm")
-            if self._fault:
-                raise DeviceFault(f"cannot arm: fault {self._fault}", device="laser")
-            if not self.world.laser_enable():
-                raise DeviceFault("cannot arm: laser enable is off", device="laser")
-            self._armed = True
+        _latched(self._bad, "laser", "arm")
+        self._command("arm")
 
     def fire(self) -> None:
-        self._reply()
-        with self._lock:
-            self._update_locked()
-            if not self._armed:
-                raise DeviceFault("cannot fire: not armed", device="laser")
-            if self._pattern is None:
-                raise DeviceFault("cannot fire: no pattern loaded", device="laser")
-            if not self.world.laser_enable():  # the hardwired enable gates the beam itself, not only arming
-                self._armed = False
-                raise DeviceFault("cannot fire: laser enable is off", device="laser")
-            p = self._pattern
-            self._fire_duration = self.tile_time * p.passes * p.area() / (self.tile_size**2)
-            self._fire_t0 = self.clock.now()
-            self._done = False
-            self._interrupted = False
-            self.fired.append(p)
-            self.emission_log.append((self._fire_t0, None))
-            shot = Shot(self._fire_t0, p, self.world.truth())
-            self.shots.append(shot)
-            self._source_at_fire = self._source_now()
-        self.world.notify_emission(shot)
+        self._command("fire")
+        shot = self._new_shot
+        if shot is not None:
+            self._new_shot = None
+            self.world.notify_emission(shot)  # outside the model's lock: an observer may read the world
 
     def emission_off(self) -> None:
         self.off_commands.append(self.clock.now())
         self._reply()
-        with self._lock:
-            self._update_locked()
-            if self._fire_t0 is not None:
-                self._end_fire_locked(self.clock.now(), completed=False)
-            self._armed = False
+        self.head.execute("stop")
 
     def reset_fault(self) -> None:
-        self._reply()
-        with self._lock:
-            self._update_locked()
-            if self.faults.active("laser_fault"):
-                raise DeviceFault("fault still present", device="laser")
-            self._fault = None
+        self._command("reset_fault")
 
     def read_state(self) -> LaserState:
         self._reply()
-        with self._lock:
-            self._update_locked()
+        head = self.head
+        with head._lock:
+            head.update()
             return LaserState(
                 enabled=self.world.laser_enable(),
-                armed=self._armed,
-                emitting=self._fire_t0 is not None,
-                busy=self._fire_t0 is not None,
-                tile_done=self._done,
-                fault=self._fault,
+                armed=head.armed,
+                emitting=head.emitting_now,
+                busy=head.emitting_now,
+                tile_done=head.tile_done,
+                fault=head.fault_text(),
                 timestamp=self.clock.now(),
             )
 
     def emitting(self) -> bool:
         """Ground truth for tests: is the beam on right now (no fault can hide it)."""
-        with self._lock:
-            self._update_locked()
-            return self._fire_t0 is not None
+        return self.head.emitting()
 
-    # --- model -----------------------------------------------------------------------------------
+    # --- adapter ---------------------------------------------------------------------------------
+    def _command(self, name: str, pattern: TilePattern | None = None) -> None:
+        self._reply()
+        result = self.head.execute(name, pattern)
+        if result != "ok":
+            detail = f" ({self.head.fault_text()})" if result == "fault" and self.head.fault_code else ""
+            raise DeviceFault(f"{_REFUSALS.get(name, name)}: {RESULTS[result]}{detail}", device="laser")
+
     def _reply(self) -> None:
         if self.faults.active("laser_no_reply"):
             # no answer at all: the scan head keeps doing what it did, which may be emitting
             raise DeviceTimeout("no reply from the scan head controller", device="laser")
 
-    def _update_locked(self) -> None:
-        now = self.clock.now()
-        since = self.faults.since("laser_fault")
-        if since is not None and self._fault is None:
-            self._fault = "E42 galvo servo error"
-            if self._fire_t0 is not None:
-                self._end_fire_locked(min(since, now), completed=False)
-            self._armed = False
-        if self._fire_t0 is None:
-            return
-        if not self.world.laser_enable():
-            self._end_fire_locked(now, completed=False)
-            self._armed = False
-        elif self.clock.elapsed(self._fire_t0) >= self._fire_duration:
-            self._end_fire_locked(self._fire_t0 + self.clock.real(self._fire_duration), completed=True)
+    def _beam_on(self, pattern: TilePattern, t0: float) -> None:
+        shot = Shot(t0, pattern, self.world.truth())
+        self.shots.append(shot)
+        self._new_shot = shot
+        self._source_at_fire = self._source_now()
 
-    def _end_fire_locked(self, t: float, completed: bool) -> None:
-        if self._fire_t0 is not None:
-            run = self.clock.real(self._fire_duration)
-            fraction = 1.0 if completed else (min(1.0, max(0.0, (t - self._fire_t0) / run)) if run > 0 else 0.0)
-            if self.shots:
-                self._ablate(self.shots[-1], fraction)
-        self._fire_t0 = None
-        self._done = completed
-        self._interrupted = not completed
-        if self.emission_log and self.emission_log[-1][1] is None:
-            self.emission_log[-1] = (self.emission_log[-1][0], t)
+    def _beam_off(self, t: float, completed: bool) -> None:
+        if self.shots and self.shots[-1].end is None:
+            shot = self.shots[-1]
+            run = self.clock.real(self.head.fire_duration)
+            fraction = 1.0 if completed else (min(1.0, max(0.0, (t - shot.start) / run)) if run > 0 else 0.0)
+            self._ablate(shot, fraction)
         if self.shots and self.shots[-1].end is None:
             self.shots[-1].end = t
             self.shots[-1].completed = completed
-
 
     def _source_now(self) -> tuple[float, float, float, bool]:
         """(power fraction, prf, nominal watts, emission on) of the source as the beam comes on."""
@@ -266,18 +245,18 @@ class FakeLaser:
 
 
 class FakeLaserSource:
-    Options = None
+    """The laser source in process: ``fakes.models.source.LaserSourceModel`` behind the
+    LaserSource Protocol (the serial simulator serves the same model on a pty)."""
 
-    def __init__(self, url, options, ctx) -> None:
-        self.world = SimWorld.of(ctx)
+    Options = FakeLaserSourceOptions
+
+    def __init__(self, url, options: FakeLaserSourceOptions | None, ctx) -> None:
+        self.options = options or FakeLaserSourceOptions()
+        self.world = SimWorld.of(ctx, self.options.world)
         self.faults = Faults(self.world.clock, "laser_source", SOURCE_FAULTS)
-        self._lock = threading.Lock()
-        self._emission = False
-        self._power = 0.0
-        self._aiming = False
-        self.nominal_power = ctx.config.laser_limits.nominal_power  # watts
+        self.nominal_power = self.options.nominal_power  # watts
+        self.source = LaserSourceModel(self.faults, self.world.laser_enable, self.nominal_power)
         self.off_commands: list[float] = []
-        self.recipe: dict[str, float] = dict(SOURCE_DEFAULTS)
         self.recipe_id: str | None = None
         self._bad: dict[str, str] = {}
         self.world.register("laser_source", self)
@@ -289,78 +268,79 @@ class FakeLaserSource:
         self._reply()
 
     def close(self) -> None:
-        with self._lock:
-            self._emission = False
+        self.source.emission_off()
 
     def set_power(self, fraction: float) -> None:
         self._reply()
-        if not 0.0 <= fraction <= 1.0:
-            raise DeviceFault(f"power set-point {fraction} outside 0..1", device="laser_source")
-        with self._lock:
-            held = fraction * (MISMATCH_FACTOR if self.faults.active("recipe_mismatch") else 1.0)
-            self._power = self.recipe["power"] = held
-            if abs(held - fraction) > 1e-6:
-                why = f"power set-point {fraction:g} was read back as {held:g}"
-                self._bad["power"] = why
-                raise RecipeMismatch(why, device="laser_source", field="power", written=fraction, read_back=held)
-            self._bad.pop("power", None)
+        refused = self.source.set_power(fraction)
+        if refused:
+            raise DeviceFault(f"power {refused}", device="laser_source")
+        held = self.source.setpoint
+        if abs(held - fraction) > 1e-6:
+            why = f"power set-point {fraction:g} was read back as {held:g}"
+            self._bad["power"] = why
+            raise RecipeMismatch(why, device="laser_source", field="power", written=fraction, read_back=held)
+        self._bad.pop("power", None)
 
     def write_recipe(self, recipe: LaserRecipe) -> RecipeReadback:
         self._reply()
-        with self._lock:
-            held = recipe.values(SOURCE_RECIPE_FIELDS)
-            if self.faults.active("recipe_mismatch"):
-                held["power"] *= MISMATCH_FACTOR
-                held["prf"] *= MISMATCH_FACTOR
-            self.recipe, self.recipe_id = held, recipe.id
-            self._power = held["power"]
-            try:
-                rb = check_readback(recipe, held, device="laser_source")
-            except RecipeMismatch as exc:
-                self._bad = {exc.field: str(exc)}
-                raise
-            self._bad = {}
-            return rb
+        wanted = recipe.values(SOURCE_RECIPE_FIELDS)
+        for name, value in wanted.items():
+            refused = self.source.set_power(value) if name == "power" else self.source.set_pulse(name, value)
+            if refused:
+                raise DeviceFault(f"recipe {recipe.id}: {refused}", device="laser_source")
+        try:
+            rb = check_readback(recipe, {k: self.source.recipe[k] for k in wanted}, device="laser_source")
+        except RecipeMismatch as exc:
+            self._bad = {exc.field: str(exc)}
+            raise
+        self._bad = {}
+        self.recipe_id = recipe.id
+        return rb
+
+    @property
+    def recipe(self) -> dict[str, float]:
+        """Ground truth for the simulated paint: the pulse settings the source holds."""
+        return self.source.recipe
 
     def power_setpoint(self) -> float:
-        """Ground truth for the simulated paint: the fraction of nominal power the source is set to."""
-        return self._power
+        return self.source.setpoint
 
     @property
     def emission_requested(self) -> bool:
-        return self._emission
+        return self.source.emission_requested
 
     def emission_on(self) -> None:
         self._reply()
-        with self._lock:
-            _latched(self._bad, "laser_source", "switch emission on")
-        if self.faults.active("source_fault"):
-            raise DeviceFault("source reports fault: back reflection", device="laser_source")
-        with self._lock:
-            self._emission = True
+        _latched(self._bad, "laser_source", "switch emission on")
+        refused = self.source.emission_on()
+        if refused:
+            raise DeviceFault(f"the source refused emission on: {refused}", device="laser_source")
 
     def emission_off(self) -> None:
         self.off_commands.append(time.monotonic())
         self._reply()
-        with self._lock:
-            self._emission = False
+        self.source.emission_off()
 
     def aiming_beam(self, on: bool) -> None:
         self._reply()
-        self._aiming = on
+        self.source.set_aiming(on)
 
     def read_state(self) -> SourceState:
         self._reply()
-        fault = "back reflection" if self.faults.active("source_fault") else None
-        on = self._emission and fault is None and self.world.laser_enable()
+        m = self.source
         return SourceState(
-            emission=on,
-            power_setpoint=self._power,
-            output_power=self._power * self.nominal_power if on else 0.0,
-            aiming_beam=self._aiming,
-            fault=fault,
+            emission=m.emitting(),
+            power_setpoint=m.setpoint,
+            output_power=m.output_power(),
+            aiming_beam=m.aiming,
+            fault=m.fault(),
             timestamp=time.monotonic(),
         )
+
+    def emitting(self) -> bool:
+        """Ground truth: is the source emitting right now."""
+        return self.source.emitting()
 
     def _reply(self) -> None:
         if self.faults.active("source_no_reply"):

@@ -18,7 +18,6 @@ import numpy as np
 from cellctl.calibration.laser import LaserSession, coupon_half_size, coupon_view, measure_coupon, plan_marks, write_laser_session
 from cellctl.core import geometry
 from cellctl.core.errors import CellError
-from drivers.registry import DriverContext, parse_url
 from fakes.world import SimClock, SimWorld
 
 
@@ -30,10 +29,8 @@ def _with(config, **truth):
 
 def record_laser_session(config, out: str | Path | None = None) -> tuple[LaserSession, dict]:
     """The whole run on a flat coupon at ``calibration.laser.coupon``; returns (session, truth)."""
-    from fakes.camera import FakeCamera
-    from fakes.laser import FakeLaser
+    from fakes.compose import open_fake, sim_context
     from fakes.marks import true_frames
-    from fakes.robot import FakeRobot
     from fakes.scenes import make_scene
 
     params = config.calibration.laser
@@ -41,12 +38,12 @@ def record_laser_session(config, out: str | Path | None = None) -> tuple[LaserSe
         raise CellError("calibration.laser.coupon: where the test coupon lies is needed for the marks")
     coupon = np.asarray(params.coupon, dtype=float)
     config = _with(config, record_marks=True, board=False)
-    ctx = DriverContext(config)
-    world = SimWorld(clock=SimClock(0.0), sim=config.sim, _scene=make_scene("flat_coupon").with_pose(coupon))
-    ctx.shared["sim_world"] = world
-    robot = FakeRobot(parse_url("fake://"), None, ctx)
-    laser = FakeLaser(parse_url("fake://"), None, ctx)
-    camera = FakeCamera(parse_url("fake://"), None, ctx)
+    world = SimWorld.build(config.sim, SimClock(0.0))
+    world._scene = make_scene("flat_coupon").with_pose(coupon)
+    ctx = sim_context(config, world=world)
+    robot = open_fake("robot", config, ctx)
+    laser = open_fake("laser", config, ctx)
+    camera = open_fake("camera", config, ctx)
     T_fl, T_fc = config.T_flange_laser, config.T_flange_camera
     robot.set_tool(T_fl, config.limits.payload)
 
@@ -73,7 +70,7 @@ def record_laser_session(config, out: str | Path | None = None) -> tuple[LaserSe
         laser.emission_off()
     after = capture()
     session = LaserSession(before, after, tuple(marks), T_face, config.laser.focal_length, T_fl, fired)
-    T_true, f_true = true_frames(config)
+    T_true, f_true = true_frames(config.sim.truth, config.T_flange_laser, config.laser.focal_length)
     truth = {"focal_length": f_true, "T_flange_laser": T_true.tolist(),
              "tcp_flange": (T_true @ np.r_[0.0, 0.0, f_true, 1.0])[:3].tolist(),
              "marks": [{"index": i, "defocus": a.defocus, "spot": a.spot}

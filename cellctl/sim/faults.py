@@ -208,9 +208,9 @@ class FaultRun:
         from fakes.world import SimWorld
 
         self.out.mkdir(parents=True, exist_ok=True)
-        ctx = DriverContext(self.config, self.loaded.base_dir, {})
-        self.devices = Devices(ctx)
-        self.world = SimWorld.of(ctx)
+        ctx = DriverContext(self.loaded.base_dir)
+        self.devices = Devices(self.config, ctx)
+        self.world = SimWorld.of(ctx, self.config.sim)
         self.laser = self.devices.laser
         server = WorldServer({k: getattr(self.devices, k) for k in DEVICE_KINDS})
         server.on_call = self._on_device_call

@@ -14,8 +14,7 @@ from cellctl.core import geometry
 from cellctl.core.errors import DeviceError, DeviceUnavailable
 from cellctl.runtime.config import load_config
 from drivers.base import DistanceSensors
-from drivers.registry import DriverContext, open_device, parse_url
-from fakes.robot import FakeRobot
+from fakes.compose import open_configured, sim_context
 from fakes.scenes import cast_rays
 from fakes.testing import wait_for
 from fakes.world import SimClock, SimWorld
@@ -41,10 +40,10 @@ def sensors(request):
         from fakes.ur_controller import URControllerEmulator
 
         config = load_config(None, ["devices.distance_sensors=rtde://127.0.0.11", "sim.truth.distance_noise=0"]).config
-        world = SimWorld(clock=SimClock(1.0), sim=config.sim)
+        world = SimWorld.build(config.sim, SimClock(1.0))
         emu = URControllerEmulator(config, world, host="127.0.0.11")
         emu.start()
-        dev = open_device("distance_sensors", DriverContext(config))
+        dev = open_configured("distance_sensors", config)
         try:
             dev.connect()
             st = emu.state()
@@ -68,15 +67,15 @@ def sensors(request):
             emu.stop()
         return
     config = load_config(None, ["sim.time_scale=0", "devices.distance_sensors=fake://"]).config
-    ctx = DriverContext(config)
-    robot = FakeRobot(parse_url("fake://"), None, ctx)
-    world = SimWorld.of(ctx)
+    ctx = sim_context(config)
+    robot = open_configured("robot", config, ctx)
+    world = ctx.shared["sim_world"]
     robot.set_tool(config.T_flange_laser, 1.0)
     T_flange = _over_part(world, config)
     robot.move_linear(geometry.matrix_to_pose(T_flange @ config.T_flange_laser), 0.25, 1.2)
     geom = SensorGeometry.from_config(config.distance_sensors)
     if kind == "fake":
-        dev = open_device("distance_sensors", ctx)  # the same simulated world as the robot
+        dev = open_configured("distance_sensors", config, ctx)  # the same simulated world as the robot
         dev.connect()
         yield SimpleNamespace(dev=dev, geom=geom, truth=lambda: _truth(world.scene, geom, T_flange),
                               no_target=lambda: dev.inject("distance_no_reading"), cut=None, tol=1e-4)
@@ -88,7 +87,7 @@ def sensors(request):
     sim.start()
     try:
         cfg = load_config(None, ["sim.time_scale=0", f"devices.distance_sensors={sim.url()}"]).config
-        dev = open_device("distance_sensors", DriverContext(cfg))
+        dev = open_configured("distance_sensors", cfg)
         dev.connect()
         try:
             yield SimpleNamespace(dev=dev, geom=geom, truth=lambda: _truth(world.scene, geom, T_flange),

@@ -19,6 +19,7 @@ import pytest
 from cellctl.core import geometry
 from cellctl.runtime.config import load_config
 from drivers.registry import DriverContext
+from fakes.compose import open_configured, sim_context
 from fakes.ur_controller import URControllerEmulator
 from fakes.ur_controller.model import (
     CMD,
@@ -29,7 +30,6 @@ from fakes.ur_controller.model import (
     Controller,
     Settings,
 )
-from fakes.world import SimWorld
 
 CONTROL_SCRIPT = """def rtde_control():
     global reg_offset_float = 0
@@ -134,7 +134,7 @@ def test_async_movel_follows_a_trapezoid_and_reports_progress(ctl):
     assert progress(ctl) == (False, op)
     commanded = geometry.pose_to_matrix(geometry.matrix_to_pose(target))
     assert np.allclose(ctl.T_tcp, commanded, atol=1e-9)
-    assert np.allclose(ctl._fk(ctl.q), commanded, atol=1e-6), "joint positions follow the TCP"
+    assert np.allclose(ctl.forward_tcp(ctl.q), commanded, atol=1e-6), "joint positions follow the TCP"
 
 
 def test_stopl_decelerates_over_v_squared_over_2a(ctl):
@@ -252,8 +252,8 @@ def test_not_remote_answers_false_and_refuses_programs(ctl):
 @pytest.fixture
 def emulator():
     loaded = load_config(None, ["sim.time_scale=1.0"])
-    ctx = DriverContext(loaded.config, base_dir=loaded.base_dir)
-    emu = URControllerEmulator(loaded.config, SimWorld.of(ctx))
+    ctx = sim_context(loaded.config, loaded.base_dir)
+    emu = URControllerEmulator(loaded.config, ctx.shared["sim_world"])
     emu.start()
     try:
         yield emu
@@ -406,9 +406,9 @@ def test_each_emulator_takes_a_free_loopback_address_of_its_own():
     """ur-rtde always connects to the same ports: two emulators (two simulated cells, two test
     runs, `cellctl fake robot`) run side by side on different loopback addresses."""
     loaded = load_config(None, [])
-    ctx = DriverContext(loaded.config, base_dir=loaded.base_dir)
-    a = URControllerEmulator(loaded.config, SimWorld.of(ctx))
-    b = URControllerEmulator(loaded.config, SimWorld.of(ctx))
+    world = sim_context(loaded.config, loaded.base_dir).shared["sim_world"]
+    a = URControllerEmulator(loaded.config, world)
+    b = URControllerEmulator(loaded.config, world)
     a.start()
     try:
         b.start()
@@ -419,7 +419,7 @@ def test_each_emulator_takes_a_free_loopback_address_of_its_own():
                 with socket.create_connection((emu.host, 29999), timeout=2) as s:
                     assert s.recv(100).startswith(b"Connected")
             # an address asked for explicitly is that one or none: the port is busy, it says so
-            c = URControllerEmulator(loaded.config, SimWorld.of(ctx), host=a.host)
+            c = URControllerEmulator(loaded.config, world, host=a.host)
             with pytest.raises(Exception, match=f"cannot listen on {a.host}"):
                 c.start()
             c.stop()
@@ -453,16 +453,14 @@ def test_cellctl_fake_robot_runs_in_the_foreground_until_sigint():
 def test_sim_servers_start_the_emulator_and_the_world_routes_its_faults():
     pytest.importorskip("rtde_control")
     from cellctl.sim.parts import SimulatedParts
-    from drivers.registry import open_device
 
     loaded = load_config(None, ['sim.servers=["robot"]', 'devices.robot="ur-rtde://127.0.0.1"', "sim.time_scale=0.25"])
     parts = SimulatedParts(loaded)
     placed = parts.start(loaded)  # the emulator where it is free, the URL pointing there
-    servers, shared = parts.servers, parts.shared
-    ctx = DriverContext(placed.config, base_dir=placed.base_dir, shared=shared)
-    world = SimWorld.of(ctx)
+    servers, world = parts.servers, parts.world
+    ctx = DriverContext(placed.base_dir, parts.clock, parts.shared)
     assert placed.config.devices.robot == f"ur-rtde://{servers[0].host}" != loaded.config.devices.robot
-    robot = open_device("robot", ctx)
+    robot = open_configured("robot", placed.config, ctx)
     try:
         robot.connect()
         assert world.inject("robot_protective_stop") == "server:robot"

@@ -64,8 +64,8 @@ class Supervisor:
         self.config = loaded.config
         self.journal = journal
         self.clock = clock
-        self.ctx = DriverContext(self.config, loaded.base_dir, shared if shared is not None else {})
-        self.devices = devices or Devices(self.ctx)
+        self.ctx = DriverContext(loaded.base_dir, clock, shared if shared is not None else {})
+        self.devices = devices or Devices(self.config, self.ctx)
         self.machine = PackMLMachine()
         self.machine.add_listener(self._on_state)
         self._listeners: list[Listener] = []

@@ -1,4 +1,4 @@
-"""The cell's devices, opened from the config's driver URLs through the registry."""
+"""The cell's devices, opened from the config's driver URLs with their options through the registry."""
 
 from __future__ import annotations
 
@@ -6,6 +6,7 @@ from collections.abc import Callable
 
 import structlog
 
+from cellctl.runtime.config import CellConfig, driver_options
 from drivers.registry import DriverContext, open_device
 
 _log = structlog.get_logger(__name__)
@@ -14,14 +15,13 @@ DEVICE_KINDS = ("enclosure", "laser_source", "laser", "robot", "camera", "distan
 
 
 class Devices:
-    def __init__(self, ctx: DriverContext):
+    """The cell's devices (``distance_sensors`` is none:// where the cell has none)."""
+
+    def __init__(self, config: CellConfig, ctx: DriverContext):
         self.ctx = ctx
-        self.enclosure = open_device("enclosure", ctx)
-        self.laser_source = open_device("laser_source", ctx)
-        self.laser = open_device("laser", ctx)
-        self.robot = open_device("robot", ctx)
-        self.camera = open_device("camera", ctx)
-        self.distance_sensors = open_device("distance_sensors", ctx)  # none:// where the cell has none
+        options = driver_options(config)
+        for kind in DEVICE_KINDS:
+            setattr(self, kind, open_device(kind, getattr(config.devices, kind), options[kind], ctx))
         self.connected = False
 
     def connect(self) -> None:

@@ -7,8 +7,9 @@ import numpy as np
 from cellctl.calibration.board import Board, board_pose, detect
 from cellctl.core import geometry
 from cellctl.runtime.config import load_config
-from drivers.registry import DriverContext, open_device, parse_url
+from drivers.registry import parse_url
 from fakes.calibration_tool import session_poses, simulated_cell
+from fakes.compose import open_configured
 
 from .conftest import CAMERA_ERROR
 
@@ -34,7 +35,7 @@ def test_the_fake_camera_shows_the_board_from_its_true_pose_over_the_part():
 def test_a_cell_without_distance_sensors_reads_none():
     config = load_config(None, ['devices.distance_sensors="none://"']).config
     assert config.devices.distance_sensors == "none://"
-    dev = open_device("distance_sensors", DriverContext(config))
+    dev = open_configured("distance_sensors", config)
     dev.connect()
     assert dev.read().distances == ()
     dev.close()

@@ -20,10 +20,8 @@ from cellctl.calibration.standoff import (
 from cellctl.core import geometry
 from cellctl.planning.planner import PlanParams, plan_surface
 from cellctl.runtime.config import load_config
-from drivers.registry import DriverContext, parse_url
-from fakes.distance import FakeDistanceSensors
+from fakes.compose import open_configured, sim_context
 from fakes.fixture import Fixture
-from fakes.robot import FakeRobot
 from fakes.scenes import cast_rays
 
 
@@ -32,11 +30,11 @@ class Cell:
 
     def __init__(self, overrides=()):
         self.config = load_config(None, ["sim.time_scale=0", "sim.scene=bent_coupon", *overrides]).config
-        ctx = DriverContext(self.config)
-        self.robot = FakeRobot(parse_url("fake://"), None, ctx)
-        self.sensors = FakeDistanceSensors(parse_url("fake://"), None, ctx)
+        ctx = sim_context(self.config)
+        self.robot = open_configured("robot", self.config, ctx)
+        self.sensors = open_configured("distance_sensors", self.config, ctx)
         self.world = self.sensors.world
-        self.fixture = Fixture.of(self.world, self.config)
+        self.fixture = Fixture.of(self.world)
         self.robot.set_tool(self.config.T_flange_laser, 1.0)
         self.geom = SensorGeometry.from_config(self.config.distance_sensors)
         self.surface = self.world.scene.surface_model()  # the model the plan was made on, before any bump

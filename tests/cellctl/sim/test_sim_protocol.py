@@ -63,7 +63,8 @@ def test_two_simulated_cells_take_addresses_of_their_own(repo_root, tmp_path):
     """Each simulated cell's UR emulator, Modbus simulator and pty are its own (issue 12, item 13)."""
     from cellctl.runtime.config import load_config
     from cellctl.sim.parts import SimulatedParts
-    from drivers.registry import DriverContext, open_device
+    from drivers.registry import DriverContext
+    from fakes.compose import open_configured
 
     loaded = load_config(repo_root / "config" / "sim-protocol.toml")
     cells = []
@@ -78,8 +79,8 @@ def test_two_simulated_cells_take_addresses_of_their_own(repo_root, tmp_path):
             assert ua != ub, kind
             assert ua.split(":")[0] == getattr(loaded.config.devices, kind).split(":")[0], "scheme kept"
         assert a.config.devices.enclosure.endswith("?unit=1") and a.config.devices.laser_source.endswith("?baud=57600")
-        for _, placed, shared in cells:  # each cell's drivers reach their own simulators
-            enclosure = open_device("enclosure", DriverContext(placed.config, placed.base_dir, shared))
+        for parts, placed, shared in cells:  # each cell's drivers reach their own simulators
+            enclosure = open_configured("enclosure", placed.config, DriverContext(placed.base_dir, parts.clock, shared))
             enclosure.connect()
             try:
                 assert enclosure.read_interlocks().inputs["door_closed"]
