@@ -110,13 +110,20 @@ class PerceptionSection(Section):
     sam_model: str = "vit_h"
     outlier_std_ratio: float = Field(2.0, gt=0)
     voxel_size: float = Field(0.002, ge=0)
-    surface_model: Literal["spline", "poly3"] = "spline"
+    surface_model: Literal["auto", "spline", "sheet", "poly3"] = "auto"
     knot_spacing: float = Field(0.025, gt=0)
     smoothing: float = Field(1e-4, ge=0)
     fit_tolerance: float = Field(0.0005, gt=0)  # systematic misfit (RMS, metres) above which planning refuses
     max_residual: float = Field(0.01, gt=0)
     icp_max_distance: float = Field(0.01, gt=0)
     icp_min_fitness: float = Field(0.5, gt=0, le=1)
+    # what the scan must see (#18.2): past this angle between a surface's normal and the ray to
+    # the camera it is seen only at grazing incidence; more unseen or grazing area than
+    # max_unseen_area asks for further views (up to max_extra_views a round) or is refused
+    grazing_angle: float = Field(70.0, gt=0, lt=90)  # degrees
+    max_unseen_area: float = Field(0.0005, ge=0)  # m^2
+    max_extra_views: int = Field(4, ge=0, le=12)
+    view_distance: float = Field(0.5, gt=0)  # metres from the surface a proposed view stands off
 
 
 class PlanSection(Section):

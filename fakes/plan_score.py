@@ -17,7 +17,7 @@ from scipy.spatial import cKDTree
 
 from cellctl import geometry
 from cellctl.planning.plan import Plan
-from fakes.scenes import Scene
+from fakes.scenes import Scene, SheetScene
 
 
 @dataclass(frozen=True)
@@ -32,13 +32,38 @@ class Score:
     beam_error_p95_deg: float
     tiles: int
     part_area: float
+    beam_vs_ablated_max_deg: float = 0.0  # beam against the mean true normal of what each tile ablates
+    ablated_twice_fraction: float = 0.0  # share of the part ablated in focus by two tiles or more
+    exposures_mean: float = 0.0  # in-focus exposures per ablated point of the part, on average
+    rasters_per_part_area: float = 0.0  # rastered area / part area: 1.0 is every point once
 
     def row(self) -> dict:
         return {k: (round(v, 5) if isinstance(v, float) else v) for k, v in self.__dict__.items()}
 
 
-def _hit(scene: Scene, origin_base: np.ndarray, dir_base: np.ndarray, iterations: int = 12) -> tuple[np.ndarray, np.ndarray]:
-    """Rays (starting near the surface) against the true height field: (hit in part frame, t)."""
+def _hit(scene: Scene, origin_base: np.ndarray, dir_base: np.ndarray, iterations: int = 12,
+         back: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Rays (starting near the surface) against the true surface: (hit in part frame, t, on the
+    part, true normal there in the base frame). A sheet is hit first from ``back`` before the
+    origin (where the beam comes from); a height field at its crossing nearest the origin."""
+    if isinstance(scene, SheetScene):
+        Ti = geometry.invert(scene.T_base_part)
+        o = geometry.transform_points(Ti, origin_base - back * dir_base)
+        d = dir_base @ Ti[:3, :3].T
+        t, st = scene.caster.cast(o, d)
+        on = np.isfinite(t)
+        hit = o + np.nan_to_num(t)[:, None] * d
+        n = np.zeros_like(hit)
+        n[on] = scene.surface.normal(st[on, 0], st[on, 1]) @ scene.T_base_part[:3, :3].T
+        return hit, t - back, on, n
+    hit, t = _hit_height_field(scene, origin_base, dir_base, iterations)
+    on = shapely.contains_xy(scene.outline, hit[:, 0], hit[:, 1]) & np.isfinite(t)
+    n = scene.surface.normal(hit[:, 0], hit[:, 1]) @ scene.T_base_part[:3, :3].T
+    return hit, t, on, n
+
+
+def _hit_height_field(scene: Scene, origin_base: np.ndarray, dir_base: np.ndarray,
+                      iterations: int = 12) -> tuple[np.ndarray, np.ndarray]:
     Ti = geometry.invert(scene.T_base_part)
     o = geometry.transform_points(Ti, origin_base)
     d = dir_base @ Ti[:3, :3].T
@@ -65,6 +90,8 @@ def score(plan: Plan, scene: Scene, spacing: float = 0.0015, raster: float = 0.0
     part_area = float(w.sum())
     cov = np.zeros(len(p_true), dtype=bool)
     cov_any = np.zeros(len(p_true), dtype=bool)
+    exposures = np.zeros(len(p_true), dtype=np.int32)
+    tile_beam = []
     frames = [t.T_base_tool() for t in tiles]
     if tiles:
         centres = np.array([T[:3, 3] + f * T[:3, 2] for T in frames])
@@ -83,6 +110,7 @@ def score(plan: Plan, scene: Scene, spacing: float = 0.0015, raster: float = 0.0
             inside = (np.abs(x) <= half) & (np.abs(y) <= half) & _inside_clip(t.clip, x, y)
             cov_any[idx[inside]] = True
             cov[idx[inside & (np.abs(z) <= dof / 2 + 1e-6)]] = True
+            np.add.at(exposures, idx[inside & (np.abs(z) <= dof / 2 + 1e-6)], 1)
         # what the raster really hits
         k = np.arange(-half + raster / 2, half, raster)
         gx, gy = np.meshgrid(k, k)
@@ -90,8 +118,11 @@ def score(plan: Plan, scene: Scene, spacing: float = 0.0015, raster: float = 0.0
         sel = _inside_clip(t.clip, gx, gy)
         gx, gy = gx[sel], gy[sel]
         origin = c + np.outer(gx, X) + np.outer(gy, Y)
-        hit, tt = _hit(scene, origin, np.broadcast_to(Z, origin.shape).copy())
-        on = shapely.contains_xy(scene.outline, hit[:, 0], hit[:, 1]) & np.isfinite(tt) & (np.abs(tt) < 0.05)
+        hit, tt, on, n_hit = _hit(scene, origin, np.broadcast_to(Z, origin.shape).copy(), back=f)
+        on = on & (np.abs(tt) < 0.05)
+        if on.any():  # the beam against the mean true normal of what the tile ablates
+            m = n_hit[on].mean(axis=0)
+            tile_beam.append(np.degrees(np.arccos(np.clip(float(-Z @ m) / np.linalg.norm(m), -1.0, 1.0))))
         cell = raster * raster
         ablated += len(gx) * cell
         off += float((~on).sum()) * cell
@@ -108,4 +139,8 @@ def score(plan: Plan, scene: Scene, spacing: float = 0.0015, raster: float = 0.0
         ablated_area=ablated, off_part_area=off, off_part_fraction=off / ablated if ablated else 0.0,
         out_of_focus_area=oof, beam_error_max_deg=float(ang.max()), beam_error_p95_deg=float(np.percentile(ang, 95)),
         tiles=len(tiles), part_area=part_area,
+        beam_vs_ablated_max_deg=float(max(tile_beam, default=0.0)),
+        ablated_twice_fraction=float(w[exposures > 1].sum() / part_area),
+        exposures_mean=float((w * exposures).sum() / max(w[exposures > 0].sum(), 1e-12)),
+        rasters_per_part_area=ablated / part_area if part_area else 0.0,
     )

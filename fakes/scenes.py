@@ -3,12 +3,15 @@
 A part is a height field ``z = f(x, y)`` in its own frame (x, y span the part, z its nominal
 normal, toward the robot), an outline polygon with holes in that frame's x-y plane, and its pose
 in the robot base frame. Behind it, ``standoff`` below its lowest point, stands the fixture plate.
+A ``SheetScene`` is a part no frame sees as a height field (a leading edge, a fairing, a wrapped
+cylinder): a parametric sheet (``fakes/sheets.py``) with its outline in the sheet's (s, t).
 The same objects give the ground truth that tests and benchmarks score plans against.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
+from functools import cached_property
 from typing import Callable
 
 import numpy as np
@@ -17,6 +20,7 @@ from shapely.geometry import Point, Polygon, box
 
 from cellctl import geometry
 from drivers.base import Capture, CameraIntrinsics
+from fakes.sheets import Fairing, LeadingEdge, Sheet, SheetCaster, WrappedCylinder
 
 # --- surfaces -------------------------------------------------------------------------------------
 
@@ -226,6 +230,19 @@ class Scene:
     def with_pose(self, T_base_part: np.ndarray) -> "Scene":
         return replace(self, T_base_part=T_base_part)
 
+    def on_part(self, p_base: np.ndarray, tol: float = 0.003) -> np.ndarray:
+        """Which of the points (N, 3) lie on the true part: inside its outline, within ``tol``."""
+        loc = self.to_part(p_base)
+        return shapely.contains_xy(self.outline, loc[:, 0], loc[:, 1]) & (
+            np.abs(loc[:, 2] - self.surface.height(loc[:, 0], loc[:, 1])) < tol)
+
+    def distance_to_part(self, p_base: np.ndarray) -> np.ndarray:
+        """Distance of each point from the true surface along its normal (height-field scenes:
+        vertical distance times the slope's cosine, exact to first order)."""
+        loc = self.to_part(p_base)
+        gx, gy = self.surface.gradient(loc[:, 0], loc[:, 1])
+        return (loc[:, 2] - self.surface.height(loc[:, 0], loc[:, 1])) / np.sqrt(1 + gx * gx + gy * gy)
+
     def surface_model(self):
         """The exact surface as a cellctl surface model: plans without perception in between."""
         from cellctl.perception.surface import FitDiagnostics, Surface
@@ -245,6 +262,125 @@ class _ExactField:
 
     def gradient(self, u, v):
         return self.surface.gradient(np.asarray(u, dtype=float), np.asarray(v, dtype=float))
+
+
+@dataclass(frozen=True, eq=False)
+class SheetScene(Scene):
+    """A part that is no height field: ``surface`` is a parametric ``Sheet`` and ``outline`` lies
+    in its (s, t). Views turn about the part's y axis (``view_spread`` degrees either side), each
+    looking along the direction it turned to at the surface point there."""
+
+    view_spread: float = 60.0  # degrees
+    cast_step: float = 0.001  # the tessellation that finds first hits (exact hits come from Newton)
+
+    @cached_property
+    def caster(self) -> SheetCaster:
+        return SheetCaster(self.surface, self.outline, self.cast_step)
+
+    def _grid(self, spacing: float) -> tuple[np.ndarray, np.ndarray]:
+        """(s, t) samples about ``spacing`` apart on the part, and the surface area each stands for."""
+        minx, miny, maxx, maxy = self.outline.bounds
+        gs, gt = np.meshgrid(np.linspace(minx, maxx, 9), np.linspace(miny, maxy, 9), indexing="ij")
+        ds, dt = self.surface.derivatives(gs, gt)
+        hs = spacing / float(np.linalg.norm(ds, axis=-1).max())
+        ht = spacing / float(np.linalg.norm(dt, axis=-1).max())
+        S, T = np.meshgrid(np.arange(minx, maxx, hs) + hs / 2, np.arange(miny, maxy, ht) + ht / 2, indexing="ij")
+        s, t = S.ravel(), T.ravel()
+        keep = shapely.contains_xy(self.outline, s, t)
+        s, t = s[keep], t[keep]
+        ds, dt = self.surface.derivatives(s, t)
+        return np.stack([s, t], axis=1), np.linalg.norm(np.cross(ds, dt), axis=-1) * hs * ht
+
+    def z_range(self) -> tuple[float, float]:
+        st, _ = self._grid(0.004)
+        z = self.surface.point(st[:, 0], st[:, 1])[:, 2]
+        return float(z.min()), float(z.max())
+
+    def centre_base(self) -> np.ndarray:
+        c = self.outline.centroid
+        p = self.surface.point(np.array(c.x), np.array(c.y))
+        return geometry.transform_points(self.T_base_part, p[None, :])[0]
+
+    def views(self, count: int = 1, spread: float | None = None) -> list[tuple[np.ndarray, np.ndarray]]:
+        """Camera (eye, target) pairs in the base frame: turned about the part's y axis, each a
+        view distance out from the surface point it looks at."""
+        spread = self.view_spread if spread is None else spread
+        angles = [0.0] if count == 1 else np.linspace(-spread, spread, count)
+        c_part = self.to_part(self.centre_base()[None, :])[0]
+        out = []
+        for a in np.radians(angles):
+            direction = np.array([np.sin(a), 0.0, np.cos(a)])
+            far = c_part + direction * 2.0
+            t, _ = self.caster.cast(far[None, :], -direction[None, :])
+            q = far - direction * (t[0] if np.isfinite(t[0]) else 2.0)
+            eye = q + direction * self.view_distance
+            out.append((geometry.transform_points(self.T_base_part, eye[None, :])[0],
+                        geometry.transform_points(self.T_base_part, q[None, :])[0]))
+        return out
+
+    def points_on_part(self, spacing: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        st, w = self._grid(spacing)
+        p = self.surface.point(st[:, 0], st[:, 1])
+        return st, geometry.transform_points(self.T_base_part, p), w
+
+    def closest(self, p_base: np.ndarray) -> np.ndarray:
+        """Sheet parameters (s, t) of the part points nearest to ``p_base`` (N, 3)."""
+        return self.caster.closest(self.to_part(p_base))
+
+    def normal_at_base(self, p_base: np.ndarray) -> np.ndarray:
+        st = self.closest(p_base)
+        return self.surface.normal(st[:, 0], st[:, 1]) @ self.T_base_part[:3, :3].T
+
+    def distance_to_part(self, p_base: np.ndarray) -> np.ndarray:
+        st = self.closest(p_base)
+        loc = self.to_part(p_base)
+        q = self.surface.point(st[:, 0], st[:, 1])
+        return np.sum((loc - q) * self.surface.normal(st[:, 0], st[:, 1]), axis=1)
+
+    def on_part(self, p_base: np.ndarray, tol: float = 0.003) -> np.ndarray:
+        st = self.closest(p_base)
+        q = self.surface.point(st[:, 0], st[:, 1])
+        return shapely.contains_xy(self.outline, st[:, 0], st[:, 1]) & (
+            np.linalg.norm(self.to_part(p_base) - q, axis=1) < tol)
+
+    def cast_part(self, o_part: np.ndarray, d_part: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """First hits of rays in the part frame: (t in units of |d|, part-frame normal there)."""
+        t, st = self.caster.cast(o_part, d_part)
+        n = np.tile([0.0, 0.0, 1.0], (len(t), 1))
+        hit = np.isfinite(t)
+        n[hit] = self.surface.normal(st[hit, 0], st[hit, 1])
+        return t, n
+
+    def surface_model(self):
+        """The exact sheet as a cellctl surface model: plans without perception in between."""
+        from cellctl.perception.sheet import SheetSurface
+        from cellctl.perception.surface import FitDiagnostics
+
+        return SheetSurface.from_map(_ExactSheetMap(self.surface, self.T_base_part), domain=self.outline,
+                                     fit=FitDiagnostics(0.0, 0.0, 0.0, 0), name="exact")
+
+
+class _ExactSheetMap:
+    """A true sheet in the base frame, as cellctl's parametric surfaces take it."""
+
+    def __init__(self, sheet: Sheet, T_base_part: np.ndarray):
+        self.sheet, self.R, self.o = sheet, T_base_part[:3, :3], T_base_part[:3, 3]
+        self.bounds = sheet.bounds
+
+    def point(self, u, v):
+        return self.sheet.point(u, v) @ self.R.T + self.o
+
+    def derivatives(self, u, v):
+        ds, dt = self.sheet.derivatives(u, v)
+        return ds @ self.R.T, dt @ self.R.T
+
+
+def _sheet_outline(sheet: Sheet, holes: tuple[tuple[float, float, float], ...] = ()) -> Polygon:
+    s0, s1, t0, t1 = sheet.bounds
+    outline = box(s0, t0, s1, t1)
+    for s, t, r in holes:
+        outline = outline.difference(Point(s, t).buffer(r, quad_segs=24))
+    return outline
 
 
 def _rect(w: float, h: float) -> Polygon:
@@ -291,7 +427,21 @@ SCENES: dict[str, Callable[[], Scene]] = {
     # sheets lying straight on the table, only their thickness proud of it
     "plate_on_table": lambda: Scene("plate_on_table", Flat(), _rect(0.30, 0.20), standoff=0.002),
     "coupon_on_table": lambda: Scene("coupon_on_table", Cylinder(0.4), _rect(0.30, 0.20), standoff=0.002),
+    # deeply curved parts, no height field in any frame (#18)
+    "leading_edge": lambda: _sheet_scene("leading_edge", LeadingEdge(radius=0.06, taper=0.2), view_spread=50.0),
+    "leading_edge_r90": lambda: _sheet_scene(
+        "leading_edge_r90", LeadingEdge(radius=0.09, flank=0.04), view_spread=50.0),
+    "fairing": lambda: _sheet_scene("fairing", Fairing(), holes=((0.03, 0.06, 0.008),), view_spread=55.0),
+    "half_cylinder": lambda: _sheet_scene("half_cylinder", WrappedCylinder(0.08, 0.30), holes=((0.02, -0.05, 0.01),),
+                                          view_spread=65.0, standoff=0.02),
 }
+
+
+def _sheet_scene(name: str, sheet: Sheet, holes=(), **kwargs) -> "SheetScene":
+    return SheetScene(name, sheet, _sheet_outline(sheet, holes), **kwargs)
+
+
+SHEET_VIEWS = {"leading_edge": 1, "leading_edge_r90": 1, "fairing": 3, "half_cylinder": 3}  # views the bench scans with
 
 
 def make_scene(name: str) -> Scene:
@@ -338,10 +488,14 @@ def render(
     o = T_part_camera[:3, 3]
     d = d_cam @ T_part_camera[:3, :3].T  # not normalised: t is the depth along the optical axis
 
-    zmin, zmax = scene.z_range()
-    zmin -= 0.01
-    zmax += 0.01
-    t_part = _cast_part(scene, o, d, zmin, zmax)
+    sheet = isinstance(scene, SheetScene)
+    if sheet:
+        t_part, n_hit = scene.cast_part(o, d)
+    else:
+        zmin, zmax = scene.z_range()
+        zmin -= 0.01
+        zmax += 0.01
+        t_part = _cast_part(scene, o, d, zmin, zmax)
 
     plate_z = scene.plate_z()
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -371,7 +525,7 @@ def render(
     depth_units = np.clip(depth_units, 0, 65535).astype(np.uint16)
 
     # Lambertian shading with the light at the camera
-    n_part = scene.surface.normal(p[:, 0], p[:, 1])
+    n_part = n_hit if sheet else scene.surface.normal(p[:, 0], p[:, 1])
     n = np.where(on_part[:, None], n_part, np.array([0.0, 0.0, 1.0]))
     view = -d / np.linalg.norm(d, axis=1, keepdims=True)
     shade = 0.3 + 0.7 * np.clip(np.sum(n * view, axis=1), 0.0, 1.0)

@@ -34,8 +34,34 @@ def _box3(a: np.ndarray) -> np.ndarray:
             + p[2:, :-2] + p[2:, 1:-1] + p[2:, 2:])
 
 
+def _box(a: np.ndarray, r: int) -> np.ndarray:
+    """Sum over each cell's (2r+1)^2 neighbourhood (zero beyond the grid), from cumulative sums."""
+    p = np.pad(a, ((r + 1, r), (r + 1, r)))
+    c = p.cumsum(axis=0).cumsum(axis=1)
+    k = 2 * r + 1
+    return c[k:, k:] - c[:-k, k:] - c[k:, :-k] + c[:-k, :-k]
+
+
+@dataclass(frozen=True, eq=False)
+class BlockCloud:
+    """One view's cleaned cloud in the camera frame, with what figures against the data need."""
+
+    points: np.ndarray  # (N, 3) camera frame
+    normals: np.ndarray  # (N, 3) camera frame, toward the camera: the plane of the 9 x 9 blocks around
+    footprint: np.ndarray  # (N,) metres: the block's longest side on the surface
+    area: np.ndarray  # (N,) m^2 of surface the block stands for
+    report: "OutlierReport"
+
+
 def block_cloud(capture: Capture, mask: np.ndarray, spacing: float, std_ratio: float = 2.0,
                 erode: int = 1) -> tuple[np.ndarray, OutlierReport]:
+    """The view's cloud in the camera frame (``block_cloud_full`` has the normals and footprints)."""
+    bc = block_cloud_full(capture, mask, spacing, std_ratio, erode)
+    return bc.points, bc.report
+
+
+def block_cloud_full(capture: Capture, mask: np.ndarray, spacing: float, std_ratio: float = 2.0,
+                     erode: int = 1) -> BlockCloud:
     """The view's cloud in the camera frame: pixels averaged over square blocks about ``spacing``
     metres wide on the part (the voxel mean, done on the image grid the points came from), then
     statistical outlier removal along the surface normal with each block's grid neighbours as
@@ -47,7 +73,8 @@ def block_cloud(capture: Capture, mask: np.ndarray, spacing: float, std_ratio: f
         mask = ndimage.binary_erosion(mask, iterations=erode, border_value=0) & mask
     mask = mask & (capture.depth > 0)
     if not mask.any():
-        return np.zeros((0, 3)), OutlierReport(0, 0)
+        z3 = np.zeros((0, 3))
+        return BlockCloud(z3, z3.copy(), np.zeros(0), np.zeros(0), OutlierReport(0, 0))
     i = capture.intrinsics
     rows, cols = np.flatnonzero(mask.any(axis=1)), np.flatnonzero(mask.any(axis=0))
     z_all = capture.depth[mask].astype(np.float64) * capture.depth_scale
@@ -104,7 +131,33 @@ def block_cloud(capture: Capture, mask: np.ndarray, spacing: float, std_ratio: f
         keep = ~judged | (d <= limit)
     report = OutlierReport(len(pts), int((~keep).sum()))
     _log.debug("outliers removed", before=report.before, removed=report.removed, block=b)
-    return pts[keep], report
+    normals, footprint, area = _block_normals(X, Y, Z, M, b, i)
+    return BlockCloud(pts[keep], normals[keep], footprint[keep], area[keep], report)
+
+
+def _block_normals(X, Y, Z, M, b: int, i, r: int = 4) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Normals (toward the camera) from the plane z = a x + b y + c of the (2r+1)^2 blocks around
+    each block (about 18 mm at 2 mm blocks, wide enough that sensor noise does not steer ICP), and
+    the surface each block stands for: its side b z / f on the image, stretched by the incidence."""
+    w = M.astype(np.float64)
+    S = {k: _box(a * w, r) for k, a in {"1": np.ones_like(X), "x": X, "y": Y, "z": Z, "xx": X * X, "yy": Y * Y,
+                                         "xy": X * Y, "xz": X * Z, "yz": Y * Z}.items()}
+    cnt = np.maximum(S["1"], 1)
+    mx, my, mz = S["x"] / cnt, S["y"] / cnt, S["z"] / cnt
+    cxx, cyy, cxy = S["xx"] / cnt - mx * mx, S["yy"] / cnt - my * my, S["xy"] / cnt - mx * my
+    cxz, cyz = S["xz"] / cnt - mx * mz, S["yz"] / cnt - my * mz
+    det = cxx * cyy - cxy * cxy
+    ok = (S["1"] >= 5) & (det > 1e-18)
+    det = np.where(ok, det, 1.0)
+    ga = np.where(ok, (cyy * cxz - cxy * cyz) / det, 0.0)
+    gb = np.where(ok, (cxx * cyz - cxy * cxz) / det, 0.0)
+    n = np.stack([ga, gb, -np.ones_like(ga)], axis=-1)[M]
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    p = np.stack([X[M], Y[M], Z[M]], axis=1)
+    ray = p / np.linalg.norm(p, axis=1, keepdims=True)
+    cos = np.clip(-np.sum(n * ray, axis=1), 0.1, 1.0)
+    side = b * p[:, 2] / np.sqrt(i.fx * i.fy)
+    return n, side / cos, side * side / cos
 
 
 def to_base(capture: Capture, p_camera: np.ndarray) -> np.ndarray:
@@ -145,23 +198,38 @@ class OutlierReport:
 
 
 def icp_point_to_plane(src: np.ndarray, dst: np.ndarray, dst_normals: np.ndarray, max_distance: float,
-                       spacing: float, iterations: int = 40, prior: float = 1e-3) -> np.ndarray:
+                       spacing: float, iterations: int = 40, prior: float = 1e-3, coarse_points: int | None = None,
+                       coarse_iterations: int = 20, fine_iterations: int = 6, tree=None) -> np.ndarray:
     """Point-to-plane ICP from the robot-pose alignment (identity), returning the 4x4 correction
     for ``src``. Two guards against the drift plain ICP shows on smooth parts: a source point
     whose nearest target point lies off to the side (past the edge of what the other views saw)
     gives no correspondence; and the correction as a whole is held to the robot's pose by a small
     prior, so a direction the geometry cannot pin down (sliding along a cylinder's axis, across a
-    flat panel) stays where the robot put it."""
+    flat panel) stays where the robot put it.
+
+    With ``coarse_points``, ``coarse_iterations`` run on an even subsample of about that many
+    points (six unknowns need no more to get close), then ``fine_iterations`` on all of them: the
+    whole view's answer (the same to a few micrometres on the bench scenes) in a third of the time."""
     from scipy.spatial import cKDTree
 
-    tree = cKDTree(dst)
+    tree = cKDTree(dst) if tree is None else tree
     c = src.mean(axis=0)
     L = max(float(np.linalg.norm(src - c, axis=1).max()), 1e-3)
+    state = (np.eye(4), np.zeros(6), max_distance)
+    if coarse_points is not None and len(src) > 2 * coarse_points:
+        step = len(src) // coarse_points
+        state = _icp_steps(src[::step], tree, dst, dst_normals, spacing, prior, c, L, state, coarse_iterations)
+        state = _icp_steps(src, tree, dst, dst_normals, spacing, prior, c, L, state, fine_iterations)
+    else:
+        state = _icp_steps(src, tree, dst, dst_normals, spacing, prior, c, L, state, iterations)
+    return state[0]
+
+
+def _icp_steps(src, tree, dst, dst_normals, spacing, prior, c, L, state, iterations):
+    """Damped Gauss-Newton steps from ``state`` = (T, accumulated correction, reach)."""
     S = np.diag([L] * 3 + [1.0] * 3)  # rotation as arc length at the cloud's size
     Si = np.linalg.inv(S)
-    total = np.zeros(6)  # accumulated correction: rotation vector about c, translation
-    T = np.eye(4)
-    reach = max_distance
+    T, total, reach = state
     for _ in range(iterations):
         p = geometry.transform_points(T, src)
         d, j = tree.query(p, distance_upper_bound=reach)
@@ -190,7 +258,7 @@ def icp_point_to_plane(src: np.ndarray, dst: np.ndarray, dst_normals: np.ndarray
         reach = max(min(reach, 4.0 * rms + 2.0 * spacing), 2.0 * spacing)
         if np.linalg.norm(xi[3:]) < 1e-7 and np.linalg.norm(xi[:3]) < 1e-8:
             break
-    return T
+    return T, total, reach
 
 
 @dataclass(frozen=True)
@@ -201,30 +269,80 @@ class Registration:
     T_correction: np.ndarray  # applied to the view's base-frame cloud (and camera pose)
 
 
-def register_views(clouds: list[np.ndarray], max_distance: float, min_fitness: float,
-                   sources: list[str] | None = None, voxel: float = 0.002) -> list[Registration]:
-    """Refine each view against the views before it, from their robot-pose alignment, by
-    point-to-plane ICP. A view that does not register is an error naming it, never merged."""
+def voxel_downsample_with(points: np.ndarray, voxel: float, *attrs: np.ndarray,
+                          unit: tuple[int, ...] = ()) -> tuple[np.ndarray, ...]:
+    """``voxel_downsample`` that averages per-point attributes (normals, areas) along with the
+    points; the attributes numbered in ``unit`` (0 = the first) are unit vectors, renormalised."""
+    if voxel <= 0 or len(points) == 0:
+        return (points, *attrs)
+    keys = np.floor(points / voxel).astype(np.int64)
+    keys -= keys.min(axis=0)
+    dims = keys.max(axis=0) + 1
+    flat = (keys[:, 0] * dims[1] + keys[:, 1]) * dims[2] + keys[:, 2]
+    uniq, inv, counts = np.unique(flat, return_inverse=True, return_counts=True)
+    out = []
+    for k, a in enumerate((points, *attrs)):
+        a2 = a.reshape(len(a), -1)
+        m = np.stack([np.bincount(inv, weights=a2[:, j], minlength=len(uniq)) for j in range(a2.shape[1])], axis=1)
+        m = m / counts[:, None]
+        if k - 1 in unit:
+            m /= np.maximum(np.linalg.norm(m, axis=1, keepdims=True), 1e-12)
+        out.append(m.reshape((len(uniq),) + a.shape[1:]))
+    return tuple(out)
+
+
+def _normals_for(points: np.ndarray, voxel: float) -> np.ndarray:
     o3d = _o3d()
-    reg = o3d.pipelines.registration
+    pcd = _pcd(points)
+    # normals over a wide patch: the sensor noise must not steer point-to-plane ICP
+    pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=max(0.01, 5 * voxel), max_nn=60))
+    return np.asarray(pcd.normals)
+
+
+def _evaluate(tree, src: np.ndarray, T: np.ndarray, max_distance: float) -> tuple[float, float]:
+    """Open3D's evaluate_registration, on the tree ICP already built: (fitness, inlier RMSE)."""
+    d, _ = tree.query(geometry.transform_points(T, src), distance_upper_bound=max_distance)
+    ok = d < max_distance
+    if not ok.any():
+        return 0.0, 0.0
+    return float(ok.mean()), float(np.sqrt(np.mean(d[ok] ** 2)))
+
+
+def register_views(clouds: list[np.ndarray], max_distance: float, min_fitness: float,
+                   sources: list[str] | None = None, voxel: float = 0.002,
+                   normals: list[np.ndarray] | None = None, icp_points: int = 3000) -> list[Registration]:
+    """Refine each view against the views before it, from their robot-pose alignment, by
+    point-to-plane ICP. A view that does not register is an error naming it, never merged.
+
+    ``normals`` (per view, from the image grid) spare the nearest-neighbour normal estimate; ICP
+    gets close on ``icp_points`` of the view's points and finishes on all of them."""
+    from scipy.spatial import cKDTree
+
     sources = sources or [f"view {i}" for i in range(len(clouds))]
     results = [Registration(0, 1.0, 0.0, np.eye(4))]
-    reference = voxel_downsample(clouds[0], voxel)
+    if normals is not None:
+        reference, ref_n = voxel_downsample_with(clouds[0], voxel, normals[0], unit=(0,))
+    else:
+        reference = voxel_downsample(clouds[0], voxel)
+        ref_n = None
     for i in range(1, len(clouds)):
         src_pts = voxel_downsample(clouds[i], voxel)
-        src, dst = _pcd(src_pts), _pcd(reference)
-        # normals over a wide patch: the sensor noise must not steer point-to-plane ICP
-        dst.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=max(0.01, 5 * voxel), max_nn=60))
-        T = icp_point_to_plane(src_pts, reference, np.asarray(dst.normals), max_distance, voxel)
-        r = reg.evaluate_registration(src, dst, max_distance, T)
+        dst_n = ref_n if ref_n is not None else _normals_for(reference, voxel)
+        tree = cKDTree(reference)
+        T = icp_point_to_plane(src_pts, reference, dst_n, max_distance, voxel, coarse_points=icp_points, tree=tree)
+        fitness, rmse = _evaluate(tree, src_pts, T, max_distance)
         # fitness is the share of the view that overlaps the others; judge it on the overlap
-        if r.fitness < min_fitness:
+        if fitness < min_fitness:
             raise CaptureError(
                 f"{sources[i]}: view does not register with the views before it "
-                f"(ICP fitness {r.fitness:.2f} < {min_fitness:.2f}, RMSE {r.inlier_rmse * 1000:.2f} mm)"
+                f"(ICP fitness {fitness:.2f} < {min_fitness:.2f}, RMSE {rmse * 1000:.2f} mm)"
             )
-        results.append(Registration(i, float(r.fitness), float(r.inlier_rmse), T))
-        _log.info("view registered", view=sources[i], fitness=round(r.fitness, 3),
-                  rmse_mm=round(r.inlier_rmse * 1000, 3))
-        reference = np.vstack([reference, voxel_downsample(geometry.transform_points(T, clouds[i]), voxel)])
+        results.append(Registration(i, fitness, rmse, T))
+        _log.info("view registered", view=sources[i], fitness=round(fitness, 3), rmse_mm=round(rmse * 1000, 3))
+        moved = geometry.transform_points(T, clouds[i])
+        if normals is not None:
+            add, add_n = voxel_downsample_with(moved, voxel, normals[i] @ T[:3, :3].T, unit=(0,))
+            reference, ref_n = np.vstack([reference, add]), np.vstack([ref_n, add_n])
+        else:
+            reference = np.vstack([reference, voxel_downsample(moved, voxel)])
     return results

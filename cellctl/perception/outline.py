@@ -31,6 +31,16 @@ def _to_uv(capture: Capture, surface, ring_px: np.ndarray) -> np.ndarray:
     T = capture.T_base_camera
     d_base = d_cam @ T[:3, :3].T
     uvt = surface.intersect(T[:3, 3], d_base)
+    miss = ~np.isfinite(uvt[:, 0])
+    if miss.any():  # rays past a silhouette (a wrapped part's limb): where they passed the part,
+        m, hit = np.flatnonzero(miss), np.flatnonzero(~miss)  # from the nearest hit along the ring
+        guess = None
+        if hit.size:
+            n = len(uvt)
+            k = np.searchsorted(hit, m)
+            before, after = hit[(k - 1) % hit.size], hit[k % hit.size]
+            guess = uvt[np.where((m - before) % n <= (after - m) % n, before, after)]
+        uvt[miss, :2] = surface.ray_closest(T[:3, 3], d_base[miss], guess)
     return uvt[:, :2]
 
 

@@ -258,11 +258,31 @@ def _touching_sides(comp: np.ndarray) -> int:
 
 def _links(z: np.ndarray, valid: np.ndarray, noise: float, depth_jump: float) -> tuple[np.ndarray, np.ndarray]:
     """Which neighbours (along u, along v) are depth-continuous: no jump bigger than the edge step
-    and than the noise allows; the step allowed grows with distance, as depth noise does."""
+    and than the noise allows; the step allowed grows with distance, as depth noise does. A flank
+    seen at 70 degrees or more steps by more than that between every two pixels, but evenly: a
+    step that matches the steps on both sides of it (within the same allowance) is a slope, not an
+    edge. (One side is not enough: a background seen at grazing incidence behind the part's rim
+    steps as steeply as the jump onto it.)"""
     jump = max(depth_jump, 8.0 * noise)
-    link_u = valid[:, 1:] & valid[:, :-1] & (np.abs(np.diff(z, axis=1)) < jump * np.maximum(1.0, z[:, 1:] / 0.5))
-    link_v = valid[1:] & valid[:-1] & (np.abs(np.diff(z, axis=0)) < jump * np.maximum(1.0, z[1:] / 0.5))
+    link_u = valid[:, 1:] & valid[:, :-1] & _continuous(np.diff(z, axis=1), jump * np.maximum(1.0, z[:, 1:] / 0.5),
+                                                        valid[:, 1:] & valid[:, :-1], axis=1)
+    link_v = valid[1:] & valid[:-1] & _continuous(np.diff(z, axis=0), jump * np.maximum(1.0, z[1:] / 0.5),
+                                                  valid[1:] & valid[:-1], axis=0)
     return link_u, link_v
+
+
+def _continuous(d: np.ndarray, allowed: np.ndarray, pair: np.ndarray, axis: int) -> np.ndarray:
+    """|d| within ``allowed``, or d within ``allowed`` of the valid steps on both sides along ``axis``."""
+    ok = np.abs(d) < allowed
+    steep = ~ok & pair
+    if not steep.any():
+        return ok
+    a = np.moveaxis(np.where(pair, d, np.nan), axis, -1)
+    diff = np.abs(np.diff(a, axis=-1))  # |d_i - d_(i+1)|, nan where either is no step
+    worst = np.full(a.shape, np.inf, dtype=np.float64)
+    worst[..., 1:-1] = np.maximum(diff[..., :-1], diff[..., 1:])
+    worst = np.moveaxis(np.nan_to_num(worst, nan=np.inf), -1, axis)
+    return ok | (steep & (worst < allowed))
 
 
 def _grow_back(comp: np.ndarray, link_u: np.ndarray, link_v: np.ndarray, allowed: np.ndarray, steps: int) -> np.ndarray:

@@ -29,14 +29,60 @@ class HeightField(Protocol):
     def gradient(self, u: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]: ...
 
 
+@dataclass(frozen=True, eq=False)
+class ResidualMap:
+    """The residual's systematic part cell by cell (10 mm cells of the model's (u, v)): where a
+    model fails to follow the part (a steep flank, a tight radius), not only how much on average."""
+
+    centre: np.ndarray  # (K, 3) base frame, the cell's mean measured point
+    systematic: np.ndarray  # (K,) metres along the normal: |cell mean| less what noise leaves in it
+    area: np.ndarray  # (K,) m^2 of surface each cell stands for
+    points: np.ndarray  # (K,) measured points in the cell
+
+    def worst(self, limit: float) -> tuple[float, float, np.ndarray | None]:
+        """(largest systematic residual, area over ``limit``, where the worst cell is)."""
+        if len(self.systematic) == 0:
+            return 0.0, 0.0, None
+        k = int(np.argmax(self.systematic))
+        return float(self.systematic[k]), float(self.area[self.systematic > limit].sum()), self.centre[k]
+
+
 @dataclass(frozen=True)
 class FitDiagnostics:
-    rms: float  # metres, residual along the local normal (sensor noise included)
+    rms: float  # metres, residual along the model's w (height fields) or normal (sheets), noise included
     max: float
     p99: float
     points: int
     misfit: float = 0.0  # RMS of the residual's systematic part: the model, not the sensor
     p999: float = 0.0
+    local: ResidualMap | None = field(default=None, compare=False)  # the same, cell by cell, along the normal
+
+
+def residual_map(uv: np.ndarray, resid_n: np.ndarray, p_base: np.ndarray, area_per_uv: np.ndarray | None = None,
+                 cell: float = 0.01, min_points: int = 8) -> ResidualMap:
+    """Per cell of ``cell`` metres in (u, v): the systematic residual along the normal. Points
+    further than five robust standard deviations from zero (speckle the outlier removal left) do
+    not count, so one stray point cannot fail a cell; each cell mean is shrunk by what sensor
+    noise alone leaves in the worst of that many cells, so a noisy sensor fails no cell."""
+    a = np.abs(resid_n)
+    sigma = 1.4826 * float(np.median(a)) if len(a) else 0.0
+    keep = a <= max(5.0 * sigma, 1e-4)
+    uv, r, p = uv[keep], resid_n[keep], p_base[keep]
+    if len(r) == 0:
+        z = np.zeros(0)
+        return ResidualMap(np.zeros((0, 3)), z, z, z.astype(int))
+    ij = np.floor((uv - uv.min(axis=0)) / cell).astype(np.int64)
+    key = ij[:, 0] * (ij[:, 1].max() + 1) + ij[:, 1]
+    _, inv, n = np.unique(key, return_inverse=True, return_counts=True)
+    mean = np.bincount(inv, weights=r) / n
+    var = float(np.mean(r**2))
+    centre = np.stack([np.bincount(inv, weights=p[:, k]) / n for k in range(3)], axis=1)
+    stretch = np.ones(len(n)) if area_per_uv is None else np.bincount(inv, weights=area_per_uv[keep]) / n
+    ok = n >= min_points
+    # what noise alone can leave in the worst of K cell means: about sqrt(2 ln K) standard errors
+    z = np.sqrt(2.0 * np.log(max(int(ok.sum()), 10))) + 1.0
+    systematic = np.maximum(0.0, np.abs(mean) - z * np.sqrt(var / n))
+    return ResidualMap(centre[ok], systematic[ok], (cell * cell * stretch)[ok], n[ok])
 
 
 def misfit(uv: np.ndarray, resid: np.ndarray, cell: float = 0.01) -> float:
@@ -63,10 +109,43 @@ class Surface:
     fit: FitDiagnostics
     domain: object = None  # shapely Polygon or MultiPolygon in (u, v), metres
     meta: dict = field(default_factory=dict)
+    cloud: object = None  # cellctl.perception.measured.MeasuredCloud: the points the model was fitted to
+
+    is_height_field = True
 
     @property
     def model(self) -> str:
         return self.field.name
+
+    def tangents(self, u: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """dp/du and dp/dv in the base frame (their lengths are the metric of (u, v))."""
+        gu, gv = self.field.gradient(np.asarray(u, dtype=float), np.asarray(v, dtype=float))
+        R = self.T_base_local[:3, :3]
+        one, zero = np.ones_like(gu), np.zeros_like(gu)
+        return np.stack([one, zero, gu], axis=-1) @ R.T, np.stack([zero, one, gv], axis=-1) @ R.T
+
+    def area_element(self, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """Surface area per unit (u, v) area."""
+        gu, gv = self.field.gradient(np.asarray(u, dtype=float), np.asarray(v, dtype=float))
+        return np.sqrt(1 + gu**2 + gv**2)
+
+    def project(self, p_base: np.ndarray, iterations: int = 4) -> np.ndarray:
+        """(u, v, d) of each point's foot on the surface and its signed distance along the normal
+        (positive out of the part): the distance a focus or fit test needs, steep or not."""
+        loc = self.to_local(np.atleast_2d(p_base))
+        u, v = loc[:, 0].copy(), loc[:, 1].copy()
+        for _ in range(iterations):  # Gauss-Newton on the distance to (u, v, f(u, v))
+            gu, gv = self.field.gradient(u, v)
+            r = loc[:, 2] - self.field.height(u, v)
+            du, dv = loc[:, 0] - u, loc[:, 1] - v
+            a11, a12, a22 = 1 + gu * gu, gu * gv, 1 + gv * gv
+            b1, b2 = du + gu * r, dv + gv * r
+            det = a11 * a22 - a12 * a12
+            u = u + (a22 * b1 - a12 * b2) / det
+            v = v + (a11 * b2 - a12 * b1) / det
+        n = self.local_normal(u, v)
+        q = self.local_points(u, v)
+        return np.stack([u, v, np.sum((loc - q) * n, axis=1)], axis=1)
 
     def local_points(self, u: np.ndarray, v: np.ndarray) -> np.ndarray:
         return np.stack([u, v, self.field.height(u, v)], axis=-1)
@@ -289,7 +368,10 @@ def fit_surface(points_base: np.ndarray, toward: np.ndarray, model: str = "splin
         raise PlanError(f"unknown surface model {model!r}; known: spline, poly3")
     resid = uvw[:, 2] - fld.height(uvw[:, 0], uvw[:, 1])
     a = np.abs(resid)
+    gu, gv = fld.gradient(uvw[:, 0], uvw[:, 1])
+    stretch = np.sqrt(1 + gu**2 + gv**2)
     fit = FitDiagnostics(rms=float(np.sqrt(np.mean(resid**2))), max=float(a.max()),
                          p99=float(np.percentile(a, 99)), points=len(resid),
-                         misfit=misfit(uvw[:, :2], resid), p999=float(np.percentile(a, 99.9)))
+                         misfit=misfit(uvw[:, :2], resid), p999=float(np.percentile(a, 99.9)),
+                         local=residual_map(uvw[:, :2], resid / stretch, points_base, stretch))
     return Surface(T_base_local=T, field=fld, fit=fit)

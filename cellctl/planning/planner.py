@@ -163,8 +163,11 @@ def grid_tiles(surface: Surface, params: PlanParams, s_dir: np.ndarray, t_dir: n
     AA, BB = np.meshgrid(A, B, indexing="ij")
     U = AA * s_dir[0] + BB * t_dir[0]
     V = AA * s_dir[1] + BB * t_dir[1]
-    W = surface.field.height(U, V)
-    T = np.concatenate([np.zeros((len(A), 1)), np.cumsum(np.sqrt(h * h + np.diff(W, axis=1) ** 2), axis=1)], axis=1)
+    if surface.is_height_field:
+        steps = np.sqrt(h * h + np.diff(surface.field.height(U, V), axis=1) ** 2)
+    else:  # a sheet that may wrap: arc length up each column on the surface itself
+        steps = np.linalg.norm(np.diff(surface.point(U, V), axis=1), axis=2)
+    T = np.concatenate([np.zeros((len(A), 1)), np.cumsum(steps, axis=1)], axis=1)
     t_of = RegularGridInterpolator((A, B), T, bounds_error=False, fill_value=None)
     bnd = [np.asarray(r.coords) for poly in _parts(dom_ab) for r in [poly.exterior]]
     bnd_pts = np.vstack([np.asarray(shapely.segmentize(Polygon(b), h).exterior.coords) for b in bnd])
@@ -242,18 +245,16 @@ def _extrapolated_frame(surface: Surface, uv: np.ndarray, size: float) -> tuple[
     if on.sum() < 12:
         return None
     du, dv = du[on], dv[on]
-    z = surface.field.height(uv[0] + du, uv[1] + dv)
+    q = surface.point(uv[0] + du, uv[1] + dv)  # base frame: a height field or a wrapped sheet alike
     A = np.stack([np.ones_like(du), du, dv, du * du, du * dv, dv * dv], axis=1)
     for cols in (6, 3):  # a sliver of part may not span a quadratic: a plane then
-        c, _, rank, _ = np.linalg.lstsq(A[:, :cols] / np.r_[1.0, size, size, size**2, size**2, size**2][:cols], z, rcond=1e-6)
+        c, _, rank, _ = np.linalg.lstsq(A[:, :cols] / np.r_[1.0, size, size, size**2, size**2, size**2][:cols], q, rcond=1e-6)
         if rank == cols:
             break
     else:
         return None
-    h, gu, gv = c[0], c[1] / size, c[2] / size
-    n_local = np.array([-gu, -gv, 1.0]) / np.sqrt(gu * gu + gv * gv + 1.0)
-    R, o = surface.T_base_local[:3, :3], surface.T_base_local[:3, 3]
-    return R @ np.array([uv[0], uv[1], h]) + o, R @ n_local
+    n = np.cross(c[1] / size, c[2] / size)  # p_u x p_v points out of the part
+    return c[0], n / np.linalg.norm(n)
 
 
 def _cast(surface: Surface, tiles: list[_Tile], gx: np.ndarray, gy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -422,8 +423,7 @@ def sample_part(surface: Surface, spacing: float) -> Samples:
     u, v = gu.ravel(), gv.ravel()
     keep = shapely.contains_xy(surface.domain, u, v)
     u, v = u[keep], v[keep]
-    gu_, gv_ = surface.field.gradient(u, v)
-    w = spacing * spacing * np.sqrt(1 + gu_**2 + gv_**2)
+    w = spacing * spacing * surface.area_element(u, v)
     return Samples(np.stack([u, v], 1), surface.point(u, v), w)
 
 
