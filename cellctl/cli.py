@@ -167,6 +167,7 @@ def cmd_plan(args: argparse.Namespace) -> int:
     from cellctl import log
     from cellctl.perception.pipeline import check_fit, perceive
     from cellctl.perception.sources import load_captures
+    from cellctl.planning.measured import with_measured_figures
     from cellctl.planning.outputs import write_plan_files
     from cellctl.planning.planner import PlanParams, plan_surface
 
@@ -177,6 +178,7 @@ def cmd_plan(args: argparse.Namespace) -> int:
     result = perceive(captures, loaded.config.perception, prompts)
     check_fit(result.surface, loaded.config.perception)
     plan = plan_surface(result.surface, PlanParams.from_config(loaded.config))
+    plan = with_measured_figures(plan, result.measured)  # the plan's figures against the data too (#18.4)
     files = write_plan_files(plan, args.out, loaded.config, result.cloud, f"Plan from {len(captures)} capture(s)")
     console = Console()
     table = Table(title=f"plan: {len(plan.tiles)} tiles, {len(plan.rejected)} rejected")

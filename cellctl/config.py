@@ -112,6 +112,7 @@ class PerceptionSection(Section):
     voxel_size: float = Field(0.002, ge=0)
     surface_model: Literal["auto", "spline", "sheet", "poly3"] = "auto"
     knot_spacing: float = Field(0.025, gt=0)
+    sheet_knot_spacing: float = Field(0.018, gt=0)  # metres along the surface, for surface_model sheet
     smoothing: float = Field(1e-4, ge=0)
     fit_tolerance: float = Field(0.0005, gt=0)  # systematic misfit (RMS, metres) above which planning refuses
     max_residual: float = Field(0.01, gt=0)

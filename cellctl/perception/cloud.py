@@ -199,7 +199,7 @@ class OutlierReport:
 
 def icp_point_to_plane(src: np.ndarray, dst: np.ndarray, dst_normals: np.ndarray, max_distance: float,
                        spacing: float, iterations: int = 40, prior: float = 1e-3, coarse_points: int | None = None,
-                       coarse_iterations: int = 20, fine_iterations: int = 6, tree=None) -> np.ndarray:
+                       coarse_iterations: int = 12, fine_iterations: int = 3, tree=None) -> np.ndarray:
     """Point-to-plane ICP from the robot-pose alignment (identity), returning the 4x4 correction
     for ``src``. Two guards against the drift plain ICP shows on smooth parts: a source point
     whose nearest target point lies off to the side (past the edge of what the other views saw)
@@ -244,7 +244,11 @@ def _icp_steps(src, tree, dst, dst_normals, spacing, prior, c, L, state, iterati
         if use.sum() < 6:
             break
         pk, n, r = pk[use], n[use], normal_part[use]
-        A = np.hstack([np.cross(pk, n), n])  # d(residual)/d(rotation about c, translation)
+        A = np.empty((len(r), 6))  # d(residual)/d(rotation about c, translation): [pk x n, n]
+        A[:, 0] = pk[:, 1] * n[:, 2] - pk[:, 2] * n[:, 1]
+        A[:, 1] = pk[:, 2] * n[:, 0] - pk[:, 0] * n[:, 2]
+        A[:, 2] = pk[:, 0] * n[:, 1] - pk[:, 1] * n[:, 0]
+        A[:, 3:] = n
         Hs = Si @ (A.T @ A) @ Si
         mu = prior * float(np.linalg.eigvalsh(Hs).max())
         g = Si @ (A.T @ r) - mu * (S @ total)

@@ -14,7 +14,7 @@ from cellctl.perception import cloud
 from cellctl.perception.measured import MeasuredCloud
 from cellctl.perception.outline import outline_from_mask
 from cellctl.perception.segment import SegmentParams, Segmentation, segment
-from cellctl.perception.surface import Surface, fit_surface
+from cellctl.perception.surface import Surface, fit_surface, principal_frame
 from drivers.base import Capture, CaptureError, PlanError
 
 # Beyond this angle between the measured normals and the height field's axis (at the 99.5th
@@ -63,13 +63,19 @@ def fit_model(points: np.ndarray, normals: np.ndarray, toward: np.ndarray, p):
     from cellctl.perception.sheet import fit_sheet
 
     if model == "sheet":
-        return fit_sheet(points, normals, p.knot_spacing, p.smoothing)
+        return fit_sheet(points, normals, p.sheet_knot_spacing, p.smoothing)
+    z = principal_frame(points, toward)[:3, 2]
+    beyond = np.degrees(np.arccos(np.clip(normals @ z, -1.0, 1.0))) > 75.0
+    if beyond.mean() > 0.01:  # a wrapped part, plainly: no height field to try
+        _log.info("the part is no height field: fitting a sheet", reason=f"{beyond.mean():.0%} of the normals turn "
+                  "more than 75 deg from the cloud's axis")
+        return fit_sheet(points, normals, p.sheet_knot_spacing, p.smoothing)
     hf = fit_surface(points, toward, "spline", p.knot_spacing, p.smoothing)
     why = height_field_problem(hf, points, normals, p)
     if why is None:
         return hf
     _log.info("the part is no height field: fitting a sheet", reason=why)
-    return fit_sheet(points, normals, p.knot_spacing, p.smoothing)
+    return fit_sheet(points, normals, p.sheet_knot_spacing, p.smoothing)
 
 
 def height_field_problem(surface: Surface, points: np.ndarray, normals: np.ndarray, p) -> str | None:

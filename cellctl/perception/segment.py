@@ -154,7 +154,8 @@ def _background_plane(P: np.ndarray, valid: np.ndarray, prompt: tuple[int, int],
     best, best_inl = None, 0
     for _ in range(150):
         a, bb, c = pts[rng.choice(len(pts), 3, replace=False)]
-        n = np.cross(bb - a, c - a)
+        e, f = bb - a, c - a  # their cross product, written out (np.cross costs more than the test)
+        n = np.array([e[1] * f[2] - e[2] * f[1], e[2] * f[0] - e[0] * f[2], e[0] * f[1] - e[1] * f[0]], dtype=e.dtype)
         nn = np.linalg.norm(n)
         if nn < 1e-9:
             continue
@@ -277,12 +278,20 @@ def _continuous(d: np.ndarray, allowed: np.ndarray, pair: np.ndarray, axis: int)
     steep = ~ok & pair
     if not steep.any():
         return ok
-    a = np.moveaxis(np.where(pair, d, np.nan), axis, -1)
-    diff = np.abs(np.diff(a, axis=-1))  # |d_i - d_(i+1)|, nan where either is no step
-    worst = np.full(a.shape, np.inf, dtype=np.float64)
-    worst[..., 1:-1] = np.maximum(diff[..., :-1], diff[..., 1:])
-    worst = np.moveaxis(np.nan_to_num(worst, nan=np.inf), -1, axis)
-    return ok | (steep & (worst < allowed))
+    idx = np.nonzero(steep)  # few: edges and steep flanks only
+    i = idx[axis]
+    n = d.shape[axis]
+    worst = np.zeros(len(i))
+    for off in (-1, 1):
+        j = i + off
+        inside = (j >= 0) & (j < n)
+        jj = np.clip(j, 0, n - 1)
+        other = tuple(jj if k == axis else idx[k] for k in range(2))
+        good = inside & pair[other]
+        worst = np.where(good, np.maximum(worst, np.abs(d[idx] - d[other])), np.inf)
+    out = ok.copy()
+    out[idx] = worst < allowed[idx]
+    return out
 
 
 def _grow_back(comp: np.ndarray, link_u: np.ndarray, link_v: np.ndarray, allowed: np.ndarray, steps: int) -> np.ndarray:

@@ -231,17 +231,20 @@ class SheetSurface:
                              r["primitive_uvs"].numpy()[rows].astype(float))
             t = th[rows]
         oo, dd = o[rows], d[rows]
-        for _ in range(iterations):
-            p, su, sv = evaluate(self.map, uv[:, 0], uv[:, 1])
-            J = np.stack([su, sv, -dd], axis=2)
-            F = p - oo - t[:, None] * dd
+        active = np.arange(len(rows))
+        for _ in range(iterations):  # Newton on p(u, v) = o + t d, each ray until it has converged
+            a = active
+            p, su, sv = evaluate(self.map, uv[a, 0], uv[a, 1])
+            J = np.stack([su, sv, -dd[a]], axis=2)
+            F = p - oo[a] - t[a, None] * dd[a]
             good = np.abs(np.linalg.det(J)) > 1e-15
-            step = np.zeros((len(rows), 3))
+            step = np.zeros((len(a), 3))
             step[good] = np.linalg.solve(J[good], F[good][..., None])[..., 0]
             step[:, :2] = np.clip(step[:, :2], -0.02, 0.02)
-            uv = uv - step[:, :2]
-            t = t - step[:, 2]
-            if np.max(np.abs(step), initial=0.0) < 1e-10:
+            uv[a] -= step[:, :2]
+            t[a] -= step[:, 2]
+            active = a[np.max(np.abs(step), axis=1) >= 1e-10]
+            if active.size == 0:
                 break
         out[rows] = np.column_stack([uv, t])
         if not from_origin:  # a ray that found no crossing near its tessellation hit has missed
@@ -301,18 +304,23 @@ class SheetSurface:
 def foot_points(pmap: ParamMap, p: np.ndarray, uv: np.ndarray, iterations: int = 4, clip=None) -> np.ndarray:
     """Gauss-Newton on |p(u, v) - p|: the parameters of each point's foot on the map."""
     uv = uv.copy()
+    active = np.arange(len(p))
     for _ in range(iterations):
-        q, su, sv = evaluate(pmap, uv[:, 0], uv[:, 1])
-        e = p - q
+        a = active
+        q, su, sv = evaluate(pmap, uv[a, 0], uv[a, 1])
+        e = p[a] - q
         a11, a12, a22 = np.sum(su * su, 1), np.sum(su * sv, 1), np.sum(sv * sv, 1)
         b1, b2 = np.sum(su * e, 1), np.sum(sv * e, 1)
         det = np.maximum(a11 * a22 - a12 * a12, 1e-18)
         du = np.clip((a22 * b1 - a12 * b2) / det, -0.02, 0.02)
         dv = np.clip((a11 * b2 - a12 * b1) / det, -0.02, 0.02)
-        uv[:, 0] += du
-        uv[:, 1] += dv
+        uv[a, 0] += du
+        uv[a, 1] += dv
         if clip is not None:
-            uv = clip(uv)
+            uv[a] = clip(uv[a])
+        active = a[np.maximum(np.abs(du), np.abs(dv)) >= 1e-9]
+        if active.size == 0:
+            break
     return uv
 
 
@@ -383,11 +391,9 @@ def unroll(points: np.ndarray, normals: np.ndarray, spacing: float = 0.005, neig
     dP = P[nb] - P[:, None, :]
     dU = uv[nb] - uv[:, None, :]
     sample = np.linspace(0, len(uv) - 1, min(200, len(uv))).astype(int)
-    votes = 0.0
-    for i in sample:
-        J, *_ = np.linalg.lstsq(dU[i], dP[i], rcond=None)  # rows: p_u, p_v
-        votes += float(np.sign(np.dot(np.cross(J[0], J[1]), N[i])))
-    if votes < 0:
+    A, Bm = dU[sample], dP[sample]  # least squares dP = dU J per sample, J's rows p_u, p_v
+    J = np.linalg.solve(np.einsum("nki,nkj->nij", A, A) + 1e-12 * np.eye(2), np.einsum("nki,nkj->nij", A, Bm))
+    if np.sum(np.sign(np.einsum("ni,ni->n", np.cross(J[:, 0], J[:, 1]), N[sample]))) < 0:
         uv[:, 1] = -uv[:, 1]
     return P, N, uv
 
@@ -415,12 +421,18 @@ def _knots(lo: float, hi: float, spacing: float) -> np.ndarray:
     return np.linspace(lo, hi, max(1, int(np.ceil((hi - lo) / spacing))) + 1)
 
 
-def fit_sheet(points: np.ndarray, normals: np.ndarray, knot_spacing: float = 0.025, smoothing: float = 1e-4,
+def fit_sheet(points: np.ndarray, normals: np.ndarray, knot_spacing: float = 0.018, smoothing: float = 1e-4,
               order: int = 2, refine_rounds: int = 3, correct_rounds: int = 2, spacing: float = 0.005) -> SheetSurface:
     """The sheet model of a fused cloud (base frame) whose normals point out of the part (toward
     the cameras). Raises PlanError when the cloud does not unroll into one piece."""
     if len(points) < 100:
         raise PlanError(f"sheet fit needs at least 100 points, the cloud has {len(points)}")
+    # a few points per knot interval's smallest split are all a cubic patch needs: fit on voxel
+    # means about an eighth of the knot spacing apart (the noise averages the same)
+    inv, counts = _voxel_index(points, knot_spacing / 8)
+    points = np.stack([np.bincount(inv, weights=points[:, k]) for k in range(3)], axis=1) / counts[:, None]
+    nsum = np.stack([np.bincount(inv, weights=normals[:, k]) for k in range(3)], axis=1)
+    normals = nsum / np.maximum(np.linalg.norm(nsum, axis=1, keepdims=True), 1e-12)
     P_vox, _, uv_vox = unroll(points, normals, spacing=spacing)
     if len(P_vox) < 20:
         raise PlanError(f"sheet fit: the cloud does not unroll ({len(P_vox)} connected samples)")
@@ -435,13 +447,13 @@ def fit_sheet(points: np.ndarray, normals: np.ndarray, knot_spacing: float = 0.0
 
     # every point onto the voxel fit, from the parameters of its voxel's neighbours
     _, nb = cKDTree(P_vox).query(points, 4)
-    uv = clip(foot_points(pmap, points, uv_vox[nb].mean(axis=1), 6, clip))
+    uv = clip(foot_points(pmap, points, uv_vox[nb].mean(axis=1), 4, clip))
     far = np.linalg.norm(points - pmap.point(uv[:, 0], uv[:, 1]), axis=1) > 4 * spacing
     use = ~far  # not in the unrolled piece (a stray cluster): left out of the fit
     P, uv = points[use], uv[use]
     for _ in range(correct_rounds):
         pmap = _solve_sheet(uv, P, inner_u, inner_v, smoothing, order)
-        uv = foot_points(pmap, P, uv, 3, clip)
+        uv = foot_points(pmap, P, uv, 2, clip)
     for _ in range(refine_rounds):
         n = _normal(pmap, uv)
         r = np.sum((P - pmap.point(uv[:, 0], uv[:, 1])) * n, axis=1)
@@ -451,7 +463,7 @@ def fit_sheet(points: np.ndarray, normals: np.ndarray, knot_spacing: float = 0.0
             break
         inner_u, inner_v = new_u, new_v
         pmap = _solve_sheet(uv, P, inner_u, inner_v, smoothing, order)
-        uv = foot_points(pmap, P, uv, 3, clip)
+        uv = foot_points(pmap, P, uv, 2, clip)
     n = _normal(pmap, uv)
     resid = np.sum((P - pmap.point(uv[:, 0], uv[:, 1])) * n, axis=1)
     a = np.abs(resid)

@@ -93,12 +93,14 @@ class Region:
     centre: np.ndarray  # base frame
     normal: np.ndarray  # base frame, the surface's mean normal there
     best_incidence: float  # degrees: the best any view had there (nan: none saw it)
+    worst_incidence: float = float("nan")  # degrees: the best any view had at the worst place of the region
 
     def describe(self) -> str:
         at = ", ".join(f"{c:.3f}" for c in self.centre)
         if self.kind == "open edge":
             return f"the part may go on unseen past {self.length:.2f} m of its outline near ({at}) m"
-        how = "not measured" if self.kind == "unseen" else f"seen only at {self.best_incidence:.0f} deg incidence"
+        how = ("not measured" if self.kind == "unseen" else
+               f"seen only at {self.best_incidence:.0f}-{self.worst_incidence:.0f} deg incidence")
         return f"{self.area:.4f} m^2 {how} near ({at}) m"
 
 
@@ -116,6 +118,7 @@ class SeenReport:
     n: np.ndarray = field(repr=False, default=None)
     w: np.ndarray = field(repr=False, default=None)
     bad: np.ndarray = field(repr=False, default=None)  # sample is grazing or unseen
+    unseen: np.ndarray = field(repr=False, default=None)  # sample has no measured point near
     edge_p: np.ndarray = field(repr=False, default=None)  # probe points past open edges
     edge_n: np.ndarray = field(repr=False, default=None)
     edge_w: np.ndarray = field(repr=False, default=None)  # metres of outline each stands for
@@ -228,7 +231,8 @@ def seen_report(surface, captures: Sequence[Capture], params: ViewParams) -> See
     report = SeenReport(
         part_area=float(w.sum()), seen_area=float(w[~bad].sum()), grazing_area=float(w[grazing].sum()),
         unseen_area=float(w[unseen].sum()), open_edge_length=float(edge_w.sum()), regions=regions,
-        grazing_angle=params.grazing_angle, p=p, n=n, w=w, bad=bad, edge_p=edge_p, edge_n=edge_n, edge_w=edge_w,
+        grazing_angle=params.grazing_angle, p=p, n=n, w=w, bad=bad, unseen=unseen, edge_p=edge_p, edge_n=edge_n,
+        edge_w=edge_w,
     )
     _log.info("seen report", part_m2=round(report.part_area, 5), grazing_m2=round(report.grazing_area, 5),
               unseen_m2=round(report.unseen_area, 5), open_edge_m=round(report.open_edge_length, 3))
@@ -251,9 +255,10 @@ def _area_regions(grid, p, n, w, best, unseen, grazing, min_area: float = 2e-5) 
                 continue
             c = (p[m] * w[m, None]).sum(axis=0) / area
             nn = (n[m] * w[m, None]).sum(axis=0)
-            b = best[m]
+            b = best[m][np.isfinite(best[m])]
             out.append(Region(kind, area, 0.0, p[m][np.argmin(np.linalg.norm(p[m] - c, axis=1))],
-                              nn / np.linalg.norm(nn), float(np.min(b)) if np.isfinite(b).any() else float("nan")))
+                              nn / np.linalg.norm(nn), float(b.min()) if b.size else float("nan"),
+                              float(b.max()) if b.size else float("nan")))
     return out
 
 
@@ -367,7 +372,10 @@ def propose_views(surface, report: SeenReport, captures: Sequence[Capture], para
     tp = np.vstack([report.p[report.bad], report.edge_p])
     tn = np.vstack([report.n[report.bad], report.edge_n])
     tw = np.concatenate([report.w[report.bad], report.edge_w * params.edge_band])
-    good_p, good_n, good_w = report.p[~report.bad], report.n[~report.bad], report.w[~report.bad]
+    # what a new view must overlap to register: everything measured, grazing or not
+    new = np.concatenate([report.unseen[report.bad], np.ones(len(report.edge_p), dtype=bool)])
+    meas = ~report.unseen
+    good_p, good_n, good_w = report.p[meas], report.n[meas], report.w[meas]
     remaining = np.ones(len(tp), dtype=bool)
     regions = list(report.regions[:6])
     occluder = Occluder(surface, 2 * params.edge_probe)
@@ -397,8 +405,8 @@ def propose_views(surface, report: SeenReport, captures: Sequence[Capture], para
                 gain = float(tw[s_missing].sum())
                 if gain <= 0 or (best is not None and gain <= best[0]):
                     continue
-                overlap = float(good_w[_sees(occluder, cam, good_p, good_n, params)].sum())
-                if overlap < params.min_overlap * (overlap + gain):
+                overlap = float(good_w[_sees(occluder, cam, good_p, good_n, params, margin_deg=-10.0)].sum())
+                if overlap < params.min_overlap * (overlap + float(tw[s_missing & new].sum())):
                     rejected.append("too little overlap with what is seen to register")
                     continue
                 why = reach(T) if reach is not None else None

@@ -41,6 +41,7 @@ class PlanResult:
 def plan_job(req: PlanRequest) -> PlanResult:
     """The whole offline computation: captures to plan files. Runs in the worker."""
     from cellctl.perception.pipeline import check_fit, perceive
+    from cellctl.planning.measured import with_measured_figures
     from cellctl.planning.outputs import write_plan_files
     from cellctl.planning.planner import PlanParams, plan_surface
 
@@ -48,6 +49,7 @@ def plan_job(req: PlanRequest) -> PlanResult:
     result = perceive(req.captures, req.config.perception, req.prompts)
     check_fit(result.surface, req.config.perception)
     plan = plan_surface(result.surface, PlanParams.from_config(req.config))
+    plan = with_measured_figures(plan, result.measured)  # the plan's figures against the data too (#18.4)
     files = write_plan_files(plan, req.out_dir, req.config, result.cloud, req.title)
     return PlanResult(plan, result.surface, {k: str(v) for k, v in files.items()}, time.perf_counter() - t0)
 
