@@ -51,6 +51,7 @@ class BlockCloud:
     footprint: np.ndarray  # (N,) metres: the block's longest side on the surface
     area: np.ndarray  # (N,) m^2 of surface the block stands for
     report: "OutlierReport"
+    noise: float = 0.0  # metres: robust standard deviation of a block off the plane of its neighbours
 
 
 def block_cloud(capture: Capture, mask: np.ndarray, spacing: float, std_ratio: float = 2.0,
@@ -74,7 +75,7 @@ def block_cloud_full(capture: Capture, mask: np.ndarray, spacing: float, std_rat
     mask = mask & (capture.depth > 0)
     if not mask.any():
         z3 = np.zeros((0, 3))
-        return BlockCloud(z3, z3.copy(), np.zeros(0), np.zeros(0), OutlierReport(0, 0))
+        return BlockCloud(z3, z3.copy(), np.zeros(0), np.zeros(0), OutlierReport(0, 0), 0.0)
     i = capture.intrinsics
     rows, cols = np.flatnonzero(mask.any(axis=1)), np.flatnonzero(mask.any(axis=0))
     z_all = capture.depth[mask].astype(np.float64) * capture.depth_scale
@@ -122,8 +123,10 @@ def block_cloud_full(capture: Capture, mask: np.ndarray, spacing: float, std_rat
     d = dev[M]
     judged = ok[M]
     keep = np.ones(len(pts), dtype=bool)
+    noise = 0.0
     if judged.sum() > 10:
         dj = d[judged]
+        noise = 1.4826 * float(np.median(dj))
         limit = dj.mean() + std_ratio * dj.std()
         inner = dj[dj <= limit]  # a second look with the outliers out of the statistics
         # within half a millimetre of its neighbours' plane a point is paint, whatever the spread
@@ -132,7 +135,7 @@ def block_cloud_full(capture: Capture, mask: np.ndarray, spacing: float, std_rat
     report = OutlierReport(len(pts), int((~keep).sum()))
     _log.debug("outliers removed", before=report.before, removed=report.removed, block=b)
     normals, footprint, area = _block_normals(X, Y, Z, M, b, i)
-    return BlockCloud(pts[keep], normals[keep], footprint[keep], area[keep], report)
+    return BlockCloud(pts[keep], normals[keep], footprint[keep], area[keep], report, noise)
 
 
 def _block_normals(X, Y, Z, M, b: int, i, r: int = 4) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -19,6 +19,7 @@ class MeasuredCloud:
     footprint: np.ndarray  # (N,) metres: the longest side on the surface of the pixel block it stands for
     area: np.ndarray  # (N,) m^2 of surface it stands for, in its own view
     eyes: np.ndarray  # (V, 3) camera positions, base frame
+    noise: np.ndarray | None = None  # (V,) metres: each view's point noise (robust standard deviation)
 
     def __len__(self) -> int:
         return len(self.points)
@@ -31,11 +32,16 @@ class MeasuredCloud:
 
     def subset(self, keep: np.ndarray) -> "MeasuredCloud":
         return MeasuredCloud(self.points[keep], self.normals[keep], self.view[keep], self.footprint[keep],
-                             self.area[keep], self.eyes)
+                             self.area[keep], self.eyes, self.noise)
+
+    def point_noise(self) -> np.ndarray:
+        """(N,) each point's noise, from its view's."""
+        return np.zeros(len(self.points)) if self.noise is None else np.asarray(self.noise)[self.view]
 
     @classmethod
     def from_views(cls, points: list[np.ndarray], normals: list[np.ndarray], footprints: list[np.ndarray],
-                   areas: list[np.ndarray], eyes: list[np.ndarray]) -> "MeasuredCloud":
+                   areas: list[np.ndarray], eyes: list[np.ndarray],
+                   noise: list[float] | None = None) -> "MeasuredCloud":
         view = np.concatenate([np.full(len(p), k, dtype=np.int32) for k, p in enumerate(points)])
         return cls(np.vstack(points), np.vstack(normals), view, np.concatenate(footprints), np.concatenate(areas),
-                   np.asarray(eyes, dtype=float).reshape(-1, 3))
+                   np.asarray(eyes, dtype=float).reshape(-1, 3), None if noise is None else np.asarray(noise, float))

@@ -65,10 +65,10 @@ def fit_model(points: np.ndarray, normals: np.ndarray, toward: np.ndarray, p):
     if model == "sheet":
         return fit_sheet(points, normals, p.sheet_knot_spacing, p.smoothing)
     z = principal_frame(points, toward)[:3, 2]
-    beyond = np.degrees(np.arccos(np.clip(normals @ z, -1.0, 1.0))) > 75.0
-    if beyond.mean() > 0.01:  # a wrapped part, plainly: no height field to try
-        _log.info("the part is no height field: fitting a sheet", reason=f"{beyond.mean():.0%} of the normals turn "
-                  "more than 75 deg from the cloud's axis")
+    beyond = np.degrees(np.arccos(np.clip(normals @ z, -1.0, 1.0))) > HEIGHT_FIELD_MAX_SLOPE + 5.0
+    if beyond.mean() > 0.05:  # plainly no height field (the measured normals alone tell): none to try
+        _log.info("the part is no height field: fitting a sheet", reason=f"{beyond.mean():.0%} of the measured "
+                  f"normals turn more than {HEIGHT_FIELD_MAX_SLOPE + 5.0:.0f} deg from the cloud's axis")
         return fit_sheet(points, normals, p.sheet_knot_spacing, p.smoothing)
     hf = fit_surface(points, toward, "spline", p.knot_spacing, p.smoothing)
     why = height_field_problem(hf, points, normals, p)
@@ -158,7 +158,7 @@ def perceive(captures: Sequence[Capture], p, prompts: Sequence[tuple[int, int] |
     if len(captures) > 1:
         merged, merged_n = cloud.voxel_downsample_with(merged, p.voxel_size, merged_n, unit=(0,))
     measured = MeasuredCloud.from_views(clouds, normals, [b.footprint for b in blocks], [b.area for b in blocks],
-                                        [c.T_base_camera[:3, 3] for c in views_captures])
+                                        [c.T_base_camera[:3, 3] for c in views_captures], [b.noise for b in blocks])
     toward = np.mean([c.T_base_camera[:3, 3] for c in views_captures], axis=0)
     surface = fit_model(merged, merged_n, toward, p)
     t4 = time.perf_counter()

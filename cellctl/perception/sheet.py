@@ -165,8 +165,11 @@ class SheetSurface:
         u0, u1, v0, v1 = u0 - m, u1 + m, v0 - m, v1 + m
         gu, gv = np.meshgrid(np.linspace(u0, u1, 9), np.linspace(v0, v1, 9), indexing="ij")
         su, sv = self.map.derivatives(gu, gv)
-        nu = max(2, int(np.ceil((u1 - u0) * np.linalg.norm(su, axis=-1).max() / self.mesh_step)) + 1)
-        nv = max(2, int(np.ceil((v1 - v0) * np.linalg.norm(sv, axis=-1).max() / self.mesh_step)) + 1)
+        # the metric where the part is (the corners of the parameter box may stretch far); the
+        # tessellation only seeds Newton, so a coarser patch there costs an iteration, not accuracy
+        lu, lv = (float(np.percentile(np.linalg.norm(a, axis=-1), 75)) for a in (su, sv))
+        nu = int(np.clip(np.ceil((u1 - u0) * lu / self.mesh_step), 2, 400)) + 1
+        nv = int(np.clip(np.ceil((v1 - v0) * lv / self.mesh_step), 2, 400)) + 1
         U, V = np.meshgrid(np.linspace(u0, u1, nu), np.linspace(v0, v1, nv), indexing="ij")
         uv = np.stack([U.ravel(), V.ravel()], axis=1)
         verts = self.map.point(U, V).reshape(-1, 3)

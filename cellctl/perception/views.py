@@ -437,10 +437,10 @@ def require_seen(report: SeenReport, params: ViewParams, proposals: Sequence[Vie
         what.append(f"{missing:.4f} m^2 of {report.part_area:.4f} m^2 seen only past {report.grazing_angle:.0f} deg "
                     f"incidence or not at all (more than perception.max_unseen_area {params.max_unseen_area:.4f} m^2)")
     if open_edge > params.max_open_edge:
-        what.append(f"the part may go on unseen past {open_edge:.2f} m of its outline")
+        what.append(f"{open_edge:.2f} m of its outline open (no view would have seen the part go on there)")
     hint = (f"take the {len(proposals)} proposed view(s)" if proposals else
             "no camera view within the workspace and reach sees it")
-    raise PlanError(f"the part is not seen well enough: {'; '.join(what)}: {report.describe()} ({hint})")
+    raise PlanError(f"the part is not seen well enough: {' and '.join(what)}; where: {report.describe()} ({hint})")
 
 
 def plan_views(surface, captures: Sequence[Capture], params: ViewParams, reach: CameraReach | None = None,

@@ -2,9 +2,9 @@
 
 The planner's own coverage, focus and off-part figures come from the surface model; a model that
 cannot follow the part (a height field over a leading edge) then vouches for itself. Here every
-tile's raster is laid over the fused measured cloud instead: each raster cell looks along the beam
-for the first measured point under it (the surface the laser would reach), and measures that
-point's distance from the tile's focal plane. A cell with no measured point under it rasters
+tile's raster is laid over the fused measured cloud instead: each raster cell takes the nearest
+measured point under it (unless one lies well before it along the beam: the laser reaches that
+first), and measures its distance from the tile's focal plane. A cell with no measured point under it rasters
 where nothing was measured (off the part, through a hole). A measured point is covered when some
 tile's raster takes it within half the depth of field.
 """
@@ -30,7 +30,8 @@ class TileMeasure:
     measured: int  # ... with a measured point under them
     focus_error_p99: float  # metres from the focal plane, 99th percentile of the measured cells
     focus_error_max: float
-    out_of_focus: float  # share of the measured cells beyond half the depth of field
+    out_of_focus: float  # share of the measured cells beyond half the depth of field (more than noise allows)
+    focus_excess_p99: float = 0.0  # 99th percentile of the distance less what the points' noise allows
 
     @property
     def unmeasured(self) -> float:
@@ -39,8 +40,10 @@ class TileMeasure:
 
 @dataclass(frozen=True)
 class MeasuredFigures:
-    coverage: float  # share of the measured part (by area) that some tile ablates in focus
+    coverage: float  # share of the measured part (by area) that some tile ablates in focus (noise allowed for)
     out_of_focus_fraction: float  # share of the rastered, measured area beyond half the depth of field
+    # (by more than 2.5 standard deviations of the points' own noise: a surface at the edge of the
+    # depth of field is not out of focus for the noise on its measurement)
     worst_focus_error_m: float  # the largest tile's 99th percentile distance from its focal plane
     worst_focus_error_max_m: float  # the same, the single worst measured cell (noise included)
     off_part_fraction: float  # share of the rastered area over which nothing was measured
@@ -66,11 +69,12 @@ def _clip_region(t: Tile):
 
 
 def measured_figures(tiles: Sequence[Tile], cloud: MeasuredCloud, focal_length: float, depth_of_field: float,
-                     raster: float = 0.002) -> MeasuredFigures:
+                     raster: float = 0.002, noise_factor: float = 2.5, occluder_gap: float = 0.003) -> MeasuredFigures:
     """Figures of ``tiles`` (one pass) against ``cloud``: see the module's docstring."""
     tiles = [t for t in tiles if t.pass_ == 1] or list(tiles)
     half_dof = depth_of_field / 2
     pts, foot, area = cloud.points, cloud.footprint, cloud.area
+    noise_allow = noise_factor * cloud.point_noise()  # a point is out of focus by more than its noise
     tree = cKDTree(pts)
     covered = np.zeros(len(pts), dtype=bool)
     per_tile: list[TileMeasure] = []
@@ -96,27 +100,41 @@ def measured_figures(tiles: Sequence[Tile], cloud: MeasuredCloud, focal_length: 
         reach = 0.75 * foot[near] + raster / 2
         close = (np.abs(x) <= half + reach) & (np.abs(y) <= half + reach)
         near, x, y, z, reach = near[close], x[close], y[close], z[close], reach[close]
-        # each raster cell: the measured points whose footprint it falls in, the first along the beam
+        # each raster cell: the nearest measured point whose footprint it falls in, unless another
+        # lies well before it along the beam (then that one is what the laser reaches first)
         first = np.full(gx.size, np.inf)
+        allow = np.zeros(gx.size)
         if near.size:
             pairs = cKDTree(np.stack([gx, gy], axis=1)).sparse_distance_matrix(
                 cKDTree(np.stack([x, y], axis=1)), float(reach.max()), output_type="ndarray")
             keep = pairs["v"] <= reach[pairs["j"]]
-            np.minimum.at(first, pairs["i"][keep], z[pairs["j"][keep]])
+            i, j, v = pairs["i"][keep], pairs["j"][keep], pairs["v"][keep]
+            order = np.lexsort((v, i))
+            i, j = i[order], j[order]
+            lead = np.r_[True, i[1:] != i[:-1]]
+            first[i[lead]] = z[j[lead]]
+            allow[i[lead]] = noise_allow[near[j[lead]]]
+            ahead = np.full(gx.size, np.inf)
+            np.minimum.at(ahead, i, z[j])
+            occluded = ahead < first - occluder_gap
+            first[occluded] = ahead[occluded]
         got = np.isfinite(first)
         err = np.abs(first[got])
-        n_oof = int((err > half_dof + 1e-6).sum())
+        n_oof = int((err > half_dof + allow[got] + 1e-6).sum())
+        excess = err - allow[got]  # beyond what the points' own noise explains
         per_tile.append(TileMeasure(t.id, int(gx.size), int(got.sum()),
                                     float(np.percentile(err, 99)) if err.size else 0.0,
-                                    float(err.max()) if err.size else 0.0, n_oof / err.size if err.size else 0.0))
+                                    float(err.max()) if err.size else 0.0, n_oof / err.size if err.size else 0.0,
+                                    float(np.percentile(excess, 99)) if err.size else 0.0))
         total_cells += gx.size
         measured_cells += int(got.sum())
         oof_cells += n_oof
         # the measured points this tile takes in focus (in its square and clip, the first surface there)
-        sq = (np.abs(x) <= half) & (np.abs(y) <= half) & (np.abs(z) <= half_dof + 1e-6)
+        sq = (np.abs(x) <= half) & (np.abs(y) <= half) & (np.abs(z) <= half_dof + noise_allow[near] + 1e-6)
         if region is not None and sq.any():
             sel = np.flatnonzero(sq)
-            sq[sel] = shapely.contains_xy(region, x[sel], y[sel]) | shapely.intersects_xy(region.boundary, x[sel], y[sel])
+            sq[sel] = (shapely.contains_xy(region, x[sel], y[sel])
+                       | shapely.intersects_xy(region.boundary, x[sel], y[sel]))
         covered[near[sq]] = True
     worst = max(per_tile, key=lambda m: m.focus_error_p99, default=None)
     return MeasuredFigures(
@@ -125,7 +143,7 @@ def measured_figures(tiles: Sequence[Tile], cloud: MeasuredCloud, focal_length: 
         worst_focus_error_m=worst.focus_error_p99 if worst else 0.0,
         worst_focus_error_max_m=max((m.focus_error_max for m in per_tile), default=0.0),
         off_part_fraction=1.0 - measured_cells / total_cells if total_cells else 0.0,
-        tiles_out_of_focus=tuple(m.id for m in per_tile if m.focus_error_p99 > half_dof),
+        tiles_out_of_focus=tuple(m.id for m in per_tile if m.focus_excess_p99 > half_dof),
         tiles=tuple(per_tile),
     )
 

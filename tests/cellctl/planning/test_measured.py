@@ -2,7 +2,6 @@
 
 from dataclasses import replace
 
-import numpy as np
 import pytest
 from shapely.geometry import box
 
@@ -39,18 +38,19 @@ def test_a_good_plan_measures_as_planned(cfg, coupon):
     assert m["measured_tiles_out_of_focus"] == []
 
 
-def test_a_model_off_by_3_mm_is_caught_by_the_data(cfg, coupon):
-    """Planned on a model 3 mm proud of the real part, the plan's own figures say all is in
-    focus; the measured points say every tile misses its depth of field."""
+def test_a_model_off_by_4_mm_is_caught_by_the_data(cfg, coupon):
+    """Planned on a model 4 mm proud of the real part, the plan's own figures say all is in
+    focus; the measured points say every tile misses its depth of field (by more than their
+    noise allows)."""
     scene, surface = coupon
     T = scene.T_base_part.copy()
-    T[:3, 3] += 0.003 * T[:3, 2]
+    T[:3, 3] += 0.004 * T[:3, 2]
     wrong = scene.with_pose(T).surface_model()
     plan = plan_surface(wrong, PlanParams.from_config(cfg))
     assert plan.metrics["worst_focus_error_m"] < plan.depth_of_field / 2 and plan.metrics["coverage"] > 0.99
     f = measured_figures(plan.tiles, surface.cloud, plan.focal_length, plan.depth_of_field)
     assert f.out_of_focus_fraction > 0.9 and f.coverage < 0.1
-    assert f.worst_focus_error_m > 0.0025
+    assert f.worst_focus_error_m > 0.0035
     assert len(f.tiles_out_of_focus) == len(plan.tiles)
 
 
@@ -75,4 +75,4 @@ def test_measured_figures_on_a_wrapped_part(cfg):
     assert f.coverage == pytest.approx(truth.coverage, abs=0.01)
     worst = max(f.tiles, key=lambda m: m.focus_error_p99)
     assert f.worst_focus_error_m == worst.focus_error_p99
-    assert set(f.tiles_out_of_focus) == {m.id for m in f.tiles if m.focus_error_p99 > plan.depth_of_field / 2}
+    assert set(f.tiles_out_of_focus) == {m.id for m in f.tiles if m.focus_excess_p99 > plan.depth_of_field / 2}
