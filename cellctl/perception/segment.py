@@ -155,7 +155,8 @@ def _background_plane(P: np.ndarray, valid: np.ndarray, prompt: tuple[int, int],
     best, best_inl = None, 0
     for _ in range(150):
         a, bb, c = pts[rng.choice(len(pts), 3, replace=False)]
-        n = np.cross(bb - a, c - a)
+        e, f = bb - a, c - a  # their cross product, written out (np.cross costs more than the test)
+        n = np.array([e[1] * f[2] - e[2] * f[1], e[2] * f[0] - e[0] * f[2], e[0] * f[1] - e[1] * f[0]], dtype=e.dtype)
         nn = np.linalg.norm(n)
         if nn < 1e-9:
             continue
@@ -259,11 +260,39 @@ def _touching_sides(comp: np.ndarray) -> int:
 
 def _links(z: np.ndarray, valid: np.ndarray, noise: float, depth_jump: float) -> tuple[np.ndarray, np.ndarray]:
     """Which neighbours (along u, along v) are depth-continuous: no jump bigger than the edge step
-    and than the noise allows; the step allowed grows with distance, as depth noise does."""
+    and than the noise allows; the step allowed grows with distance, as depth noise does. A flank
+    seen at 70 degrees or more steps by more than that between every two pixels, but evenly: a
+    step that matches the steps on both sides of it (within the same allowance) is a slope, not an
+    edge. (One side is not enough: a background seen at grazing incidence behind the part's rim
+    steps as steeply as the jump onto it.)"""
     jump = max(depth_jump, 8.0 * noise)
-    link_u = valid[:, 1:] & valid[:, :-1] & (np.abs(np.diff(z, axis=1)) < jump * np.maximum(1.0, z[:, 1:] / 0.5))
-    link_v = valid[1:] & valid[:-1] & (np.abs(np.diff(z, axis=0)) < jump * np.maximum(1.0, z[1:] / 0.5))
+    link_u = valid[:, 1:] & valid[:, :-1] & _continuous(np.diff(z, axis=1), jump * np.maximum(1.0, z[:, 1:] / 0.5),
+                                                        valid[:, 1:] & valid[:, :-1], axis=1)
+    link_v = valid[1:] & valid[:-1] & _continuous(np.diff(z, axis=0), jump * np.maximum(1.0, z[1:] / 0.5),
+                                                  valid[1:] & valid[:-1], axis=0)
     return link_u, link_v
+
+
+def _continuous(d: np.ndarray, allowed: np.ndarray, pair: np.ndarray, axis: int) -> np.ndarray:
+    """|d| within ``allowed``, or d within ``allowed`` of the valid steps on both sides along ``axis``."""
+    ok = np.abs(d) < allowed
+    steep = ~ok & pair
+    if not steep.any():
+        return ok
+    idx = np.nonzero(steep)  # few: edges and steep flanks only
+    i = idx[axis]
+    n = d.shape[axis]
+    worst = np.zeros(len(i))
+    for off in (-1, 1):
+        j = i + off
+        inside = (j >= 0) & (j < n)
+        jj = np.clip(j, 0, n - 1)
+        other = tuple(jj if k == axis else idx[k] for k in range(2))
+        good = inside & pair[other]
+        worst = np.where(good, np.maximum(worst, np.abs(d[idx] - d[other])), np.inf)
+    out = ok.copy()
+    out[idx] = worst < allowed[idx]
+    return out
 
 
 def _grow_back(comp: np.ndarray, link_u: np.ndarray, link_v: np.ndarray, allowed: np.ndarray, steps: int) -> np.ndarray:
