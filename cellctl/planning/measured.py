@@ -104,11 +104,13 @@ def measured_figures(tiles: Sequence[Tile], cloud: MeasuredCloud, focal_length: 
         # lies well before it along the beam (then that one is what the laser reaches first)
         first = np.full(gx.size, np.inf)
         allow = np.zeros(gx.size)
+        i = np.zeros(0, dtype=np.int64)
         if near.size:
             pairs = cKDTree(np.stack([gx, gy], axis=1)).sparse_distance_matrix(
                 cKDTree(np.stack([x, y], axis=1)), float(reach.max()), output_type="ndarray")
             keep = pairs["v"] <= reach[pairs["j"]]
             i, j, v = pairs["i"][keep], pairs["j"][keep], pairs["v"][keep]
+        if i.size:  # some raster cell has a measured point under it
             order = np.lexsort((v, i))
             i, j = i[order], j[order]
             lead = np.r_[True, i[1:] != i[:-1]]
