@@ -90,3 +90,21 @@ def test_view_that_does_not_register_is_an_error_naming_it(capture_of):
     far = c0 + np.array([0.5, 0.0, 0.0])
     with pytest.raises(CaptureError, match=r"views/1: view does not register .*ICP fitness 0.00"):
         cloud.register_views([c0, far], 0.01, 0.5, ["views/0", "views/1"])
+
+
+def test_grid_normals_and_footprints(capture_of):
+    """Each block's normal (from the plane of the blocks around it) points out of the part, toward
+    its camera, along the true normal; its footprint stretches with the incidence."""
+    from cellctl.perception.segment import segment
+
+    scene, cap = capture_of("steep_bend", 640, 480)
+    bc = cloud.block_cloud_full(cap, segment(cap).mask, 0.002)
+    assert len(bc.points) == len(bc.normals) == len(bc.footprint) == len(bc.area)
+    p = cloud.to_base(cap, bc.points)
+    n = bc.normals @ cap.T_base_camera[:3, :3].T
+    ang = np.degrees(np.arccos(np.clip(np.sum(n * scene.normal_at_base(p), axis=1), -1.0, 1.0)))
+    assert np.percentile(ang, 90) < 3.0
+    x = scene.to_part(p)[:, 0]
+    flat, flange = bc.footprint[x < -0.06], bc.footprint[x > 0.06]  # flange at 50 degrees
+    assert np.median(flange) > 1.3 * np.median(flat)
+    assert 0.0001 < bc.noise < 0.001
