@@ -49,6 +49,7 @@ class Score:
     ablated_twice_fraction: float = 0.0  # share of the part ablated in focus by two tiles or more
     exposures_mean: float = 0.0  # in-focus exposures per ablated point of the part, on average
     rasters_per_part_area: float = 0.0  # rastered area / part area: 1.0 is every point once
+    worst_focus_error_m: float = 0.0  # the farthest the true part lies from a tile's focal plane where it rasters
 
     def row(self) -> dict:
         return {k: (round(v, 5) if isinstance(v, float) else v) for k, v in self.__dict__.items()}
@@ -142,6 +143,7 @@ def score(plan: Plan, scene: Scene, spacing: float = 0.0015, raster: float = 0.0
     pair_s, pair_d = [], []
     area_angles = []
     incidence = 0.0
+    worst_focus = 0.0
     for i, (t, T, c, idx) in enumerate(zip(tiles, frames, centres if tiles else [], lists)):
         X, Y, Z = T[:3, 0], T[:3, 1], T[:3, 2]
         half = t.size / 2
@@ -193,6 +195,7 @@ def score(plan: Plan, scene: Scene, spacing: float = 0.0015, raster: float = 0.0
         if zones is not None:
             violation += float(shapely.contains_xy(zones, hit[:, 0], hit[:, 1]).sum()) * cell
         if on.any():
+            worst_focus = max(worst_focus, float(np.abs(tt[on]).max()))
             # mean true normal of the rastered part area: each raster cell stands for cell / cos of
             # the surface it meets
             n = n_hit[on]
@@ -242,4 +245,5 @@ def score(plan: Plan, scene: Scene, spacing: float = 0.0015, raster: float = 0.0
         ablated_twice_fraction=float(w[exposures > 1].sum() / part_area),
         exposures_mean=float((w * exposures).sum() / max(w[exposures > 0].sum(), 1e-12)),
         rasters_per_part_area=ablated / part_area if part_area else 0.0,
+        worst_focus_error_m=worst_focus,
     )

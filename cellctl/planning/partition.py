@@ -100,8 +100,12 @@ def build_grid(surface: Surface, domain, size: float, s_dir: np.ndarray, t_dir: 
     A = np.arange(minx - size, maxx + size + h, h)
     B = np.arange(miny - size, maxy + size + h, h)
     AA, BB = np.meshgrid(A, B, indexing="ij")
-    W = surface.field.height(AA * s_dir[0] + BB * t_dir[0], AA * s_dir[1] + BB * t_dir[1])
-    T = np.concatenate([np.zeros((len(A), 1)), np.cumsum(np.sqrt(h * h + np.diff(W, axis=1) ** 2), axis=1)], axis=1)
+    UU, VV = AA * s_dir[0] + BB * t_dir[0], AA * s_dir[1] + BB * t_dir[1]
+    if surface.is_height_field:
+        steps = np.sqrt(h * h + np.diff(surface.field.height(UU, VV), axis=1) ** 2)
+    else:  # a sheet that may wrap round: arc length up each column on the surface itself
+        steps = np.linalg.norm(np.diff(surface.point(UU, VV), axis=1), axis=2)
+    T = np.concatenate([np.zeros((len(A), 1)), np.cumsum(steps, axis=1)], axis=1)
     tq = np.arange(0.0, float(T[:, -1].max()) + 2 * h, h)
     Binv = np.empty((len(A), len(tq)))
     for i in range(len(A)):  # one row per column of the table: a few hundred short interpolations
@@ -414,8 +418,14 @@ def fit_regions(surface: Surface, region_uv: np.ndarray, s_dir: np.ndarray, nomi
 
     uu = np.concatenate([xy[:, 0], mid[:, 0], gu, cu])
     vv = np.concatenate([xy[:, 1], mid[:, 1], gv, cv])
-    ww = surface.field.height(uu, vv)
     nv, nm, ng = len(xy), len(mid), len(gu)
+    ptile = np.concatenate([vert_tile, seg_tile, gtile, np.arange(N)])
+    if not surface.is_height_field:
+        n, x, y, c, h, px, py = _sheet_frames(surface, uu, vv, nv, nm, ng, i0, i1, seg_tile, vert_tile, ptile,
+                                              cu, cv, s_dir, N)
+        return _finish(surface, n, x, y, c, h, px, py, ptile, vert_tile, parts, part_tile, nominal, max_field,
+                       on_part, np.stack([cu, cv], axis=1))
+    ww = surface.field.height(uu, vv)
     w_v, w_m, w_c = ww[:nv], ww[nv:nv + nm], ww[nv + nm + ng:]
     wbar = (w_v[i0] + 4 * w_m + w_v[i1]) / 6  # Simpson along each straight (u, v) segment
     Iu = np.bincount(seg_tile, wbar * (v1 - v0), N)  # closed integral of w dv = area integral of dw/du
@@ -432,7 +442,6 @@ def fit_regions(surface: Surface, region_uv: np.ndarray, s_dir: np.ndarray, nomi
 
     # heights along each tile's beam, and the boundary in tile coordinates, all in the local frame:
     # (q - c_local) . (R^T v) = (R q + o - c) . v
-    ptile = np.concatenate([vert_tile, seg_tile, gtile, np.arange(N)])
     c_loc = np.stack([cu, cv, w_c], axis=1)
     dq = [q - c_loc[ptile, k] for k, q in enumerate((uu, vv, ww))]
 
@@ -442,10 +451,47 @@ def fit_regions(surface: Surface, region_uv: np.ndarray, s_dir: np.ndarray, nomi
         return dq[0][sl] * vl[rows, 0] + dq[1][sl] * vl[rows, 1] + dq[2][sl] * vl[rows, 2]
 
     h = along(n, ptile)
-    lo, hi = _group_min(h, ptile, N), -_group_min(-h, ptile, N)
     # the region in tile coordinates: its boundary projected along the beam
     px = along(x, vert_tile, nv)
     py = along(y, vert_tile, nv)
+    return _finish(surface, n, x, y, c, h, px, py, ptile, vert_tile, parts, part_tile, nominal, max_field, on_part,
+                   np.stack([cu, cv], axis=1))
+
+
+def _sheet_frames(surface: Surface, uu, vv, nv: int, nm: int, ng: int, i0, i1, seg_tile, vert_tile, ptile, cu, cv,
+                  s_dir: np.ndarray, N: int):
+    """``fit_regions`` on a surface that need not be a height field (a sheet that wraps round):
+    the same frames from the surface's points in the base frame. The mean normal is the region's
+    vector area, from its boundary alone (Stokes: the integral of n dA over a patch is half the
+    closed integral of p x dp round its edge, whatever the surface does inside), each boundary
+    segment taken as the parabola through its ends and its midpoint on the surface."""
+    P = surface.point(uu, vv)
+    c = P[nv + nm + ng:]  # the surface under each region's (u, v) centroid
+    p0, pm, p1 = P[i0] - c[seg_tile], P[nv:nv + nm] - c[seg_tile], P[i1] - c[seg_tile]
+    b = 4 * pm - 3 * p0 - p1
+    q = 2 * p0 + 2 * p1 - 4 * pm  # p(s) = p0 + b s + q s^2 on s in [0, 1]
+    seg = np.cross(p0, b) + np.cross(p0, q) + np.cross(b, q) / 3  # integral of p x p' ds
+    area = np.stack([np.bincount(seg_tile, seg[:, k], N) for k in range(3)], axis=1) / 2
+    n = area / np.maximum(np.linalg.norm(area, axis=1, keepdims=True), 1e-30)
+    # x along the rows' direction in the tangent plane at the centroid, then square to the beam
+    su, sv = surface.tangents(cu, cv)
+    x = su * s_dir[0] + sv * s_dir[1]
+    x -= np.sum(x * n, axis=1, keepdims=True) * n
+    x /= np.maximum(np.linalg.norm(x, axis=1, keepdims=True), 1e-30)
+    y = np.cross(-n, x)
+    dq = P - c[ptile]
+    h = np.einsum("ij,ij->i", dq, n[ptile])
+    dv = dq[:nv]
+    px = np.einsum("ij,ij->i", dv, x[vert_tile])
+    py = np.einsum("ij,ij->i", dv, y[vert_tile])
+    return n, x, y, c, h, px, py
+
+
+def _finish(surface: Surface, n, x, y, c, h, px, py, ptile, vert_tile, parts, part_tile, nominal, max_field, on_part,
+            centroid_uv) -> RegionFit:
+    """The tiles from their frames: square, focal plane, waypoint and raster polygon."""
+    N = len(n)
+    lo, hi = _group_min(h, ptile, N), -_group_min(-h, ptile, N)
     bx0, by0 = _group_min(px, vert_tile, N), _group_min(py, vert_tile, N)
     bx1, by1 = -_group_min(-px, vert_tile, N), -_group_min(-py, vert_tile, N)
     cx, cy = (bx0 + bx1) / 2, (by0 + by1) / 2
@@ -488,4 +534,4 @@ def fit_regions(surface: Surface, region_uv: np.ndarray, s_dir: np.ndarray, nomi
         half = size[too_big] / 2
         raster[too_big] = shapely.intersection(raster[too_big], shapely.box(-half, -half, half, half))
     return RegionFit(n=n, x=x, y=y, waypoint=waypoint, focus_offset=focus_offset, spread=hi - lo, size=size,
-                     raster=raster, raster_area=shapely.area(raster), centroid_uv=np.stack([cu, cv], axis=1))
+                     raster=raster, raster_area=shapely.area(raster), centroid_uv=centroid_uv)
