@@ -182,20 +182,26 @@ def keepouts(cfg, quick: bool, overlap: float) -> None:
 CURVED = ["leading_edge", "leading_edge_r90", "fairing", "half_cylinder"]
 
 
-def curved(cfg, quick: bool) -> None:
+def curved(cfg, quick: bool, overlap: float) -> None:
     """Deeply curved parts (#18): scanned with the scene's views plus the views the seen report
-    proposes (as the supervisor takes them), planned with today's tiling, scored against the truth,
-    beside the plan's own figures and its figures against the measured points."""
+    proposes (as the supervisor takes them), planned with today's tiling (legacy) and exact
+    exposure, beside the reference design's plan from the first capture; each scored against the
+    truth, beside the plan's own figures and its figures against the measured points."""
+    from benches.reference import reference_plan
     from cellctl.perception.views import ViewParams, plan_views
     from cellctl.planning.measured import measured_figures
     from fakes.scenes import SHEET_VIEWS, intrinsics_for
 
-    params = PlanParams.from_config(cfg)
-    vp = ViewParams(**{**ViewParams.from_config(cfg).__dict__, "workspace_min": None, "workspace_max": None})
-    print("\n== deeply curved parts: truth | the plan's own figures | against the measured points ==")
-    print(f"{'scene':16s} {'views':>5s} {'tiles':>5s} {'cover %':>8s} {'off part %':>10s} {'out of DOF %':>12s} "
-          f"{'beam/ablated deg':>16s} {'twice %':>7s} | {'cover %':>7s} {'focus mm':>8s} | {'cover %':>7s} "
-          f"{'focus p99 mm':>12s} {'off %':>6s} {'tiles oof':>9s}")
+    base = replace(PlanParams.from_config(cfg), overlap=overlap)
+    vp = replace(ViewParams.from_config(cfg), workspace_min=None, workspace_max=None)
+    print(f"\n== deeply curved parts (1024 x 768 captures, 0.5 mm depth noise; tile {base.tile_size * 1000:g} mm, "
+          f"overlap {overlap * 1000:g} mm, DOF {base.depth_of_field * 1000:g} mm): truth | the plan's own figures | "
+          "against the measured points ==")
+    print("goals: cover >= 99.5, off <= 3, DOF 0, beam <= 1 deg; own cover within 0.5 % and worst focus within "
+          "0.3 mm of the truth's; reference = the reference design's plan from the first capture")
+    print(f"{'scene':17s} {'views':>5s} {'method':9s} {'tiles':>5s} {'cover%':>7s} {'off%':>6s} {'DOF%':>5s} "
+          f"{'beam':>5s} {'beam95':>6s} {'inc':>5s} {'r/part':>6s} {'excess%':>7s} {'focus':>5s} | {'cover%':>7s} "
+          f"{'focus':>5s} | {'cover%':>7s} {'p99':>5s} {'off%':>5s} {'oof':>3s}")
     for name in CURVED[:2] if quick else CURVED:
         scene = make_scene(name)
         n = SHEET_VIEWS.get(name, 1)
@@ -211,15 +217,26 @@ def curved(cfg, quick: bool) -> None:
                 break
             caps += [render(scene, p.T_base_camera, intrinsics_for(1024, 768), seed=10 * rnd + k + 5)
                      for k, p in enumerate(vplan.proposals)]
-        plan = plan_surface(r.surface, params)
-        s = score(plan, scene)
-        mf = measured_figures(plan.tiles, r.surface.cloud, plan.focal_length, plan.depth_of_field)
-        m = plan.metrics
-        oof = s.out_of_focus_area / s.ablated_area * 100 if s.ablated_area else 0.0
-        print(f"{name:16s} {len(caps):5d} {s.tiles:5d} {s.coverage * 100:8.2f} {s.off_part_fraction * 100:10.2f} "
-              f"{oof:12.2f} {s.beam_vs_ablated_max_deg:16.2f} {s.ablated_twice_fraction * 100:7.1f} | "
-              f"{m['coverage'] * 100:7.2f} {m['worst_focus_error_m'] * 1000:8.2f} | {mf.coverage * 100:7.2f} "
-              f"{mf.worst_focus_error_m * 1000:12.2f} {mf.off_part_fraction * 100:6.2f} {len(mf.tiles_out_of_focus):9d}")
+        plans = [("reference", reference_plan(caps[0], base.tile_size, overlap, base.focal_length,
+                                              base.depth_of_field))]
+        plans += [(label, plan_surface(r.surface, replace(base, exposure=label))) for label in ("legacy", "exact")]
+        for label, plan in plans:
+            s = score(plan, scene)
+            m = plan.metrics
+            oof = s.out_of_focus_area / s.ablated_area * 100 if s.ablated_area else 0.0
+            excess = s.double_excess_area / s.part_area * 100
+            own = (f"{m['coverage'] * 100:7.2f} {m['worst_focus_error_m'] * 1000:5.2f}" if "coverage" in m
+                   else f"{'-':>7s} {'-':>5s}")
+            if label == "reference":
+                meas = f"{'-':>7s} {'-':>5s} {'-':>5s} {'-':>3s}"
+            else:
+                mf = measured_figures(plan.tiles, r.surface.cloud, plan.focal_length, plan.depth_of_field)
+                meas = (f"{mf.coverage * 100:7.2f} {mf.worst_focus_error_m * 1000:5.2f} {mf.off_part_fraction * 100:5.2f} "
+                        f"{len(mf.tiles_out_of_focus):3d}")
+            print(f"{name:17s} {len(caps):5d} {label:9s} {s.tiles:5d} {s.coverage * 100:7.2f} "
+                  f"{s.off_part_fraction * 100:6.2f} {oof:5.2f} {s.beam_vs_area_max_deg:5.2f} "
+                  f"{s.beam_vs_area_p95_deg:6.2f} {s.incidence_max_deg:5.1f} {s.rastered_per_part:6.3f} {excess:7.2f} "
+                  f"{s.worst_focus_error_m * 1000:5.2f} | {own} | {meas}")
 
 
 def panel(width: float, height: float) -> Surface:
@@ -281,7 +298,7 @@ def main() -> None:
         quality(cfg, args.quick, args.overlap, not args.no_extra)
         keepouts(cfg, args.quick, args.overlap)
     if not args.no_curved:
-        curved(cfg, args.quick)
+        curved(cfg, args.quick, args.overlap)
     if not args.no_timing:
         timing(cfg, args.quick, args.overlap, args.repeat)
 

@@ -50,6 +50,7 @@ class Score:
     exposures_mean: float = 0.0  # in-focus exposures per ablated point of the part, on average
     rasters_per_part_area: float = 0.0  # rastered area / part area: 1.0 is every point once
     worst_focus_error_m: float = 0.0  # the farthest the true part lies from a tile's focal plane where it rasters
+    worst_beam_tile: str = ""  # the tile whose beam is farthest from the mean true normal of what it rasters
 
     def row(self) -> dict:
         return {k: (round(v, 5) if isinstance(v, float) else v) for k, v in self.__dict__.items()}
@@ -142,6 +143,7 @@ def score(plan: Plan, scene: Scene, spacing: float = 0.0015, raster: float = 0.0
     ablated = off = oof = violation = 0.0
     pair_s, pair_d = [], []
     area_angles = []
+    area_ids = []
     incidence = 0.0
     worst_focus = 0.0
     for i, (t, T, c, idx) in enumerate(zip(tiles, frames, centres if tiles else [], lists)):
@@ -206,6 +208,7 @@ def score(plan: Plan, scene: Scene, spacing: float = 0.0015, raster: float = 0.0
             mean = (n / cosv[:, None]).sum(axis=0)
             mean /= np.linalg.norm(mean)
             area_angles.append(float(np.degrees(np.arccos(np.clip(-(mean @ Z), -1.0, 1.0)))))
+            area_ids.append(t.id)
     if tiles:
         wp = np.array([t.waypoint for t in tiles])
         n_true = scene.normal_at_base(wp)
@@ -246,4 +249,5 @@ def score(plan: Plan, scene: Scene, spacing: float = 0.0015, raster: float = 0.0
         exposures_mean=float((w * exposures).sum() / max(w[exposures > 0].sum(), 1e-12)),
         rasters_per_part_area=ablated / part_area if part_area else 0.0,
         worst_focus_error_m=worst_focus,
+        worst_beam_tile=area_ids[int(np.argmax(aa))] if area_ids else "",
     )

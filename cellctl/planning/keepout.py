@@ -189,6 +189,8 @@ def _densify(ring: np.ndarray, step: float) -> np.ndarray:
 
 def project_to_surface(surface, p_base: np.ndarray, iterations: int = 10) -> np.ndarray:
     """(u, v) of the surface point nearest to each base-frame point (Gauss-Newton on the model)."""
+    if not getattr(surface, "is_height_field", True):  # a sheet finds its own foot points
+        return np.asarray(surface.project(np.asarray(p_base, dtype=float)))[:, :2].copy()
     local = surface.to_local(np.asarray(p_base, dtype=float))
     u, v = local[:, 0].copy(), local[:, 1].copy()
     for _ in range(iterations):
