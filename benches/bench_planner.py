@@ -1,8 +1,9 @@
 """Planner benchmark: plan quality on synthetic scenes against the true geometry, today's tiling
 (``plan.exposure = "legacy"``) side by side with exact exposure on the same surface models, keep-out
-zones scored ray by ray, and planning time as the tile count grows.
+zones scored ray by ray, deeply curved parts scanned with proposed views (against the truth and
+against the measured points), and planning time as the tile count grows.
 
-    .venv/bin/python benches/bench_planner.py [--quick] [--overlap 0.003] [--no-timing] [--no-quality]
+    .venv/bin/python benches/bench_planner.py [--quick] [--overlap 0.003] [--no-timing] [--no-quality] [--no-curved]
 
 Columns: cover = true part area ablated in focus; off = rastered area that misses the part;
 DOF = rastered part area out of focus; beam = worst angle between a tile's beam and the mean
@@ -178,6 +179,66 @@ def keepouts(cfg, quick: bool, overlap: float) -> None:
                   f"{s.coverage_outside_keepouts * 100:12.2f}")
 
 
+CURVED = ["leading_edge", "leading_edge_r90", "fairing", "half_cylinder"]
+
+
+def curved(cfg, quick: bool, overlap: float) -> None:
+    """Deeply curved parts (#18): scanned with the scene's views plus the views the seen report
+    proposes (as the supervisor takes them), planned with today's tiling (legacy) and exact
+    exposure, beside the reference design's plan from the first capture; each scored against the
+    truth, beside the plan's own figures and its figures against the measured points."""
+    from benches.reference import reference_plan
+    from cellctl.perception.views import ViewParams, plan_views
+    from cellctl.planning.measured import measured_figures
+    from fakes.scenes import SHEET_VIEWS, intrinsics_for
+
+    base = replace(PlanParams.from_config(cfg), overlap=overlap)
+    vp = replace(ViewParams.from_config(cfg), workspace_min=None, workspace_max=None)
+    print(f"\n== deeply curved parts (1024 x 768 captures, 0.5 mm depth noise; tile {base.tile_size * 1000:g} mm, "
+          f"overlap {overlap * 1000:g} mm, DOF {base.depth_of_field * 1000:g} mm): truth | the plan's own figures | "
+          "against the measured points ==")
+    print("goals: cover >= 99.5, off <= 3, DOF 0, beam <= 1 deg; own cover within 0.5 % and worst focus within "
+          "0.3 mm of the truth's; reference = the reference design's plan from the first capture")
+    print(f"{'scene':17s} {'views':>5s} {'method':9s} {'tiles':>5s} {'cover%':>7s} {'off%':>6s} {'DOF%':>5s} "
+          f"{'beam':>5s} {'beam95':>6s} {'inc':>5s} {'r/part':>6s} {'excess%':>7s} {'focus':>5s} | {'cover%':>7s} "
+          f"{'focus':>5s} | {'cover%':>7s} {'p99':>5s} {'off%':>5s} {'oof':>3s}")
+    for name in CURVED[:2] if quick else CURVED:
+        scene = make_scene(name)
+        n = SHEET_VIEWS.get(name, 1)
+        caps = [render(scene, geometry.look_at(e, t, [0, 0, 1]), seed=k) for k, (e, t) in enumerate(scene.views(n))]
+        for rnd in range(3):
+            r = perceive(caps, cfg.perception)
+            try:
+                vplan = plan_views(r.surface, [v.capture for v in r.views], vp)
+            except Exception as exc:
+                print(f"{name}: {exc}")
+                break
+            if not vplan.proposals:
+                break
+            caps += [render(scene, p.T_base_camera, intrinsics_for(1024, 768), seed=10 * rnd + k + 5)
+                     for k, p in enumerate(vplan.proposals)]
+        plans = [("reference", reference_plan(caps[0], base.tile_size, overlap, base.focal_length,
+                                              base.depth_of_field))]
+        plans += [(label, plan_surface(r.surface, replace(base, exposure=label))) for label in ("legacy", "exact")]
+        for label, plan in plans:
+            s = score(plan, scene)
+            m = plan.metrics
+            oof = s.out_of_focus_area / s.ablated_area * 100 if s.ablated_area else 0.0
+            excess = s.double_excess_area / s.part_area * 100
+            own = (f"{m['coverage'] * 100:7.2f} {m['worst_focus_error_m'] * 1000:5.2f}" if "coverage" in m
+                   else f"{'-':>7s} {'-':>5s}")
+            if label == "reference":
+                meas = f"{'-':>7s} {'-':>5s} {'-':>5s} {'-':>3s}"
+            else:
+                mf = measured_figures(plan.tiles, r.surface.cloud, plan.focal_length, plan.depth_of_field)
+                meas = (f"{mf.coverage * 100:7.2f} {mf.worst_focus_error_m * 1000:5.2f} {mf.off_part_fraction * 100:5.2f} "
+                        f"{len(mf.tiles_out_of_focus):3d}")
+            print(f"{name:17s} {len(caps):5d} {label:9s} {s.tiles:5d} {s.coverage * 100:7.2f} "
+                  f"{s.off_part_fraction * 100:6.2f} {oof:5.2f} {s.beam_vs_area_max_deg:5.2f} "
+                  f"{s.beam_vs_area_p95_deg:6.2f} {s.incidence_max_deg:5.1f} {s.rastered_per_part:6.3f} {excess:7.2f} "
+                  f"{s.worst_focus_error_m * 1000:5.2f} | {own} | {meas}")
+
+
 def panel(width: float, height: float) -> Surface:
     """A gently curved panel's exact surface model (radius 3 m, or its width for a larger one: a
     fuselage skin, not a half-pipe), for timing the planner alone."""
@@ -227,6 +288,7 @@ def main() -> None:
     ap.add_argument("--overlap", type=float, default=0.003, help="plan.overlap for every run (default 3 mm)")
     ap.add_argument("--no-quality", action="store_true")
     ap.add_argument("--no-timing", action="store_true")
+    ap.add_argument("--no-curved", action="store_true", help="skip the deeply curved parts (#18)")
     ap.add_argument("--no-extra", action="store_true", help="skip the docs/planning.md parts")
     ap.add_argument("--repeat", type=int, default=3, help="timing: best of this many runs (default 3)")
     args = ap.parse_args()
@@ -235,6 +297,8 @@ def main() -> None:
     if not args.no_quality:
         quality(cfg, args.quick, args.overlap, not args.no_extra)
         keepouts(cfg, args.quick, args.overlap)
+    if not args.no_curved:
+        curved(cfg, args.quick, args.overlap)
     if not args.no_timing:
         timing(cfg, args.quick, args.overlap, args.repeat)
 

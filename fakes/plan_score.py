@@ -18,7 +18,7 @@ from scipy.spatial import cKDTree
 
 from cellctl.core import geometry
 from cellctl.planning.plan import Plan
-from fakes.scenes import Scene
+from fakes.scenes import Scene, SheetScene
 
 
 @dataclass(frozen=True)
@@ -44,6 +44,13 @@ class Score:
     coverage_outside_keepouts: float = 0.0  # coverage of the part less the zones grown by their margin
     ablate_area: float = 0.0  # the part area to ablate: part less the grown zones
     incidence_max_deg: float = 0.0  # worst angle between a beam and the true normal where it ablates
+    # beam against the plain mean true normal of what each tile ablates (each raster ray one vote)
+    beam_vs_ablated_max_deg: float = 0.0
+    ablated_twice_fraction: float = 0.0  # share of the part ablated in focus by two tiles or more
+    exposures_mean: float = 0.0  # in-focus exposures per ablated point of the part, on average
+    rasters_per_part_area: float = 0.0  # rastered area / part area: 1.0 is every point once
+    worst_focus_error_m: float = 0.0  # the farthest the true part lies from a tile's focal plane where it rasters
+    worst_beam_tile: str = ""  # the tile whose beam is farthest from the mean true normal of what it rasters
 
     def row(self) -> dict:
         return {k: (round(v, 5) if isinstance(v, float) else v) for k, v in self.__dict__.items()}
@@ -53,8 +60,30 @@ class Score:
         return self.ablated_area / self.ablate_area if self.ablate_area else 0.0
 
 
-def _hit(scene: Scene, origin_base: np.ndarray, dir_base: np.ndarray, iterations: int = 12) -> tuple[np.ndarray, np.ndarray]:
-    """Rays (starting near the surface) against the true height field: (hit in part frame, t)."""
+def _hit(scene: Scene, origin_base: np.ndarray, dir_base: np.ndarray, iterations: int = 12,
+         back: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Rays (starting near the surface) against the true surface: (where they hit in the outline's
+    coordinates: the part frame's x-y, a sheet's (s, t); t along the ray; on the part; the true
+    normal there in the base frame). A sheet is hit first from ``back`` before the origin (where
+    the beam comes from); a height field at its crossing nearest the origin."""
+    if isinstance(scene, SheetScene):
+        Ti = geometry.invert(scene.T_base_part)
+        o = geometry.transform_points(Ti, origin_base - back * dir_base)
+        d = dir_base @ Ti[:3, :3].T
+        t, st = scene.caster.cast(o, d)
+        on = np.isfinite(t)
+        n = np.zeros((len(o), 3))
+        n[on] = scene.surface.normal(st[on, 0], st[on, 1]) @ scene.T_base_part[:3, :3].T
+        return np.where(on[:, None], st, np.inf), t - back, on, n
+    hit, t = _hit_height_field(scene, origin_base, dir_base, iterations)
+    on = shapely.contains_xy(scene.outline, hit[:, 0], hit[:, 1]) & np.isfinite(t)
+    n = scene.surface.normal(hit[:, 0], hit[:, 1]) @ scene.T_base_part[:3, :3].T
+    return hit[:, :2], t, on, n
+
+
+def _hit_height_field(scene: Scene, origin_base: np.ndarray, dir_base: np.ndarray,
+                      iterations: int = 12) -> tuple[np.ndarray, np.ndarray]:
+    """Rays against the true height field by Newton: (hit in the part frame, t)."""
     Ti = geometry.invert(scene.T_base_part)
     o = geometry.transform_points(Ti, origin_base)
     d = dir_base @ Ti[:3, :3].T
@@ -84,7 +113,8 @@ def _raster_region(t, half: float):
 
 def score(plan: Plan, scene: Scene, spacing: float = 0.0015, raster: float = 0.0015,
           keepouts: Sequence[shapely.Polygon] = (), keepout_margin: float = 0.0, band_tolerance: float = 0.0003) -> Score:
-    """``keepouts``: zones as polygons in the true part frame's x-y (as drawn, without margin).
+    """``keepouts``: zones as polygons in the true part frame's x-y (a sheet's (s, t)), as drawn,
+    without margin.
     Double exposure: a point rastered by several tiles lies in the configured overlap band when,
     of the tiles rastering it, all but the one it lies deepest in have an edge within overlap / 2
     of it (edges along the part's outline or a keep-out zone do not count: they are no shared
@@ -100,6 +130,9 @@ def score(plan: Plan, scene: Scene, spacing: float = 0.0015, raster: float = 0.0
     near_zone = None if zones is None else zones.buffer(keepout_margin + 0.001)
     cov = np.zeros(len(p_true), dtype=bool)
     cov_any = np.zeros(len(p_true), dtype=bool)
+    exposures = np.zeros(len(p_true), dtype=np.int32)
+    tile_beam = []
+    back = f if isinstance(scene, SheetScene) else 0.0  # a sheet's beam comes from the head
     frames = [t.T_base_tool() for t in tiles]
     if tiles:
         centres = np.array([T[:3, 3] + f * T[:3, 2] for T in frames])
@@ -110,7 +143,9 @@ def score(plan: Plan, scene: Scene, spacing: float = 0.0015, raster: float = 0.0
     ablated = off = oof = violation = 0.0
     pair_s, pair_d = [], []
     area_angles = []
+    area_ids = []
     incidence = 0.0
+    worst_focus = 0.0
     for i, (t, T, c, idx) in enumerate(zip(tiles, frames, centres if tiles else [], lists)):
         X, Y, Z = T[:3, 0], T[:3, 1], T[:3, 2]
         half = t.size / 2
@@ -120,8 +155,8 @@ def score(plan: Plan, scene: Scene, spacing: float = 0.0015, raster: float = 0.0
                           shapely.get_rings(shapely.get_parts(region))]) if not region.is_empty else np.zeros((0, 2))
         if len(edge):
             eo = c + np.outer(edge[:, 0], X) + np.outer(edge[:, 1], Y)
-            eh, _ = _hit(scene, eo, np.broadcast_to(Z, eo.shape).copy())
-            shared = shapely.contains_xy(inner_outline, eh[:, 0], eh[:, 1])
+            eh, _, eon, _ = _hit(scene, eo, np.broadcast_to(Z, eo.shape).copy(), back=back)
+            shared = eon & shapely.contains_xy(inner_outline, eh[:, 0], eh[:, 1])
             if near_zone is not None:
                 shared &= ~shapely.contains_xy(near_zone, eh[:, 0], eh[:, 1])
             edge_tree = cKDTree(edge[shared]) if shared.any() else None
@@ -134,6 +169,7 @@ def score(plan: Plan, scene: Scene, spacing: float = 0.0015, raster: float = 0.0
             inside = (np.abs(x) <= half) & (np.abs(y) <= half) & _inside_clip(t.clip, x, y)
             cov_any[idx[inside]] = True
             cov[idx[inside & (np.abs(z) <= dof / 2 + 1e-6)]] = True
+            np.add.at(exposures, idx[inside & (np.abs(z) <= dof / 2 + 1e-6)], 1)
             if inside.any():
                 dist = (edge_tree.query(np.stack([x[inside], y[inside]], 1))[0] if edge_tree is not None
                         else np.full(int(inside.sum()), np.inf))
@@ -152,8 +188,8 @@ def score(plan: Plan, scene: Scene, spacing: float = 0.0015, raster: float = 0.0
         sel = _inside_clip(t.clip, gx, gy)
         gx, gy = gx[sel], gy[sel]
         origin = c + np.outer(gx, X) + np.outer(gy, Y)
-        hit, tt = _hit(scene, origin, np.broadcast_to(Z, origin.shape).copy())
-        on = shapely.contains_xy(scene.outline, hit[:, 0], hit[:, 1]) & np.isfinite(tt) & (np.abs(tt) < 0.05)
+        hit, tt, on, n_hit = _hit(scene, origin, np.broadcast_to(Z, origin.shape).copy(), back=back)
+        on = on & (np.abs(tt) < 0.05)
         cell = raster * raster
         ablated += len(gx) * cell
         off += float((~on).sum()) * cell
@@ -161,14 +197,18 @@ def score(plan: Plan, scene: Scene, spacing: float = 0.0015, raster: float = 0.0
         if zones is not None:
             violation += float(shapely.contains_xy(zones, hit[:, 0], hit[:, 1]).sum()) * cell
         if on.any():
+            worst_focus = max(worst_focus, float(np.abs(tt[on]).max()))
             # mean true normal of the rastered part area: each raster cell stands for cell / cos of
             # the surface it meets
-            n = scene.surface.normal(hit[on, 0], hit[on, 1]) @ scene.T_base_part[:3, :3].T
+            n = n_hit[on]
+            m = n.mean(axis=0)  # the plain mean: each raster ray one vote
+            tile_beam.append(float(np.degrees(np.arccos(np.clip(float(-Z @ m) / np.linalg.norm(m), -1.0, 1.0)))))
             incidence = max(incidence, float(np.degrees(np.arccos(np.clip(-(n @ Z), -1.0, 1.0).min()))))
             cosv = np.clip(-(n @ Z), 0.05, 1.0)
             mean = (n / cosv[:, None]).sum(axis=0)
             mean /= np.linalg.norm(mean)
             area_angles.append(float(np.degrees(np.arccos(np.clip(-(mean @ Z), -1.0, 1.0)))))
+            area_ids.append(t.id)
     if tiles:
         wp = np.array([t.waypoint for t in tiles])
         n_true = scene.normal_at_base(wp)
@@ -183,6 +223,7 @@ def score(plan: Plan, scene: Scene, spacing: float = 0.0015, raster: float = 0.0
         count = np.bincount(ps, minlength=len(w))
         sel = count[ps] >= 2
         ps, pd = ps[sel], pd[sel]
+    if pair_s and ps.size:
         order = np.lexsort((pd, ps))
         ps, pd = ps[order], pd[order]
         last = np.r_[ps[1:] != ps[:-1], True]  # the deepest tile of each point
@@ -203,4 +244,10 @@ def score(plan: Plan, scene: Scene, spacing: float = 0.0015, raster: float = 0.0
         keepout_violation_area=violation,
         coverage_outside_keepouts=float(w[cov & outside].sum() / ablate) if ablate else 0.0,
         ablate_area=ablate, incidence_max_deg=incidence,
+        beam_vs_ablated_max_deg=float(max(tile_beam, default=0.0)),
+        ablated_twice_fraction=float(w[exposures > 1].sum() / part_area),
+        exposures_mean=float((w * exposures).sum() / max(w[exposures > 0].sum(), 1e-12)),
+        rasters_per_part_area=ablated / part_area if part_area else 0.0,
+        worst_focus_error_m=worst_focus,
+        worst_beam_tile=area_ids[int(np.argmax(aa))] if area_ids else "",
     )

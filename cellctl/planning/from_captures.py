@@ -23,6 +23,7 @@ def plan_captures(captures: Sequence, config, prompts: Sequence | None = None,
     """``keepouts``: parsed zones, or their JSON form (a job's ``keepouts``). Raises PlanError or
     CaptureError with one line naming the capture, the zone or the key."""
     from cellctl.perception.pipeline import check_fit, perceive
+    from cellctl.planning.measured import with_measured_figures
     from cellctl.planning.planner import PlanParams, plan_surface
 
     zones = (tuple(keepouts) if all(isinstance(z, keepout.KeepOut) for z in keepouts or ())
@@ -36,4 +37,5 @@ def plan_captures(captures: Sequence, config, prompts: Sequence | None = None,
     on_surface = keepout.cast_zones(zones, result.surface, seen, config.plan.keepout_margin, source=keepout_source)
     plan = plan_surface(result.surface, PlanParams.from_config(config), keepouts=on_surface)
     plausibility.check_plan(plan, config.limits, config.plan.max_view_angle, seen)
+    plan = with_measured_figures(plan, result.measured)  # the plan's figures against the data too (#18.4)
     return Planned(plan, result, on_surface)
