@@ -25,13 +25,13 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from cellctl.calibration import handeye  # noqa: E402
-from cellctl.calibration.board import Board  # noqa: E402
-from cellctl.calibration.camera import board_poses, calibrate  # noqa: E402
-from cellctl.calibration.captures import read_session  # noqa: E402
+from cellctl.calibration import handeye
+from cellctl.calibration.board import Board
+from cellctl.calibration.camera import board_poses, calibrate
+from cellctl.calibration.captures import read_session
 from cellctl.core import geometry
 from cellctl.runtime import log
-from cellctl.runtime.config import load_config  # noqa: E402
+from cellctl.runtime.config import load_config
 
 CAMERA_ERROR = "[0.003, -0.004, 0.0, 0.02, -0.025, 0.01]"
 LASER_TRUTH = ["sim.truth.focal_length_error=0.0012", "sim.truth.laser_error=[0.0004, -0.0003, 0.0, 0.0, 0.0, 0.01]"]

@@ -31,8 +31,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from cellctl.runtime.hmi.client import HmiClient  # noqa: E402
-from cellctl.runtime.hmi.keys import CellKeys  # noqa: E402
+from cellctl.runtime.hmi.client import HmiClient
+from cellctl.runtime.hmi.keys import CellKeys
 
 BASELINE = r"""
 import json, sys, zenoh, threading

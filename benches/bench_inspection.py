@@ -22,10 +22,10 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from cellctl import log  # noqa: E402
-from cellctl.runtime.config import load_config  # noqa: E402
-from fakes.coating import Variation  # noqa: E402
-from fakes.rework_loop import run_layers, run_repeat  # noqa: E402
+from cellctl.runtime import log
+from cellctl.runtime.config import load_config
+from fakes.coating import Variation
+from fakes.rework_loop import run_layers, run_repeat
 
 # inspect_s: the processor time of the slowest inspection of one capture to its rework plan (the
 # wall time on this shared machine follows the load; both are printed)

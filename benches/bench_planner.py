@@ -29,14 +29,14 @@ from shapely.geometry import Point, Polygon, box
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from cellctl.core import geometry
-from cellctl.perception.pipeline import perceive  # noqa: E402
-from cellctl.perception.surface import Surface  # noqa: E402
-from cellctl.planning.keepout import KeepOut, cast_zones  # noqa: E402
-from cellctl.planning.planner import PlanParams, plan_surface  # noqa: E402
+from cellctl.perception.pipeline import perceive
+from cellctl.perception.surface import Surface
+from cellctl.planning.keepout import KeepOut, cast_zones
+from cellctl.planning.planner import PlanParams, plan_surface
 from cellctl.runtime import log
-from cellctl.runtime.config import load_config  # noqa: E402
-from fakes.plan_score import score  # noqa: E402
-from fakes.scenes import Bump, Cylinder, Flat, Knee, Scene, fixture_pose, make_scene, render  # noqa: E402
+from cellctl.runtime.config import load_config
+from fakes.plan_score import score
+from fakes.scenes import Bump, Cylinder, Flat, Knee, Scene, fixture_pose, make_scene, render
 from fakes.scenes import Surface as TrueSurface
 
 SCENES = ["bent_coupon", "rotated_coupon", "saddle_panel", "steep_bend", "holes_panel", "l_panel", "ripple_coupon",

@@ -39,10 +39,10 @@ REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
 from cellctl.core.vocab import State
-from cellctl.runtime.config import load_config  # noqa: E402
-from cellctl.runtime.journal import Journal  # noqa: E402
-from cellctl.sim.cell import SimCell  # noqa: E402
-from fakes.plans import grid_plan, write_grid_plan  # noqa: E402
+from cellctl.runtime.config import load_config
+from cellctl.runtime.journal import Journal
+from cellctl.sim.cell import SimCell
+from fakes.plans import grid_plan, write_grid_plan
 
 
 def pct(xs, q):

@@ -31,7 +31,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from cellctl.runtime.hmi.client import HmiClient, Publications  # noqa: E402
+from cellctl.runtime.hmi.client import HmiClient, Publications
 
 
 def free_port() -> int:

@@ -97,7 +97,7 @@ def reference_plan(capture: Capture, tile_size: float, overlap: float, focal_len
     z, zx, zy = _z_and_gradient(model, xy)
     tiles = []
     T_bc = capture.T_base_camera
-    for k, ((a, b), p, gx, gy, zz) in enumerate(zip(keys, xy, zx, zy, z)):
+    for _k, ((a, b), p, gx, gy, zz) in enumerate(zip(keys, xy, zx, zy, z)):
         tx = np.array([1.0, 0.0, gx])
         ty = np.array([0.0, 1.0, gy])
         n = np.cross(tx, ty)

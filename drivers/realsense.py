@@ -188,7 +188,7 @@ class RealSenseCamera:
                     raise
                 # the traceback's frames hold pipeline and context objects, and with them a socket
                 exc.__context__ = exc.__cause__ = None
-                raise exc.with_traceback(None)
+                raise exc.with_traceback(None)  # noqa: B904 (re-raised as it was, its chain cut on purpose)
             _log.info(
                 "camera connected", source=self.source, intrinsics=self.intrinsics, depth_scale=self.depth_scale,
                 alignment=self.alignment,

@@ -105,7 +105,7 @@ class DriverURL:
         try:
             return cast(self.query[name])
         except ValueError:
-            raise ConfigError(f"{self.raw}: query parameter {name}={self.query[name]!r} is not a {cast.__name__}")
+            raise ConfigError(f"{self.raw}: query parameter {name}={self.query[name]!r} is not a {cast.__name__}") from None
 
 
 def parse_url(raw: str) -> DriverURL:

@@ -1,7 +1,7 @@
 """The scan head and the laser source in process: the behaviour models of ``fakes.models``
 (``ScanHead``, ``LaserSourceModel``) behind the Laser and LaserSource Protocols.
 
-A fired tile takes the pattern's raster time (``laser.tile_time`` scaled by the pattern's area);
+A fired tile takes the pattern's raster time (its area times its passes over ``laser.raster_rate``);
 emission needs the hardwired laser enable that the simulated enclosure grants, so a door opened
 mid-tile interrupts the tile even if the software did nothing. The Modbus and serial simulators
 serve the same models to the real drivers.
@@ -68,9 +68,11 @@ class Shot:
 
 class FakeLaserOptions(FakeOptions):
     CELL_SETTINGS: ClassVar = {**FakeOptions.CELL_SETTINGS, "tile_time": "laser.tile_time", "tile_size": "laser.tile_size",
-                               "focal_length": "laser.focal_length", "depth_of_field": "laser.depth_of_field"}
+                               "focal_length": "laser.focal_length", "depth_of_field": "laser.depth_of_field",
+                               "raster_rate": "laser.raster_rate"}
     tile_time: float = Field(2.0, gt=0)  # simulated seconds one full tile takes
     tile_size: float = Field(0.05, gt=0)  # metres, the side of a full tile
+    raster_rate: float | None = Field(None, gt=0)  # m^2 per second per pass; unset: tile_size^2 / tile_time
     focal_length: float = Field(0.254, gt=0)  # metres: where the simulated paint sees the beam in focus
     depth_of_field: float = Field(0.004, gt=0)
 
@@ -99,7 +101,7 @@ class FakeLaser:
         self.tile_size = self.options.tile_size
         self.faults = Faults(self.clock, "laser", LASER_FAULTS)
         self.head = ScanHead(self.faults, self.clock, self.world.laser_enable, self.tile_time, self.tile_size,
-                             on_fire=self._beam_on, on_end=self._beam_off)
+                             on_fire=self._beam_on, on_end=self._beam_off, raster_rate=self.options.raster_rate)
         self.shots: list[Shot] = []  # every emission with the world's state at its start
         self._new_shot: Shot | None = None  # the shot fire() just started, for the world's observers
         self.off_commands: list[float] = []  # instants emission_off() was called (answered or not)

@@ -9,7 +9,7 @@ and ``fakes.models.scanhead.ScanHead``); this module is only their register maps
 - laser enable = cellctl's permit AND a fresh heartbeat AND every interlock input OK; the
   heartbeat watchdog runs in real seconds (``watchdog_timeout``), because the heartbeat crosses a
   real link at a real rate whatever the simulated time scale;
-- a fired tile takes ``laser.tile_time * passes * area / tile_size**2`` simulated seconds with
+- a fired tile takes ``passes * area / laser.raster_rate`` simulated seconds with
   busy set, and laser enable dropping mid-tile interrupts it (tile_done stays false);
 - faults: the enclosure's input faults flip inputs; ``plc_link_down`` closes the PLC's port and its
   connections and refuses new ones until the fault ends; ``laser_fault`` latches a fault code;
@@ -290,7 +290,8 @@ class ModbusCellSimulator:
         if port is not None:
             enc_port = las_port = port
         plc = EnclosurePLC(self.faults, watchdog_timeout=enc_opts.watchdog_timeout, lock=self._lock)
-        head = ScanHead(self.faults, world.clock, world.laser_enable, config.laser.tile_time, config.laser.tile_size, self._lock)
+        head = ScanHead(self.faults, world.clock, world.laser_enable, config.laser.tile_time, config.laser.tile_size, self._lock,
+                        raster_rate=config.laser.raster_rate)
         self.plc = PlcUnit(enc_opts, plc, self._lock)
         self.scanhead = ScanHeadUnit(las_opts, head, self._lock)
         units = [_Unit("enclosure", enc_host, enc_port, enc_unit, self.plc),

@@ -19,8 +19,8 @@ From the surface model, the measured cloud it was fitted to and the captures:
 
 from __future__ import annotations
 
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Callable, Sequence
 
 import numpy as np
 import shapely

@@ -11,8 +11,8 @@ tile's raster takes it within half the depth of field.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 import numpy as np
 import shapely

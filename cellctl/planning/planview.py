@@ -82,7 +82,8 @@ def plan_view(plan: dict[str, Any]) -> dict[str, Any]:
         entry = {
             # the tile's number in the journal: the plan's own `number` where it carries one, else
             # its place in the plan's execution order
-            "seq": t["number"] if isinstance(t.get("number"), int) else seq, "index": seq, "id": t.get("id"), "pass": t.get("pass", 1), "row": t.get("row"), "col": t.get("col"),
+            "seq": t["number"] if isinstance(t.get("number"), int) else seq, "index": seq, "id": t.get("id"),
+            "pass": t.get("pass", 1), "row": t.get("row"), "col": t.get("col"),
             "poly": proj(ring3(square)), "centre": proj(c)[0],
             "clip": proj(ring3(np.asarray(clip, dtype=float))) if clip else None,
             "area_m2": t.get("area"), "focus_error_m": t.get("focus_error"), "focus_offset_m": t.get("focus_offset"),

@@ -54,7 +54,7 @@ def _transform(value: Any) -> Any:
     try:
         T = np.asarray(value, dtype=float)
     except (TypeError, ValueError):
-        raise ValueError("must be a 4x4 matrix (nested lists) or a UR pose [x, y, z, rx, ry, rz]")
+        raise ValueError("must be a 4x4 matrix (nested lists) or a UR pose [x, y, z, rx, ry, rz]") from None
     if T.shape != (4, 4):
         raise ValueError(f"must be a 4x4 matrix or a 6-element UR pose, got shape {T.shape}")
     if not geometry.is_rigid(T):

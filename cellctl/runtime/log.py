@@ -44,7 +44,8 @@ def configure(level: str = "info", fmt: str = "auto", stream: IO[str] | None = N
             h.close()
     handler = logging.StreamHandler(stream)
     handler.setLevel(_LEVELS[level])
-    handler.setFormatter(structlog.stdlib.ProcessorFormatter(processors=[structlog.stdlib.ProcessorFormatter.remove_processors_meta, renderer], foreign_pre_chain=shared))
+    strip_meta = structlog.stdlib.ProcessorFormatter.remove_processors_meta
+    handler.setFormatter(structlog.stdlib.ProcessorFormatter(processors=[strip_meta, renderer], foreign_pre_chain=shared))
     handler._cellctl = True  # type: ignore[attr-defined]
     root.addHandler(handler)
     root_level = _LEVELS[level]
@@ -52,7 +53,8 @@ def configure(level: str = "info", fmt: str = "auto", stream: IO[str] | None = N
         file.parent.mkdir(parents=True, exist_ok=True)
         fh = logging.FileHandler(file)
         fh.setLevel(logging.DEBUG)
-        fh.setFormatter(structlog.stdlib.ProcessorFormatter(processors=[structlog.stdlib.ProcessorFormatter.remove_processors_meta, structlog.processors.JSONRenderer()], foreign_pre_chain=shared))
+        fh.setFormatter(structlog.stdlib.ProcessorFormatter(processors=[strip_meta, structlog.processors.JSONRenderer()],
+                                                            foreign_pre_chain=shared))
         fh._cellctl = True  # type: ignore[attr-defined]
         root.addHandler(fh)
         root_level = logging.DEBUG

@@ -1,6 +1,7 @@
 """The scan head / laser controller: takes one tile pattern at a time, arms, rasters it, stops.
 
-A fired tile takes ``tile_time * passes * area / tile_size**2`` simulated seconds; the beam needs
+A fired tile takes ``passes * area / raster_rate`` simulated seconds, as a galvo head rastering at a
+fixed rate does (``raster_rate`` in m^2/s; unset: ``tile_size**2 / tile_time``); the beam needs
 the hardwired laser enable (``enabled()``, what the simulated enclosure grants), so a door opened
 mid-tile interrupts the tile even if the software did nothing. Nothing runs in a thread: the
 state is brought up to date from the clock whenever it is looked at.
@@ -54,12 +55,13 @@ class ScanHead:
 
     def __init__(self, faults: Faults, clock: SimClock, enabled: Callable[[], bool], tile_time: float, tile_size: float,
                  lock: threading.RLock | None = None, on_fire: Callable[[TilePattern, float], None] | None = None,
-                 on_end: Callable[[float, bool], None] | None = None) -> None:
+                 on_end: Callable[[float, bool], None] | None = None, raster_rate: float | None = None) -> None:
         self.faults = faults
         self.clock = clock
         self.enabled = enabled
         self.tile_time = tile_time
         self.tile_size = tile_size
+        self.raster_rate = raster_rate or tile_size**2 / tile_time  # m^2 per second per pass
         self._lock = lock or threading.RLock()
         self._on_fire = on_fire
         self._on_end = on_end
@@ -148,7 +150,7 @@ class ScanHead:
             self.armed = False
             return "not_enabled"
         p = self.pattern
-        self._fire_duration = self.tile_time * p.passes * p.area() / (self.tile_size**2)
+        self._fire_duration = p.passes * p.area() / self.raster_rate
         self._fire_t0 = self.clock.now()
         self.tile_done = False
         self.fired.append(p)

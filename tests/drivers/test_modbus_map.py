@@ -91,7 +91,7 @@ def test_two_signals_on_one_place_are_refused():
     with pytest.raises(ValidationError, match="door_closed and door_locked|door_locked and door_closed"):
         ModbusEnclosureOptions.model_validate({"inputs": {"door_locked": {"address": 0}}})
     with pytest.raises(ValidationError, match="both use holding_register"):
-        ModbusEnclosureOptions.model_validate({"heartbeat": {"address": 0}, "outputs": {"stack_red": {"table": "holding_register", "address": 0}}})
+        ModbusEnclosureOptions.model_validate({"heartbeat": {"address": 0}, "outputs": {"stack_red": {"table": "holding_register", "address": 0}}})  # noqa: E501
     # two bits of one register are two places
     ModbusEnclosureOptions.model_validate(
         {"inputs": {"door_closed": {"table": "input_register", "address": 0, "bit": 0},

@@ -223,9 +223,9 @@ def test_another_sources_command_set_maps_onto_the_driver(make_cell):
 @pytest.mark.parametrize(
     "bad, message",
     [
-        ({"commands": {"status": {"send": "STA", "reply": "STA: (?P<value>[0-9]+)", "example": "STATUS {value}"}}}, "does not match its own example"),
+        ({"commands": {"status": {"send": "STA", "reply": "STA: (?P<value>[0-9]+)", "example": "STATUS {value}"}}}, "does not match its own example"),  # noqa: E501
         ({"commands": {"status": {"send": "STA", "reply": "STA: [0-9]+", "example": "STA: {value}"}}}, "group named value"),
-        ({"commands": {"emission_on": {"send": "EMON {value}", "reply": "EMON", "example": "EMON"}}}, "only set_power, set_prf, set_pulse_duration take"),
+        ({"commands": {"emission_on": {"send": "EMON {value}", "reply": "EMON", "example": "EMON"}}}, "only set_power, set_prf, set_pulse_duration take"),  # noqa: E501
         ({"commands": {"status": {"send": "STA", "reply": "STA: (", "example": "STA: 1"}}}, "not a regular expression"),
         ({"emission_bit": 3}, "distinct bits"),
         ({"encoding": "klingon"}, "unknown text encoding"),

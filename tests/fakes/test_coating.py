@@ -12,9 +12,8 @@ import pytest
 from cellctl.core import geometry
 from cellctl.core.types import TilePattern
 from cellctl.runtime.config import load_config
-from drivers.registry import DriverContext, parse_url
 from fakes.coating import CoatingState, Variation, shot_from
-from fakes.laser import FakeLaser, FakeLaserSource
+from fakes.compose import open_fake, sim_context
 from fakes.scenes import AERO_STACK, make_scene, scene_capture
 from fakes.world import SimWorld
 
@@ -120,10 +119,9 @@ def test_the_camera_sees_the_top_layer_and_thin_films_blend(config):
 
 def test_the_fake_laser_ablates_the_tile_it_fires(config, tmp_path):
     config = load_config(None, ['sim.scene="layered_panel"', "sim.time_scale=0"]).config
-    ctx = DriverContext(config)
+    ctx = sim_context(config)
     world = SimWorld.of(ctx)
-    fake = parse_url("fake://")
-    laser, source = FakeLaser(fake, None, ctx), FakeLaserSource(fake, None, ctx)
+    laser, source = open_fake("laser", config, ctx), open_fake("laser_source", config, ctx)
     scene = world.scene
     f = config.laser.focal_length
     T = geometry.frame_from_z_x(scene.centre_base() + f * scene.normal_base(), -scene.normal_base(),

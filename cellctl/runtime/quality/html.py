@@ -18,10 +18,13 @@ STATE_COLOURS = {  # the web HMI uses the same (cellctl/webhmi/static/style.css)
 }
 _CSS = """
 body { font: 11pt/1.35 system-ui, sans-serif; margin: 1.5cm; color: #1f2328; }
-h1 { font-size: 17pt; margin: 0 0 .2em; } h2 { font-size: 13pt; margin: 1.2em 0 .4em; border-bottom: 1px solid #999; }
-table { border-collapse: collapse; width: 100%; font-size: 9pt; } th, td { border: 1px solid #bbb; padding: 2px 5px; text-align: left; vertical-align: top; }
+h1 { font-size: 17pt; margin: 0 0 .2em; }
+h2 { font-size: 13pt; margin: 1.2em 0 .4em; border-bottom: 1px solid #999; }
+table { border-collapse: collapse; width: 100%; font-size: 9pt; }
+th, td { border: 1px solid #bbb; padding: 2px 5px; text-align: left; vertical-align: top; }
 th { background: #eee; } td.n { text-align: right; font-variant-numeric: tabular-nums; }
-.kv td:first-child { width: 28%; font-weight: 600; } .mono { font-family: ui-monospace, monospace; font-size: 8.5pt; word-break: break-all; }
+.kv td:first-child { width: 28%; font-weight: 600; }
+.mono { font-family: ui-monospace, monospace; font-size: 8.5pt; word-break: break-all; }
 .plan { width: 100%; max-height: 16cm; border: 1px solid #bbb; } .legend span { display: inline-block; margin-right: 1em; }
 .legend i { display: inline-block; width: 1em; height: 1em; vertical-align: middle; margin-right: .3em; border: 1px solid #555; }
 .bad { color: #cf222e; font-weight: 600; } img.pic { max-width: 100%; }

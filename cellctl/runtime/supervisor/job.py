@@ -59,6 +59,7 @@ class JobRun:
     phase_times: dict[str, float] = field(default_factory=dict)
     started: float | None = None
     tile_seconds: list[float] = field(default_factory=list)
+    laser_on_s: float = 0.0  # seconds from fire to the tile's end, over every tile fired by this daemon
 
 
 class JobRunner:
@@ -595,8 +596,27 @@ class JobRunner:
             "faults": [r.public() for r in self.ctx.safety.records] if faults is None else faults,
             "plan_metrics": job.plan.metrics if job.plan else None,
             "plan_files": job.plan_files,
+            "time": self._time_report(job),
             **({"stack": job.stack, "layers": self._layer_report(job)} if job.stack is not None else {}),
         }
+
+    def _time_report(self, job: JobRun) -> dict:
+        """Laser-on and whole-job time, per square metre of part: what a shop quotes a job by. In a
+        simulated cell the clock runs ``clock_scale`` real seconds per second; the ``sim_`` figures
+        are in the simulated cell's own seconds."""
+        area = (job.plan.metrics.get("part_area_m2") if job.plan else None) or None
+        job_s = time.monotonic() - job.started if job.started is not None else None
+        out: dict[str, Any] = {"laser_on_s": round(job.laser_on_s, 3), "job_s": round(job_s, 3) if job_s else None,
+                               "part_area_m2": area}
+        if area:
+            out["laser_on_s_per_m2"] = round(job.laser_on_s / area, 2)
+            out["job_s_per_m2"] = round(job_s / area, 2) if job_s else None
+        scale = self.ctx.clock.real(1.0)
+        if scale != 1.0:
+            out["clock_scale"] = scale
+            if scale > 0 and area:
+                out["sim_laser_on_s_per_m2"] = round(job.laser_on_s / scale / area, 1)
+        return out
 
     def _layer_report(self, job: JobRun) -> list[dict]:
         """Per layer: its passes (recipe, tiles, area rastered, what was left after each) and the

@@ -154,7 +154,9 @@ class TileExecutor:
                 safety.laser_off()
                 self.in_doubt(job, ledger, number, "a trip arrived as the tile started")
                 raise Interrupted("trip at the start of the tile")
+            t_fire = time.monotonic()
             self._await_tile(job, ledger, number, tile, pose)
+            job.laser_on_s += time.monotonic() - t_fire
         except BaseException as exc:  # whatever it was, the laser is off and the tile is not left firing
             safety.laser_off()
             if ledger.state(number) == T.FIRING:

@@ -268,8 +268,10 @@ function renderHeader(cell) {
   st.textContent = cell.state || "?"; st.dataset.state = cell.state || "";
   st.title = cell.cause ? `cause: ${cell.cause}` : "";
   el.querySelector(".mode").textContent = cell.mode ? `mode ${cell.mode}` : "";
-  const phase = cell.progress?.phase;
-  el.querySelector(".phase").textContent = phase ? `phase ${phase}` : "";
+  const p = cell.progress || {}, phase = p.phase;
+  // a job stripping a coating stack: which layer, which pass over it (1: the first; more: rework)
+  const layer = p.layer ? ` · ${p.layer} (layer ${(p.layer_index ?? 0) + 1} of ${p.layers ?? "?"}), pass ${p.pass ?? 1}` : "";
+  el.querySelector(".phase").textContent = phase ? `phase ${phase}${layer}` : "";
 }
 
 function renderProgress(cell) {

@@ -70,7 +70,7 @@ def test_the_offline_cli_writes_the_calibration_file(camera_session, tmp_path, c
 
 def test_too_few_usable_captures_is_refused(camera_session, tmp_path):
     loaded, out, _ = camera_session
-    for k, st in enumerate(sorted(p for p in out.iterdir() if p.is_dir())[:8]):
+    for _k, st in enumerate(sorted(p for p in out.iterdir() if p.is_dir())[:8]):
         shutil.copytree(st, tmp_path / st.name)
     config = loaded.config
     with pytest.raises(CalibrationError, match="usable in 8 of 8 captures, calibration.camera.min_poses is 10"):

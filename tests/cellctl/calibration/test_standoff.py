@@ -52,7 +52,7 @@ class Cell:
     def check(self, tile, watch: StandoffWatch | None = None):
         actual = self.settle(tile.pose)
         reading = self.sensors.read().distances
-        fn = lambda T: expected_on_surface(self.surface, self.geom, T)  # noqa: E731
+        fn = lambda T: expected_on_surface(self.surface, self.geom, T)
         if watch is not None:
             return watch.check(tile.id, tile.pose, self.standoff(tile), actual, self.config.T_flange_laser, reading,
                                fn, *self.touch_up)

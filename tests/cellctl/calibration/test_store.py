@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import json
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 
 import numpy as np
 import pytest
@@ -19,7 +19,7 @@ def _camera_body(dx: float) -> dict:
 
 
 def test_every_result_is_kept_and_the_current_file_is_the_latest(tmp_path):
-    t = datetime(2026, 12, 1, 10, 0, 0, tzinfo=timezone.utc)
+    t = datetime(2026, 12, 1, 10, 0, 0, tzinfo=UTC)
     first = store.write(tmp_path, "camera", _camera_body(0.001), cell="sim-1", when=t)
     id1 = json.loads(first.read_text())["id"]
     second = store.write(tmp_path, "camera", _camera_body(0.002), cell="sim-1", when=t)

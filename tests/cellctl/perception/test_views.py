@@ -92,7 +92,7 @@ def test_proposals_stay_in_the_workspace_and_within_reach(side_view, vparams):
     y = [p.eye[1] for p in unlimited]
     # forbid the side the first proposal stands on: whatever is proposed stands elsewhere or nowhere
     side = np.sign(y[0])
-    reach = lambda T: "that side of the cell is walled" if np.sign(T[1, 3]) == side else None  # noqa: E731
+    reach = lambda T: "that side of the cell is walled" if np.sign(T[1, 3]) == side else None
     for p in propose_views(r.surface, report, caps, free, reach=reach):
         assert np.sign(p.eye[1]) != side
     box = ViewParams(**{**vparams.__dict__, "workspace_min": (0.0, -0.3, 0.0), "workspace_max": (1.2, 0.3, 1.2)})

@@ -279,7 +279,7 @@ class CellMachine(RuleBasedStateMachine):
     @recorded
     def no_tile_fired_twice_by_accident(self):
         shots: Counter = Counter()
-        for shot, job, seq in list(self.checker.keys):
+        for _shot, job, seq in list(self.checker.keys):
             shots[(job, seq)] += 1
         for key, n in shots.items():
             assert n <= 1 + self.refires[key], f"tile {key} fired {n}x with {self.refires[key]} refire(s)"

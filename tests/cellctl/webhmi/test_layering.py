@@ -11,7 +11,7 @@ PKG = Path(__file__).resolve().parents[3] / "cellctl" / "webhmi"
 def test_the_web_hmi_imports_no_runtime_and_no_fakes():
     code = ("import sys, cellctl.webhmi.app, cellctl.webhmi.hub, cellctl.webhmi.cli; "
             "print(sorted(m for m in sys.modules if m.startswith(('fakes', 'cellctl.runtime.supervisor', "
-            "'cellctl.runtime.journal', 'cellctl.runtime.machine', 'cellctl.runtime.interlocks', 'cellctl.runtime.daemon', 'cellctl.sim.cell'))))")
+            "'cellctl.runtime.journal', 'cellctl.runtime.machine', 'cellctl.runtime.interlocks', 'cellctl.runtime.daemon', 'cellctl.sim.cell'))))")  # noqa: E501
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "[]"

@@ -52,7 +52,7 @@ def test_the_summary_comes_with_the_next_event_too_and_not_after_a_quiet_window(
 
 def test_a_lines_count_is_bounded_whatever_the_rate():
     log, lines, clock = make(burst=10, interval=60.0)
-    for minute in range(30):
+    for _minute in range(30):
         for _ in range(5000):
             log("refused")
             clock.t += 60.0 / 5000
