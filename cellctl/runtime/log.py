@@ -21,7 +21,8 @@ def current() -> dict[str, Any]:
 
 def configure(level: str = "info", fmt: str = "auto", stream: IO[str] | None = None, file: Path | None = None) -> None:
     """Logs go to ``stream`` (stderr) at ``level``; with ``file``, everything at debug too, as JSON."""
-    _current.update(level=level, fmt=fmt, file=str(file) if file else None)
+    # absolute: a child process (the planner worker) may start in another working directory
+    _current.update(level=level, fmt=fmt, file=str(Path(file).resolve()) if file else None)
     stream = stream or sys.stderr
     console = fmt == "console" or (fmt == "auto" and stream.isatty())
     shared: list[Any] = [

@@ -175,7 +175,11 @@ def _locked_down(tmp_path: Path) -> Path:
 @pytest.mark.timeout(600)  # a whole job and a daemon restart, in a browser, on a busy machine
 def test_two_locked_down_cells_on_one_page_and_a_read_only_principal(daemons, hmi, browser, tmp_path):
     zconf = _locked_down(tmp_path)
-    locked = [f"hmi.zenoh_config='{zconf}'", "hmi.require_access_control=true"]
+    # the access control list and the passwords apply as on a locked-down cell; the links are tcp, not
+    # tls (no certificates for a browser test), so the daemon's own lock-down check
+    # (hmi.require_access_control, which asks for encrypted links) is left off here and tested in
+    # tests/cellctl/runtime/hmi
+    locked = [f"hmi.zenoh_config='{zconf}'"]
     a = daemons("cell-a", "cell.id='cell-a'", *locked)
     b = daemons("cell-b", "cell.id='cell-b'", *locked)
     a.wait_ready()
