@@ -32,6 +32,7 @@ class PlanRequest:
     out_dir: str
     title: str
     keepouts: Any = ()  # the job's keep-out zones, in their JSON form (cellctl.planning.keepout)
+    views: str = "off"  # further views: "off", "propose" (ask for them), "final" (refuse what is unseen)
 
 
 @dataclass(frozen=True)
@@ -111,10 +112,11 @@ class InspectRequest:
 
 @dataclass(frozen=True)
 class PlanResult:
-    plan: Any  # cellctl.planning.plan.Plan
+    plan: Any  # cellctl.planning.plan.Plan; None while further views are wanted
     surface: Any  # cellctl.perception.surface.Surface
     files: dict[str, str]
     seconds: float
+    views: tuple = ()  # (eye, target, T_base_camera, what it is for) of each view wanted first
 
 
 def plan_job(req: PlanRequest) -> PlanResult:
@@ -123,7 +125,12 @@ def plan_job(req: PlanRequest) -> PlanResult:
     from cellctl.planning.outputs import write_plan_files
 
     t0 = time.perf_counter()
-    done = plan_captures(req.captures, req.config, req.prompts, req.keepouts or (), "job.keepouts")
+    done = plan_captures(req.captures, req.config, req.prompts, req.keepouts or (), "job.keepouts", views=req.views)
+    if done.plan is None:
+        wanted = tuple((p.eye.tolist(), p.target.tolist(), p.T_base_camera.tolist(),
+                        f"{p.reason}: sees {p.sees_missing * 1e4:.1f} cm2 not seen well")
+                       for p in done.proposals)
+        return PlanResult(None, done.perception.surface, {}, time.perf_counter() - t0, wanted)
     files = write_plan_files(done.plan, req.out_dir, req.config, done.perception.cloud, req.title)
     return PlanResult(done.plan, done.perception.surface, {k: str(v) for k, v in files.items()},
                       time.perf_counter() - t0)

@@ -21,19 +21,12 @@ from collections.abc import Callable
 from typing import Any
 
 from cellctl.core.types import TilePattern
+from drivers.modbus_scanhead import RESULT_TEXT
 from fakes.world import Faults, SimClock
 
-RESULTS: dict[str, str] = {  # result name -> what it means, as an operator would read it
-    "ok": "ok",
-    "no_pattern": "no pattern loaded",
-    "not_enabled": "laser enable is off",
-    "not_armed": "not armed",
-    "busy": "a tile is firing",
-    "fault": "fault present",
-    "bad_pattern": "the pattern is not valid",
-    "bad_recipe": "the recipe is not valid",
-    "unknown_command": "unknown command",
-}
+# result name -> what it means, as an operator reads it: the scan head's one vocabulary of results,
+# which the Modbus driver words for its result codes too
+RESULTS: dict[str, str] = RESULT_TEXT
 
 # fault kind -> the fault code it latches (with its text); None = a transport fault (no reply)
 SCANHEAD_FAULTS: dict[str, tuple[int, str] | None] = {

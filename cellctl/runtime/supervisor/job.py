@@ -43,6 +43,7 @@ class JobRun:
     approved: bool = False
     rejected: str | None = None
     captures: list | None = None  # the scan's captures, while in memory: a replan needs no new scan
+    prompts: list | None = None  # a prompt pixel per capture, further views' included
     keepouts: list[dict] = field(default_factory=list)  # the zones the next plan honours (the spec's, as edited)
     revision: int = 0  # counts the plans an operator was shown: approve and exclude name the one they saw
     replan: str | None = None  # why the plan waiting for approval is to be made again
@@ -328,24 +329,50 @@ class JobRunner:
             self._checkpoint()
             T_base_camera = self._camera_pose_for(view.eye, view.target)
             T_base_tcp = T_base_camera @ geometry.invert(T_flange_camera) @ T_flange_laser
-            self.tiles.move_and_settle(geometry.matrix_to_pose(T_base_tcp))
-            self.ctx.dwell(cam.settle_time)
-            actual = self.ctx.devices.robot.read_state().tcp_pose
-            T_actual = geometry.pose_to_matrix(actual) @ geometry.invert(T_flange_laser) @ T_flange_camera
-            capture = None
-            last: Exception | None = None
-            for attempt in range(3):
-                try:
-                    capture = self.ctx.devices.camera.capture(T_actual, cam.capture_timeout)
-                    break
-                except DeviceTimeout as exc:
-                    _log.warning("capture timed out", view=k, attempt=attempt + 1, error=str(exc))
-                    last = exc
-            if capture is None:
-                raise Fault(Cause.CAMERA_TIMEOUT, f"camera: no frame for view {k} after 3 tries ({last})")
+            capture, actual = self._capture_at(geometry.matrix_to_pose(T_base_tcp), f"view {k}")
             captures.append(capture)
             self.ctx.journal.event(job.id, Event.SCAN, f"view {k} captured", {"view": k, "pose": list(actual)})
         return captures
+
+    def _capture_at(self, pose, label: str):
+        """Move the camera there, settle, capture (three tries): (capture, the pose it was taken from)."""
+        config = self.ctx.config
+        cam = config.camera
+        self.tiles.move_and_settle(pose)
+        self.ctx.dwell(cam.settle_time)
+        actual = self.ctx.devices.robot.read_state().tcp_pose
+        T_actual = geometry.pose_to_matrix(actual) @ geometry.invert(config.T_flange_laser) @ config.T_flange_camera
+        last: Exception | None = None
+        for attempt in range(3):
+            try:
+                return self.ctx.devices.camera.capture(T_actual, cam.capture_timeout), actual
+            except DeviceTimeout as exc:
+                _log.warning("capture timed out", view=label, attempt=attempt + 1, error=str(exc))
+                last = exc
+        raise Fault(Cause.CAMERA_TIMEOUT, f"camera: no frame for {label} after 3 tries ({last})")
+
+    def _further_views(self, wanted) -> list[tuple[Any, tuple[int, int]]]:
+        """The views perception asked for (what the scan did not see well): each the robot can reach
+        is taken, its prompt the image centre (the view looks at the part there)."""
+        job = self.job
+        assert job is not None
+        config = self.ctx.config
+        out = []
+        for k, (_, _, T, why) in enumerate(wanted):
+            self._checkpoint()
+            T_base_tcp = np.asarray(T, dtype=float) @ geometry.invert(config.T_flange_camera) @ config.T_flange_laser
+            pose = geometry.matrix_to_pose(T_base_tcp)
+            unreachable = self.ctx.devices.robot.check_reachable(pose)
+            if unreachable:
+                self.ctx.journal.event(job.id, Event.SCAN, f"further view {k} not taken: {unreachable}",
+                                       {"further_view": k, "pose": list(pose), "why": why})
+                continue
+            capture, actual = self._capture_at(pose, f"further view {k}")
+            intr = capture.intrinsics
+            out.append((capture, (intr.width // 2, intr.height // 2)))
+            self.ctx.journal.event(job.id, Event.SCAN, f"further view {k} captured ({why})",
+                                   {"further_view": k, "pose": list(actual), "why": why})
+        return out
 
     def _plan(self, captures) -> None:
         from cellctl.planning.planner import PlanParams, apply_reach
@@ -357,22 +384,41 @@ class JobRunner:
         self._checkpoint()
         self.set_status(JobStatus.PLANNING)
         config = self.ctx.config
-        prompts = list(job.spec.prompts) if job.spec.prompts else [config.camera.prompt] * len(captures)
-        req = PlanRequest(captures=list(captures), config=config, prompts=prompts, out_dir=str(self.job_dir()),
-                          title=f"Plan for job {job.spec.name} ({job.id})", keepouts=list(job.keepouts))
+        captures = list(captures)
+        if job.prompts is not None and len(job.prompts) == len(captures):
+            prompts = list(job.prompts)
+        else:
+            prompts = list(job.spec.prompts) if job.spec.prompts else [config.camera.prompt] * len(captures)
+        # a live scan may ask for further views of what it did not see well; captures given as
+        # files are planned from as they are
+        views = "propose" if not job.spec.captures and config.perception.max_extra_views > 0 else "off"
         machine, shutdown = self.ctx.machine, self.ctx.shutdown
         going = lambda: not shutdown.is_set() and machine.state not in (
             State.STOPPING, State.STOPPED, State.ABORTING, State.ABORTED)
-        try:
-            result = self.planner.run(req, going)
-            plan = apply_reach(result.plan, result.surface, PlanParams.from_config(config),
-                               self.ctx.devices.robot.check_reachable)
-            if plan is not result.plan:
-                plan.save(Path(result.files["plan"]))
-        except PlanningInterrupted:
-            raise Interrupted("planning interrupted") from None
-        except (PlanError, CaptureError) as exc:
-            self.refuse(str(exc))
+        while True:
+            req = PlanRequest(captures=list(captures), config=config, prompts=prompts, out_dir=str(self.job_dir()),
+                              title=f"Plan for job {job.spec.name} ({job.id})", keepouts=list(job.keepouts),
+                              views=views)
+            try:
+                result = self.planner.run(req, going)
+                if result.plan is None:  # the part is not seen well enough: take the views that see it
+                    _log.info("further views wanted", job=job.id, views=len(result.views))
+                    added = self.timed(Phase.SCAN, lambda: self._further_views(result.views))
+                    captures += [c for c, _ in added]
+                    prompts += [p for _, p in added]
+                    job.captures, job.prompts = list(captures), list(prompts)
+                    views = "final"  # one round: what is still unseen then is refused by name
+                    self.phase(Phase.PLAN)
+                    continue
+                plan = apply_reach(result.plan, result.surface, PlanParams.from_config(config),
+                                   self.ctx.devices.robot.check_reachable)
+                if plan is not result.plan:
+                    plan.save(Path(result.files["plan"]))
+            except PlanningInterrupted:
+                raise Interrupted("planning interrupted") from None
+            except (PlanError, CaptureError) as exc:
+                self.refuse(str(exc))
+            break
         job.surface = result.surface
         self.store_plan(plan, result.files)
         _log.info("plan stored", job=job.id, tiles=len(plan.tiles), seconds=round(result.seconds, 2))

@@ -139,3 +139,28 @@ def test_bad_commands_get_clear_errors(sim_cell):
         assert "job.name" in sup.run_command("load", {"job": {"name": ""}})["error"]
         assert "Load refused: state is" not in sup.run_command("load", {"job": {"name": "ok"}}).get("error", "")
         assert sup.run_command("decide", {"tile": "x", "decision": "skip"})["error"].startswith("decide: 'tile'")
+
+
+def test_a_part_one_view_does_not_see_gets_further_views_before_its_plan(sim_cell):
+    """A leading edge seen from the front: its flanks are seen only at grazing incidence, so the
+    planner worker asks for the views that see them; the cell takes those it can reach, and plans
+    from all of them."""
+    from cellctl.core.vocab import Event
+
+    with sim_cell('sim.scene="leading_edge"', "camera.width=640", "camera.height=480") as cell:
+        final = run_job(cell, timeout=240)
+        job = cell.supervisor.job
+        scans = [e for e in cell.journal.events(job.id) if e.kind == Event.SCAN]
+        further = [e for e in scans if e.data and "further_view" in e.data and "captured" in e.message]
+        assert further, [e.message for e in scans]
+        assert final == State.COMPLETE, cell.supervisor.report()
+        assert len(job.captures) == 1 + len(further)
+
+
+def test_a_flat_part_the_scan_sees_well_takes_no_further_view(sim_cell):
+    from cellctl.core.vocab import Event
+
+    with sim_cell() as cell:
+        assert run_job(cell, timeout=120) == State.COMPLETE
+        job = cell.supervisor.job
+        assert not [e for e in cell.journal.events(job.id) if e.kind == Event.SCAN and "further" in e.message]
