@@ -31,6 +31,7 @@ def perceived(capture_of, pcfg):
     return get
 
 
+@pytest.mark.slow  # 6 s; the sheet model tests cover the flanks at 70 degrees
 def test_the_depth_region_keeps_flanks_seen_at_77_degrees(capture_of):
     """A leading edge's flanks step by more than the edge threshold between every two pixels,
     but evenly; they are the part, not an edge."""

@@ -64,6 +64,7 @@ def test_a_model_wider_than_the_part_rasters_where_nothing_was_measured(cfg, cou
     assert f.off_part_fraction == pytest.approx(extra, rel=0.25)
 
 
+@pytest.mark.slow  # 7 s; the measured figures are also tested on a model proud of the part
 def test_measured_figures_on_a_wrapped_part(cfg):
     scene = make_scene("half_cylinder")
     caps = [scene_capture(scene, width=640, height=480, view=k, views=3, seed=k) for k in range(3)]

@@ -132,6 +132,7 @@ def state_is(name):
     return lambda k, m: k == "state" and m.get("state") == name
 
 
+@pytest.mark.slow  # 10 s; a job over Zenoh is also driven in tests/cellctl/runtime/hmi/test_server.py
 def test_a_whole_job_driven_over_zenoh_with_hold_and_unhold(daemons, tmp_path):
     d = daemons("plan.approval='operator'", "sim.time_scale=0.01")
     ready = d.wait_ready()
@@ -267,6 +268,7 @@ def test_malformed_and_fuzzed_payloads_never_stop_the_daemon(daemons):
     assert d.stop() == 0
 
 
+@pytest.mark.slow  # 11 s; two cells on one network are also driven from one page in tests/cellctl/webhmi/test_browser.py
 def test_two_cells_on_one_network_each_commanded_alone(daemons, tmp_path):
     a = daemons("cell.id='cell-a'", name="a", state_dir=tmp_path / "state-a")
     b = daemons("cell.id='cell-b'", f"hmi.connect=['{a.endpoint}']", name="b", state_dir=tmp_path / "state-b")

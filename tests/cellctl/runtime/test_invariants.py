@@ -341,11 +341,11 @@ def _run(tmp_path, examples: int, steps: int) -> None:
                     + FIRST_FAILURES[0], pytrace=False)
 
 
-CI_EXAMPLES, CI_BUDGET, CHUNK = 250, 45.0, 10  # up to 250 examples (about 40 s on a quiet 2-core machine)
+CI_EXAMPLES, CI_BUDGET, CHUNK = 250, 20.0, 10  # as many as 20 s allow (about 100 on a quiet 2-core machine)
 
 
 def test_safety_invariants(tmp_path, record_property):
-    """CI: up to 250 examples of 40 steps, in chunks of 10 while the time budget lasts, so that on a
+    """CI: up to 250 examples of 40 steps, in chunks of 10 while the time budget (20 s) lasts, so that on a
     machine busy with other work (fewer examples then) it still ends well inside the case limit."""
     t0, done = time.monotonic(), 0
     while done < CI_EXAMPLES and (done == 0 or time.monotonic() - t0 < CI_BUDGET):

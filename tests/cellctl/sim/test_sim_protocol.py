@@ -30,6 +30,7 @@ def test_whole_job_through_the_real_drivers(sim_cell, repo_root):
 
 
 @pytest.mark.timeout(600)
+@pytest.mark.slow  # 17 s; the protective stop is also held and decided in tests/drivers/test_ur_robot.py
 def test_protective_stop_through_ur_rtde_holds_the_job_and_unhold_finishes_it(sim_cell, repo_root):
     with sim_cell("sim.time_scale=0.01", config=repo_root / "config" / "sim-protocol.toml") as cell:
         sup = cell.supervisor
