@@ -160,7 +160,12 @@ class ModbusDistanceSimulator:
     async def _close(self) -> None:
         server, self._server = self._server, None
         if server is not None:
-            await server.shutdown()
+            # the connections first: a client mid-request must see the link go, whatever the
+            # listener's own shutdown does (bounded, so a slow one cannot keep the link up)
+            for conn in list(server.active_connections.values()):
+                conn.close()
+            with suppress(Exception):
+                await asyncio.wait_for(server.shutdown(), 2.0)
             for conn in list(server.active_connections.values()):
                 conn.close()
             server.active_connections = {}

@@ -31,6 +31,8 @@ def test_whole_job_on_fakes(sim_cell):
             assert (cell.out_dir / name).stat().st_size > 0
         kinds = {e.kind for e in cell.journal.events(sup.job.id)}
         assert {"job", "phase", "plan", "tile", "state", "command"} <= kinds
+        # the flat part one view sees well asks for no further view
+        assert not [e for e in cell.journal.events(sup.job.id) if e.kind == "scan" and "further" in e.message]
 
 
 def test_job_held_and_unheld(sim_cell):
@@ -156,11 +158,3 @@ def test_a_part_one_view_does_not_see_gets_further_views_before_its_plan(sim_cel
         assert final == State.COMPLETE, cell.supervisor.report()
         assert len(job.captures) == 1 + len(further)
 
-
-def test_a_flat_part_the_scan_sees_well_takes_no_further_view(sim_cell):
-    from cellctl.core.vocab import Event
-
-    with sim_cell() as cell:
-        assert run_job(cell, timeout=120) == State.COMPLETE
-        job = cell.supervisor.job
-        assert not [e for e in cell.journal.events(job.id) if e.kind == Event.SCAN and "further" in e.message]
