@@ -210,6 +210,9 @@ def test_a_lost_link_trips_and_a_bug_does_not_kill_the_thread(rig):
     d.enclosure.fail = DeviceUnavailable("no Modbus link", device="enclosure")
     assert wait_for(lambda: trips)
     assert trips[0].cause == "device_link"
+    # the trip comes from inside a loop: wait for that loop to end (its conditions published) before
+    # the link comes back, or the next fault of the same cause is still the one already reported
+    assert wait_for(lambda: "device_link" in m.conditions)
     d.enclosure.fail = None
     assert wait_for(lambda: "device_link" not in m.conditions)
     d.enclosure.fail = ZeroDivisionError("a bug in a driver")
