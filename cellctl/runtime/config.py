@@ -31,6 +31,14 @@ from cellctl.core.types import LaserRecipe
 from cellctl.core.vocab import DEFAULT_REACTIONS, Cause, Reaction
 
 
+def _unit_vector(v: Vec3) -> Vec3:
+    """A direction, normalised; a zero vector is no direction."""
+    n = float(np.linalg.norm(v))
+    if n < 1e-9:
+        raise ValueError("must be a non-zero direction")
+    return tuple(float(x) / n for x in v)  # type: ignore[return-value]
+
+
 class Section(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
@@ -194,13 +202,7 @@ class FramesSection(Section):
     def _one_or_more(cls, v: Any) -> Any:
         return (v,) if isinstance(v, str) else v
 
-    @field_validator("up")
-    @classmethod
-    def _unit(cls, v: Vec3) -> Vec3:
-        n = float(np.linalg.norm(v))
-        if n < 1e-9:
-            raise ValueError("must be a non-zero direction")
-        return tuple(float(x) / n for x in v)  # type: ignore[return-value]
+    _unit = field_validator("up")(lambda v: _unit_vector(v))
 
 
 class TouchUpLimits(Section):
@@ -375,13 +377,7 @@ class DistanceSensor(Section):
     position: Vec3  # where the beam leaves the sensor, flange frame, metres
     direction: Vec3  # the beam, flange frame (normalised here)
 
-    @field_validator("direction")
-    @classmethod
-    def _unit(cls, v: Vec3) -> Vec3:
-        n = float(np.linalg.norm(v))
-        if n < 1e-9:
-            raise ValueError("must be a non-zero direction")
-        return tuple(float(x) / n for x in v)  # type: ignore[return-value]
+    _unit = field_validator("direction")(lambda v: _unit_vector(v))
 
 
 class DistanceSensorsSection(Section):
