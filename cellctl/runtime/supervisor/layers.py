@@ -95,10 +95,15 @@ class LayerSteps:
                                "tiles": fired_tiles, "rastered_area_m2": fired_area, "inspected": False})
             if k + 1 >= len(names):
                 return False
+            from cellctl.planning.outputs import write_plan_files
+
             first = self._next_number(job)
             plan = replace(job.plan, meta={**job.plan.meta, "layer": names[k + 1], "layer_index": k + 1, "pass": 1,
                                            "first_number": first})
-            return self._offer(job, plan, {**job.plan_files})
+            # its own picture: the operator approves the tiles by the numbers they will fire as
+            folder = runner.job_dir() / f"layer{k + 2}-{names[k + 1]}-pass1"
+            files = write_plan_files(plan, folder, config, title=f"Job {job.spec.name} ({job.id}): {names[k + 1]}, pass 1")
+            return self._offer(job, plan, {key: str(path) for key, path in files.items()})
         captures = runner.timed(Phase.INSPECT, lambda: runner.scan_views())
         pass_ = p
         while True:

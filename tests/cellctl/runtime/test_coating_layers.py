@@ -78,6 +78,12 @@ def test_without_inspection_each_layer_gets_one_pass_over_the_whole_part(sim_cel
         tiles = cell.journal.tiles(job.id)
         n = layers[0]["passes"][0]["tiles"]
         assert len(tiles) == 2 * n
+        # the second layer's plan has its own picture and plan file, numbered as its tiles fire
+        from cellctl.planning.plan import load_plan
+
+        second = load_plan(cell.out_dir / "layer2-primer-pass1" / "plan.json")
+        assert [n for n, _ in second.numbered()] == list(range(n + 1, 2 * n + 1))
+        assert (cell.out_dir / "layer2-primer-pass1" / "plan.png").stat().st_size > 0
         fired = {f["seq"]: f["recipe_id"] for f in _firings(cell.journal, job.id)}
         assert {fired[s] for s in range(1, n + 1)} == {"topcoat_std@1"}
         assert {fired[s] for s in range(n + 1, 2 * n + 1)} == {"primer_std@1"}
