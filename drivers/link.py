@@ -238,3 +238,28 @@ class LoopExecutor(DeadlineExecutor):
                 coro.close()
             raise DeviceUnavailable(f"{what}: link closed", device=self.device) from None
         return self._wait(future, budget, what)
+
+
+def start_loop(boot: Callable[[], Awaitable[None]], name: str,
+               timeout: float = 10.0) -> tuple[asyncio.AbstractEventLoop, threading.Thread, BaseException | None]:
+    """An event loop in a daemon thread of its own that runs ``boot()`` first (a server's listen):
+    (the loop, its thread, what ``boot`` raised, or a TimeoutError if it did not finish in time).
+    The caller stops the loop (``call_soon_threadsafe(loop.stop)``) and joins the thread."""
+    loop = asyncio.new_event_loop()
+    ready = threading.Event()
+    error: list[BaseException] = []
+
+    async def booted() -> None:
+        try:
+            await boot()
+        except BaseException as exc:  # reported to the caller
+            error.append(exc)
+        finally:
+            ready.set()
+
+    loop.call_soon(loop.create_task, booted())
+    thread = threading.Thread(target=run_loop, args=(loop,), name=name, daemon=True)
+    thread.start()
+    if not ready.wait(timeout):
+        return loop, thread, TimeoutError("timed out")
+    return loop, thread, error[0] if error else None

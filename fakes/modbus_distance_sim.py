@@ -21,7 +21,7 @@ from pydantic import ValidationError
 
 from cellctl.core.errors import CellError, ConfigError
 from cellctl.runtime import log
-from drivers.link import run_loop
+from drivers.link import start_loop
 from drivers.modbus_distance import ModbusDistanceOptions
 from drivers.registry import parse_url
 from fakes import standalone
@@ -103,26 +103,15 @@ class ModbusDistanceSimulator:
         if self._loop is not None:
             return
         require_pymodbus()
-        loop = asyncio.new_event_loop()
-        ready = threading.Event()
-        error: list[BaseException] = []
 
         async def boot() -> None:
-            try:
-                await self._listen()
-                self._ticker = asyncio.ensure_future(self._tick())
-            except BaseException as exc:
-                error.append(exc)
-            finally:
-                ready.set()
+            await self._listen()
+            self._ticker = asyncio.ensure_future(self._tick())
 
-        loop.call_soon(loop.create_task, boot())
-        self._loop = loop
-        self._thread = threading.Thread(target=run_loop, args=(loop,), name="sim-modbus-distance", daemon=True)
-        self._thread.start()
-        if not ready.wait(10.0) or error:
+        self._loop, self._thread, error = start_loop(boot, "sim-modbus-distance")
+        if error is not None:
             self.stop()
-            raise CellError(f"sim distance: cannot start: {error[0] if error else 'timed out'}")
+            raise CellError(f"sim distance: cannot start: {error}")
         _log.info("modbus distance simulator listening", url=self.url())
 
     def stop(self) -> None:

@@ -38,7 +38,7 @@ from pydantic import ValidationError
 from cellctl.core.errors import CellError, ConfigError
 from cellctl.core.types import INTERLOCK_INPUTS, TilePattern
 from cellctl.runtime import log
-from drivers.link import run_loop
+from drivers.link import start_loop
 from drivers.modbus_enclosure import EnclosureOutputs, ModbusEnclosureOptions
 from drivers.modbus_map import BIT_TABLES, Number, Signal, from_registers, to_registers
 from drivers.modbus_scanhead import ModbusScanHeadOptions
@@ -355,27 +355,16 @@ class ModbusCellSimulator:
         if self._loop is not None:
             return
         require_pymodbus()
-        loop = asyncio.new_event_loop()
-        ready = threading.Event()
-        error: list[BaseException] = []
 
         async def boot() -> None:
-            try:
-                for lst in self._listeners:
-                    await self._listen(lst)
-                self._ticker = asyncio.ensure_future(self._tick())
-            except BaseException as exc:  # reported to start()'s caller
-                error.append(exc)
-            finally:
-                ready.set()
+            for lst in self._listeners:
+                await self._listen(lst)
+            self._ticker = asyncio.ensure_future(self._tick())
 
-        loop.call_soon(loop.create_task, boot())
-        self._loop = loop
-        self._thread = threading.Thread(target=run_loop, args=(loop,), name="sim-modbus", daemon=True)
-        self._thread.start()
-        if not ready.wait(10.0) or error:
+        self._loop, self._thread, error = start_loop(boot, "sim-modbus")
+        if error is not None:
             self.stop()
-            raise CellError(f"sim plc: cannot start: {error[0] if error else 'timed out'}")
+            raise CellError(f"sim plc: cannot start: {error}")
         if "enclosure" not in self.world.devices:
             self.world.register("enclosure", self)
             self._registered = True
